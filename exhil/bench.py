@@ -40,6 +40,7 @@ import numpy as np
 from exhil_lib.busio import socketcan_available
 from exhil_lib.clock import floor_periods, jitter_stats_us
 from exhil_lib.metrics import percentiles_us
+from exhil_lib import roles
 
 # the listener's probe frame: an ID no contract maps (the nodes ignore it; the gateway counts it unknown)
 PROBE_ID = 0x7FD
@@ -67,7 +68,6 @@ def _listen(bus: str, out: str, ready: str) -> int:
     arrival time of every position and valve command frame until SIGTERM; written to `out` (.npz)."""
     from dbc.codec import BusContract
     from exhil_lib.busio import grow_receive_buffer, open_bus
-    from exhil_lib.machine import JOINTS
     from exhil_lib.profile import BusSpec, load_profile
     import can
     spec = BusSpec.parse(bus)
@@ -88,8 +88,8 @@ def _listen(bus: str, out: str, ready: str) -> int:
                 probe.append(m.timestamp - t_send)      # the kernel's receive stamp (SO_TIMESTAMPNS)
                 break
         time.sleep(0.0005)
-    pos_ids = {contract.frame_id(f"{j}.position"): n for n, j in enumerate(JOINTS)}
-    valve_ids = {contract.frame_id(f"{j}.valve_command") for j in JOINTS}
+    pos_ids = {contract.frame_id(r): n for n, r in enumerate(roles.POSITION)}
+    valve_ids = {contract.frame_id(r) for r in roles.VALVE_COMMAND}
     Path(ready).write_text("ready\n")
     times, kinds = [], []                                  # kind: 0..2 a position of that joint, 3 valves
     # it reads in batches, asleep in between: the kernel stamps each frame as it arrives, and a listener

@@ -44,6 +44,7 @@ from exhil_lib.busio import open_bus
 from exhil_lib.machine import JOINTS, load_machine
 from exhil_lib.profile import MACHINE_TIMING, BusSpec, Profile, load_profile
 from gateway.supervisor import Fault, Limits
+from exhil_lib import roles
 
 INJECT_AT = 1.0       # s of plant time: the cycle (from 0.1 s) is in its first phase, every cylinder moving
 RECOVER_AFTER = 0.6   # s after the injection: RESET, then AUTO
@@ -126,12 +127,12 @@ def build_timeline(frames, contract: BusContract, period: float, clock_joint: st
     before it belong to tick k; the gateway's and the ECU's frames after it answer tick k."""
     tl = Timeline(period, clock_joint, positions={j: [] for j in JOINTS})
     sim_msg = contract.message_for_role("sim.tick")
-    pos_msg = {contract.message_for_role(f"{j}.position"): j for j in JOINTS}
-    valve_msgs = {contract.message_for_role(f"{j}.valve_command") for j in JOINTS}
+    pos_msg = {contract.message_for_role(r): j for r, j in zip(roles.POSITION, JOINTS)}
+    valve_msgs = {contract.message_for_role(r) for r in roles.VALVE_COMMAND}
     status_msg = contract.message_for_role("gateway.state")
     ecu_msg = contract.message_for_role("ecu.mode")
-    vstate = {contract.message_for_role(f"{j}.valve_state"): j for j in JOINTS}
-    vnames = {v: k for k, v in choice_table(contract, "boom.valve_state").items()}
+    vstate = {contract.message_for_role(r): j for r, j in zip(roles.VALVE_STATE, JOINTS)}
+    vnames = {v: k for k, v in choice_table(contract, roles.VALVE_STATE[0]).items()}
     n_sim = 0                     # sim.tick frames seen so far
     for _, msg in frames:
         f = contract.decode(msg)
@@ -152,8 +153,8 @@ def build_timeline(frames, contract: BusContract, period: float, clock_joint: st
             if not f.valid:
                 tl.bad_valve_frames.append(k)
                 continue
-            en = all(bool(f.values.get(f"{j}.valve_enable", 1)) for j in JOINTS if f"{j}.valve_enable" in f.values)
-            tl.valve.append((k, en, [f.values.get(f"{j}.valve_command", 0.0) for j in JOINTS]))
+            en = all(bool(f.values[r]) for r in roles.VALVE_ENABLE if r in f.values)
+            tl.valve.append((k, en, [f.values.get(r, 0.0) for r in roles.VALVE_COMMAND]))
         elif f.message == status_msg and f.valid:
             tl.status.append((k, int(f.values.get("gateway.state", 0)), int(f.values.get("gateway.fault", 0))))
         elif f.message == ecu_msg and f.valid:

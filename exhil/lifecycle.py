@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dbc.codec import BusContract, choice_table
+from exhil_lib import roles
 
 RELAXED_TIMING = {"sensor_timeout": 0.15, "valve_timeout": 0.1, "heartbeat_timeout": 0.2,
                   "overrun_streak": 1000, "max_counter_delta": 15}
@@ -399,12 +400,11 @@ class Invariants:
         # the plant's position frames silent on the bus this long: a sensor timeout is the right answer,
         # whatever the step asked (this shared host stalls a paused-and-resumed process now and then)
         self.silent_bus = 0.8 * sensor_timeout if sensor_timeout else None
-        self.position_ids = {contract.frame_id(f"{j}.position") for j in ("boom", "arm", "bucket")}
+        self.position_ids = {contract.frame_id(r) for r in roles.POSITION}
         self.last_position_t = None
         self._t = 0.0                               # the arrival time of the frame being judged
-        joints = ("boom", "arm", "bucket")
-        self.valve_ids = {contract.frame_id(f"{j}.valve_command") for j in joints}
-        self.enable_roles = [f"{j}.valve_enable" for j in joints if contract.has_role(f"{j}.valve_enable")]
+        self.valve_ids = {contract.frame_id(r) for r in roles.VALVE_COMMAND}
+        self.enable_roles = [r for r in roles.VALVE_ENABLE if contract.has_role(r)]
         self.ids = {"ecu": contract.frame_id("ecu.mode"), "gateway": contract.frame_id("gateway.state"),
                     "request": contract.frame_id("bench.request")}
         self.wanted = self.valve_ids | set(self.ids.values())

@@ -29,7 +29,7 @@ from exhil_lib.busio import IN_PROCESS, open_bus
 from exhil_lib.errors import BadValue
 from exhil_lib.clock import LockstepClock, LockstepStalled, RealTimeClock
 from exhil_lib.linkage import Linkage
-from exhil_lib.machine import JOINTS, load_machine, with_plant_overrides
+from exhil_lib.machine import load_machine, with_plant_overrides
 from exhil_lib.node_runtime import frozen_heap
 from exhil_lib.profile import Profile, load_profile
 from exhil_lib.scenario import load_scenario
@@ -39,6 +39,7 @@ from gateway.feedforward import VelocityFeedforward
 from gateway.node import GatewayNode
 from gateway.sequencer import CycleTable
 from gateway.supervisor import Limits
+from exhil_lib import roles
 from plant_server.model import ExcavatorPlant
 from plant_server.node import PlantNode
 
@@ -88,7 +89,7 @@ def node_filters(contract: BusContract, roles) -> list[dict]:
 
 
 GATEWAY_READS = None     # everything: see open_node_bus
-PLANT_READS = [f"{j}.valve_command" for j in JOINTS] + ["gateway.state", "ecu.mode"]
+PLANT_READS = [*roles.VALVE_COMMAND, roles.GATEWAY_STATE, roles.ECU_MODE]
 ECU_READS = ["sim.tick", "gateway.state", "bench.request"]
 
 
@@ -389,7 +390,7 @@ def _wait_for_peers(gateway: GatewayNode, timeout: float, alive=None) -> None:
     drop what queued up. Frames are read straight off the bus here, not through the gateway's inbox:
     its supervisor must not compare the first position of the run with one from seconds earlier."""
     contract, bus = gateway.contract, gateway.bus
-    need = {contract.message_for_role(f"{j}.position") for j in JOINTS} | {contract.message_for_role("ecu.mode")}
+    need = {contract.message_for_role(r) for r in (*roles.POSITION, roles.ECU_MODE)}
     seen: set[str] = set()
     end = time.monotonic() + timeout
     while time.monotonic() < end and not need <= seen:

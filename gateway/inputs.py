@@ -15,21 +15,22 @@ from dbc.e2e import SequenceChecker, SequenceStatus
 from dbc.fastpath import BAD_LENGTH
 from exhil_lib.clock import TickFollower
 from exhil_lib.machine import JOINTS
+from exhil_lib import roles
 
 
 class GatewayInputs:
     def __init__(self, contract: BusContract, profile, supervisor, interlock, *, dry_run: bool = False):
         self.contract, self.supervisor, self.interlock, self.dry_run = contract, supervisor, interlock, dry_run
         self.calibration = [profile.calibration[j] for j in JOINTS]
-        self._position_roles = [f"{j}.position" for j in JOINTS]
-        self._status_roles = [f"{j}.sensor_status" for j in JOINTS]
+        self._position_roles = roles.POSITION
+        self._status_roles = roles.SENSOR_STATUS
         # a sender silent for longer than its timeout starts a new sequence (a sensor or an ECU that
         # restarted); the plant's tick frame, the lockstep clock, is always compared with the last tick
         timing = profile.timing
         delta = timing.max_counter_delta
         resync = {contract.message_for_role(r): timing.sensor_timeout for r in self._position_roles}
-        if contract.has_role("ecu.mode"):
-            resync[contract.message_for_role("ecu.mode")] = timing.heartbeat_timeout
+        if contract.has_role(roles.ECU_MODE):
+            resync[contract.message_for_role(roles.ECU_MODE)] = timing.heartbeat_timeout
         self._seq = {name: SequenceChecker(max_delta=delta, resync_after=resync.get(name))
                      for name in contract.codecs}
         self.pos = [math.nan] * 3                     # measured positions, m, as the frames write them
@@ -40,11 +41,24 @@ class GatewayInputs:
         self.ecu_time = -math.inf
         self.ecu_cycle_seq: int | None = None
         self.ecu_reset_seq: int | None = None
-        self.ecu_auto = choice_value(contract, "ecu.mode", "AUTO")
-        self._ecu_message = contract.message_for_role("ecu.mode")
-        self._sim_message = contract.message_for_role("sim.tick") if contract.has_role("sim.tick") else None
+        self.ecu_auto = choice_value(contract, roles.ECU_MODE, "AUTO")
+        self._ecu_message = contract.message_for_role(roles.ECU_MODE)
+        self._sim_message = contract.message_for_role(roles.LOCKSTEP_TICK) if contract.has_role(roles.LOCKSTEP_TICK) else None
         self.sim_tick = TickFollower(max_step=max(1, delta))
         self.sim_new = False                          # a new plant tick since the gateway last took one
+        self._dry_run_started = False
+
+    def ecu_view(self, t: float, mode: str):
+        """What the supervisor weighs of the ECU this tick: (age of its last status, it enables the
+        valves, E-stop). A dry run transmits nothing: it computes as if enabled, and starts its cycle
+        by itself at its first tick."""
+        if mode == "dry-run":
+            if not self._dry_run_started:
+                self._dry_run_started = True
+                self.interlock.request(self.ecu_cycle_seq or 0)
+            return 0.0, True, False
+        return (t - self.ecu_time, self.ecu_mode == self.ecu_auto and self.ecu_enable and mode == "normal",
+                self.ecu_estop)
 
     def route(self, inbox) -> None:
         """The 1 kHz frames on their own fast path: each position frame to its reader; the valves'
@@ -52,9 +66,9 @@ class GatewayInputs:
         c = self.contract
         for idx, role in enumerate(self._position_roles):
             inbox.route(c.codec_for_role(role), self._position_reader(idx))
-        for j in JOINTS:
-            if c.has_role(f"{j}.valve_state"):
-                inbox.route(c.codec_for_role(f"{j}.valve_state"), None)
+        for role in roles.VALVE_STATE:
+            if c.has_role(role):
+                inbox.route(c.codec_for_role(role), None)
         if self._sim_message is not None:
             inbox.route(c.codecs[self._sim_message], self._sim_tick_reader())
 
@@ -93,28 +107,28 @@ class GatewayInputs:
             if not self.supervisor.on_ecu(frame, status, now):
                 return
             v = frame.values
-            self.ecu_mode = int(v["ecu.mode"])
-            self.ecu_enable = bool(v.get("ecu.enable", 0))
-            self.ecu_estop = bool(v.get("ecu.estop", 0))
+            self.ecu_mode = int(v[roles.ECU_MODE])
+            self.ecu_enable = bool(v.get(roles.ECU_ENABLE, 0))
+            self.ecu_estop = bool(v.get(roles.ECU_ESTOP, 0))
             self.ecu_time = now
-            if "ecu.cycle_seq" in v:
-                self.ecu_cycle_seq = int(v["ecu.cycle_seq"])
-            if "ecu.reset_seq" in v:
-                seq_reset = int(v["ecu.reset_seq"])
+            if roles.ECU_CYCLE_SEQ in v:
+                self.ecu_cycle_seq = int(v[roles.ECU_CYCLE_SEQ])
+            if roles.ECU_RESET_SEQ in v:
+                seq_reset = int(v[roles.ECU_RESET_SEQ])
                 if self.ecu_reset_seq is not None and seq_reset != self.ecu_reset_seq:
                     self.supervisor.reset(now)
                     self.interlock.on_reset(now)
                 self.ecu_reset_seq = seq_reset
             # an ECU heard for the first time, or again after a silence (it restarted: its count too)
             if not self.dry_run:                             # a dry run starts its cycle by itself
-                self.interlock.on_ecu(self.ecu_cycle_seq, bool(v.get("ecu.cycle_request", 1)),
+                self.interlock.on_ecu(self.ecu_cycle_seq, bool(v.get(roles.ECU_CYCLE_REQUEST, 1)),
                                       rejoined=status is SequenceStatus.INITIAL)
 
     def _sim_tick_reader(self):
         """Lockstep: the plant's tick, this node's clock. A corrupt or repeated frame is not followed; a
         tick that jumps (frames lost) is followed; either latches LOCKSTEP_CLOCK with what was wrong."""
         codec = self.contract.codecs[self._sim_message]
-        decode, seq, sup, follower = codec.decoder(["sim.tick"]), self._seq[codec.name], self.supervisor, self.sim_tick
+        decode, seq, sup, follower = codec.decoder([roles.LOCKSTEP_TICK]), self._seq[codec.name], self.supervisor, self.sim_tick
         frame_id = codec.frame_id
 
         def read(msg, now: float) -> None:

@@ -5,22 +5,25 @@ has one compiled encoder, its values in a list reused every tick (nothing is bui
     outputs = GatewayOutputs(contract, period, node)      # frames go out through node.send
     outputs.valves(command)         # (3,) normalised spool commands; None: neutral, valve enable off
     outputs.status(state, fault, fault_joint, cycle_time, overruns, load, reset_seq)
+    outputs.status_due(tick, fault_code)  # a status slot, or a fault latched or cleared since the last
+    outputs.send_status(cycle_time)       # the node's status as it stands
+
+A value outside its signal's range is clamped by the encoder (a cycle time past 65.535 s reads 65.535).
 """
 
 from __future__ import annotations
 
 from dbc.codec import BusContract, choice_table
-from exhil_lib.machine import JOINTS
+from exhil_lib import roles
 
-STATUS_ROLES = ("gateway.state", "gateway.fault", "gateway.fault_joint", "gateway.cycle_time",
-                "gateway.overruns", "gateway.load", "gateway.reset_seq")
+STATUS_ROLES = roles.GATEWAY_STATUS_ROLES
 
 
 class GatewayOutputs:
     def __init__(self, contract: BusContract, period: float, node):
         self.node = node          # its send counts and logs each frame (and a replay takes them instead)
-        valve_roles = [f"{j}.valve_command" for j in JOINTS]
-        enable_roles = [f"{j}.valve_enable" for j in JOINTS if contract.has_role(f"{j}.valve_enable")]
+        valve_roles = roles.VALVE_COMMAND
+        enable_roles = [r for r in roles.VALVE_ENABLE if contract.has_role(r)]
         groups: dict[str, tuple] = {}
         for k, role in enumerate(valve_roles):
             codec = contract.codec_for_role(role)
@@ -32,15 +35,16 @@ class GatewayOutputs:
                                  [0.0] * (len(spools) + len(enables)), len(spools))
                                 for codec, spools, enables in self.valve_frames]
         self.status_every: int | None = None         # ticks between status frames (None: no status)
-        if contract.has_role("gateway.state"):
-            ct = contract.cycle_time("gateway.state") or 0.01
+        self._status_fault = 0                        # the fault code in the last status frame sent
+        if contract.has_role(roles.GATEWAY_STATE):
+            ct = contract.cycle_time(roles.GATEWAY_STATE) or 0.01
             self.status_every = max(1, int(round(ct / period)))
-            self.state_codes = choice_table(contract, "gateway.state")
-            roles = [r for r in STATUS_ROLES if contract.has_role(r)]
-            self._status_slots = [STATUS_ROLES.index(r) for r in roles]
+            self.state_codes = choice_table(contract, roles.GATEWAY_STATE)
+            carried = [r for r in STATUS_ROLES if contract.has_role(r)]
+            self._status_slots = [STATUS_ROLES.index(r) for r in carried]
             self._status_all = [0] * len(STATUS_ROLES)
-            self._status_values = [0] * len(roles)
-            self._status_encoder = contract.encoder(roles)
+            self._status_values = [0] * len(carried)
+            self._status_encoder = contract.encoder(carried)
 
     def valves(self, command) -> None:
         """Valve command frames; `command` None: neutral with the valve enable off."""
@@ -60,8 +64,27 @@ class GatewayOutputs:
         """The status frame: state by name, cycle time s (0: no cycle running), load in % of the period."""
         full, values = self._status_all, self._status_values
         full[0], full[1], full[2] = self.state_codes.get(state, 0), fault, fault_joint
-        full[3], full[4], full[5], full[6] = min(cycle_time, 65.0), overruns & 0xFF, min(load, 127.0), reset_seq & 0x0F
+        full[3], full[4], full[5], full[6] = cycle_time, overruns & 0xFF, min(load, 127.0), reset_seq & 0x0F
         for i, k in enumerate(self._status_slots):
             values[i] = full[k]
         for msg in self._status_encoder(values):
             self.node.send(msg)
+
+    def status_due(self, tick: int, fault_code: int) -> bool:
+        """A status frame this tick: its slot, or a fault latched (or cleared) since the last one sent."""
+        every = self.status_every
+        return bool(every) and (tick % every == 0 or fault_code != self._status_fault)
+
+    def send_status(self, cycle_time: float) -> None:
+        """The node's status frame as it stands: state, latched fault, the cycle time while a cycle runs,
+        overruns, and the last tick's load in % of the period."""
+        if not self.status_every:
+            return
+        node = self.node
+        stats, sup = node.stats, node.supervisor
+        self._status_fault = sup.fault_code
+        if node.transmit:
+            load = 100.0 * (stats.compute[stats.n - 1] / node.period) if stats.n else 0.0
+            self.status(node.state, sup.fault_code, sup.fault_joint,
+                        cycle_time if node.sequencer.phase == "cycle" else 0.0, node.overruns, load,
+                        node.inputs.ecu_reset_seq or 0)

@@ -19,6 +19,7 @@ import numpy as np
 from dbc.codec import BusContract, choice_table
 from dbc.e2e import SequenceChecker, SequenceStatus
 from exhil_lib.machine import JOINTS, load_machine
+from exhil_lib import roles
 
 
 @dataclass
@@ -35,10 +36,10 @@ def preflight(bus, profile, duration: float = 1.0) -> list[Check]:
     contract = BusContract.from_profile(profile)
     strokes = load_machine(profile.machine).strokes
     cal = [profile.calibration[j] for j in JOINTS]
-    pos_msg = {contract.message_for_role(f"{j}.position"): i for i, j in enumerate(JOINTS)}
+    pos_msg = {contract.message_for_role(r): i for i, r in enumerate(roles.POSITION)}
     ecu_msg = contract.message_for_role("ecu.mode") if contract.has_role("ecu.mode") else None
-    vs_msg = {contract.message_for_role(f"{j}.valve_state"): i for i, j in enumerate(JOINTS)
-              if contract.has_role(f"{j}.valve_state")}
+    vs_msg = {contract.message_for_role(r): i for i, r in enumerate(roles.VALVE_STATE)
+              if contract.has_role(r)}
     seq = {m: SequenceChecker(max_delta=profile.timing.max_counter_delta) for m in contract.codecs}
     times = [[] for _ in JOINTS]
     values = [[] for _ in JOINTS]

@@ -27,6 +27,7 @@ from dbc.e2e import SequenceChecker, SequenceStatus
 from exhil_lib.machine import JOINTS
 from exhil_lib.node_runtime import NodeRuntime
 from exhil_lib.scenario import LoadSchedule
+from exhil_lib import roles
 from plant_server.cycle_clock import CycleClock
 from plant_server.sensor_model import SensorModel
 
@@ -101,11 +102,11 @@ class PlantNode(NodeRuntime):
         if faults is not None:
             faults._resigner = contract.reseal
         self.calibration = [profile.calibration[j] for j in JOINTS]
-        states = choice_table(contract, "boom.valve_state") if contract.has_role("boom.valve_state") else {}
+        states = choice_table(contract, roles.VALVE_STATE[0]) if contract.has_role(roles.VALVE_STATE[0]) else {}
         self.valves = [ValveNode(j, profile.timing.valve_timeout, states) for j in JOINTS]
-        self._valve_roles = [f"{j}.valve_command" for j in JOINTS]
+        self._valve_roles = roles.VALVE_COMMAND
         self._valve_sign = [float(profile.valves[j].sign) for j in JOINTS]
-        self._enable_roles = [f"{j}.valve_enable" if contract.has_role(f"{j}.valve_enable") else None for j in JOINTS]
+        self._enable_roles = [r if contract.has_role(r) else None for r in roles.VALVE_ENABLE]
         # valve command frames: which joints each message carries
         self._valve_messages: dict[str, list[int]] = {}
         for i, r in enumerate(self._valve_roles):
@@ -116,12 +117,12 @@ class PlantNode(NodeRuntime):
                                         resync_after=profile.timing.valve_timeout) for m in contract.codecs}
         self._gateway_message = contract.message_for_role("gateway.state") if contract.has_role("gateway.state") else None
         self._status_every = None
-        if contract.has_role("boom.valve_state"):
-            ct = contract.cycle_time("boom.valve_state") or 0.02
+        if contract.has_role(roles.VALVE_STATE[0]):
+            ct = contract.cycle_time(roles.VALVE_STATE[0]) or 0.02
             self._status_every = max(1, int(round(ct / self.period)))
         # each sensor is its own node with its own frame: (position role, status role, codec)
-        self._sensor_roles = [(f"{j}.position", f"{j}.sensor_status", contract.codec_for_role(f"{j}.position"))
-                              for j in JOINTS]
+        self._sensor_roles = [(pos, status, contract.codec_for_role(pos))
+                              for pos, status in zip(roles.POSITION, roles.SENSOR_STATUS)]
         self.cycle_clock = CycleClock()           # the gateway's dig-cycle clock, from its status frames
         self.ticks = 0
         self._last_t: float | None = None
@@ -166,10 +167,11 @@ class PlantNode(NodeRuntime):
                                  in self._sensor_roles]
         self._tick_encoder = self._sim_codec.encoder(["sim.tick"]) if self._sim_codec is not None else None
         # each valve's status roles the contract carries, as (joint index, is the spool feedback)
-        status = [(i, what) for i, j in enumerate(JOINTS) for what in ("valve_state", "spool_feedback")
-                  if contract.has_role(f"{j}.{what}")]
-        self._valve_status_roles = [f"{JOINTS[i]}.{what}" for i, what in status]
-        self._valve_status_slots = [(i, what == "spool_feedback") for i, what in status]
+        status = [(i, role, feedback) for i in range(3)
+                  for role, feedback in ((roles.VALVE_STATE[i], False), (roles.SPOOL_FEEDBACK[i], True))
+                  if contract.has_role(role)]
+        self._valve_status_roles = [role for _, role, _ in status]
+        self._valve_status_slots = [(i, feedback) for i, _, feedback in status]
         self._valve_status_values = [0.0] * len(status)
         self._valve_status_encoder = contract.encoder(self._valve_status_roles)
         if faults is None:
@@ -395,7 +397,7 @@ class PlantNode(NodeRuntime):
             "valves": {v.joint: {"events": v.events, "last_good": v.last_good, "neutral_events": v.neutral_events}
                        for v in self.valves},
             "injected": self.faults.injected if self.faults is not None else [],
-            "trace_columns": ["t", *[f"{j}.position" for j in JOINTS], *[f"{j}.spool_command" for j in JOINTS]],
+            "trace_columns": ["t", *roles.POSITION, *roles.per_joint("spool_command")],
             "trace": self.trace,
             "frames_out": self.frames_out, "send_errors": self.send_errors, "caught_up_periods": self.caught_up,
             "lost_time_s": self.lost_time,
