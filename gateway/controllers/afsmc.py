@@ -74,8 +74,8 @@ import math
 
 import numpy as np
 
-from gateway.controllers.base import Controller, per_joint, register
-from gateway.controllers.hosm import HosmDifferentiator
+from gateway.controllers.base import Controller, joint_array, per_joint, register
+from gateway.controllers import hosm
 
 RULES = ("NB", "NM", "NS", "ZE", "PS", "PM", "PB")
 CENTRES = (-1.0, -2.0 / 3.0, -1.0 / 3.0, 0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)
@@ -88,10 +88,7 @@ DEFAULTS = {
     "gamma": None,
     "leakage": 0.0,
     "theta_max": 1.0,
-    "hosm_alpha0": 1.1,
-    "hosm_alpha1": 1.5,
-    "hosm_alpha2": 2.0,
-    "hosm_lipschitz": None,
+    **hosm.GAIN_DEFAULTS,
 }
 
 # Search space of the shared tuner (exhil/tune.py): "section.gain": (low, high, scale). Per joint: the
@@ -112,9 +109,7 @@ SEARCH_SPACE = {
 SEARCH_FIXED = {
     "common.membership_width": 1.0 / 3.0,
     "common.theta_max": 1.0,
-    "common.hosm_alpha0": 1.1,
-    "common.hosm_alpha1": 1.5,
-    "common.hosm_alpha2": 2.0,
+    **hosm.SEARCH_FIXED,
 }
 
 
@@ -143,8 +138,7 @@ class Afsmc(Controller):
                 raise ValueError(f"{key} must be >= 0")
         if np.any(g["theta_max"] < g["k_fuzzy"]):
             raise ValueError("theta_max must be >= k_fuzzy (the initial rule base must lie in the box)")
-        self._diff = HosmDifferentiator(g["hosm_alpha0"], g["hosm_alpha1"], g["hosm_alpha2"],
-                                        g["hosm_lipschitz"], period)
+        self._diff = hosm.HosmDifferentiator.from_gains(g, period)
         f = lambda key: [float(v) for v in g[key]]  # noqa: E731
         T = self.period
         lam = f("lambda")
@@ -178,22 +172,17 @@ class Afsmc(Controller):
 
     def _reset_state(self) -> None:
         self._th = [list(row) for row in self.theta0]
-        d = self.diagnostics
-        d.error_rate[:] = 0.0
-        d.error_accel[:] = 0.0
-        d.sliding[:] = 0.0
-        d.gain[:] = self.theta0[:, -1]
+        self.diagnostics.clear(gain=self.theta0[:, -1])
 
     def reset(self, error0) -> None:
-        e0 = np.broadcast_to(np.asarray(error0, dtype=float), (3,))
+        e0 = joint_array(error0)
         self._diff.reset(e0)
         self._out[:] = 0.0
         self._reset_state()
 
     def update(self, error) -> np.ndarray:
-        e = error.tolist() if isinstance(error, np.ndarray) else [float(x) for x in error]
+        e = self._differentiate(error)
         diff = self._diff
-        diff.update(e)
         z1, z2 = diff.z1, diff.z2
         out, s_out, gain = self._out, self._s, self._gain
         exp = math.exp
@@ -243,9 +232,5 @@ class Afsmc(Controller):
             th[6] = lim if t6 > lim else (nlim if t6 < nlim else t6)
             s_out[i] = s
             gain[i] = 0.5 * (th[6] - th[0])
-        d = self.diagnostics
-        d.error_rate[:] = z1
-        d.error_accel[:] = z2
-        d.sliding[:] = s_out
-        d.gain[:] = gain
+        self.diagnostics.show(z1, z2, s_out, gain)
         return out

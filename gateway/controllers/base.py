@@ -54,6 +54,32 @@ class ControllerDiagnostics:
     sliding: np.ndarray = field(default_factory=_nan3)
     gain: np.ndarray = field(default_factory=_nan3)
 
+    def clear(self, sliding=0.0, gain=np.nan) -> None:
+        """At reset: no rate, no acceleration yet; the law's sliding variable and gain as it starts."""
+        self.error_rate[:] = 0.0
+        self.error_accel[:] = 0.0
+        self.sliding[:] = sliding
+        self.gain[:] = gain
+
+    def show(self, rate, accel, sliding=None, gain=None) -> None:
+        """After an update: the estimates and the law's internal signals (None: the law has none)."""
+        self.error_rate[:] = rate
+        self.error_accel[:] = accel
+        if sliding is not None:
+            self.sliding[:] = sliding
+        if gain is not None:
+            self.gain[:] = gain
+
+
+def error_list(error) -> list[float]:
+    """The error (3,) as Python floats: a law's scalar loop runs faster on a list than on numpy."""
+    return error.tolist() if isinstance(error, np.ndarray) else [float(x) for x in error]
+
+
+def joint_array(value) -> np.ndarray:
+    """A scalar or (3,) value as a (3,) float array (read-only view: copy it to keep it)."""
+    return np.broadcast_to(np.asarray(value, dtype=float), (3,))
+
 
 class Controller(ABC):
     """Base class of the control laws (see the module docstring for the contract)."""
@@ -77,6 +103,21 @@ class Controller(ABC):
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r} T={self.period}>"
+
+    # the parts the laws with a HOSM differentiator (`self._diff`), an integral and an output array share
+    def _restart(self, error0) -> np.ndarray:
+        """reset's common part: the differentiator from the error, the integral and the output zeroed."""
+        e0 = joint_array(error0)
+        self._diff.reset(e0)
+        self.integral = [0.0, 0.0, 0.0]
+        self._out[:] = 0.0
+        return e0
+
+    def _differentiate(self, error) -> list[float]:
+        """update's common start: the error as floats, the differentiator advanced on it."""
+        e = error_list(error)
+        self._diff.update(e)
+        return e
 
 
 # ---------------------------------------------------------------- registry

@@ -56,7 +56,7 @@ import numpy as np
 
 from gateway.controllers.base import Controller, per_joint, register
 from gateway.controllers.fractional import FractionalDerivative
-from gateway.controllers.hosm import HosmDifferentiator
+from gateway.controllers import hosm
 
 DEFAULTS = {
     "alpha": 0.9,
@@ -70,10 +70,7 @@ DEFAULTS = {
     "h": None,
     "k_int": None,
     "integral_limit": 1.0,
-    "hosm_alpha0": 1.1,
-    "hosm_alpha1": 1.5,
-    "hosm_alpha2": 2.0,
-    "hosm_lipschitz": None,
+    **hosm.GAIN_DEFAULTS,
     "linear_boundary_layer": 0,
 }
 
@@ -108,9 +105,7 @@ SEARCH_FIXED = {
     "common.k_min": 1e-4,
     "common.sigma": 1.0,
     "common.integral_limit": 1.0,
-    "common.hosm_alpha0": 1.1,
-    "common.hosm_alpha1": 1.5,
-    "common.hosm_alpha2": 2.0,
+    **hosm.SEARCH_FIXED,
     "common.linear_boundary_layer": 0,
 }
 
@@ -135,8 +130,7 @@ class FoAstsmc(Controller):
             raise ValueError("sigma must be >= 0")
         if np.any(g["integral_limit"] <= 0) or np.any(g["integral_limit"] > 1.0):
             raise ValueError("integral_limit must be in (0, 1]")
-        self._diff = HosmDifferentiator(g["hosm_alpha0"], g["hosm_alpha1"], g["hosm_alpha2"],
-                                        g["hosm_lipschitz"], period)
+        self._diff = hosm.HosmDifferentiator.from_gains(g, period)
         self._frac = FractionalDerivative(g["alpha"], int(mem[0]), period)
         # per-joint constants as Python floats for the scalar loop
         T = self.period
@@ -159,29 +153,17 @@ class FoAstsmc(Controller):
         self.integral = [0.0, 0.0, 0.0]
         self._out = np.zeros(3)
         self._s = [0.0, 0.0, 0.0]
-        d = self.diagnostics
-        d.error_rate[:] = 0.0
-        d.error_accel[:] = 0.0
-        d.sliding[:] = 0.0
-        d.gain[:] = self._k_min
+        self.diagnostics.clear(gain=self._k_min)
 
     def reset(self, error0) -> None:
-        e0 = np.broadcast_to(np.asarray(error0, dtype=float), (3,))
-        self._diff.reset(e0)
+        e0 = self._restart(error0)
         self._frac.reset(e0, prefill=True)
         self.k = list(self._k_min)
-        self.integral = [0.0, 0.0, 0.0]
-        self._out[:] = 0.0
-        d = self.diagnostics
-        d.error_rate[:] = 0.0
-        d.error_accel[:] = 0.0
-        d.sliding[:] = 0.0
-        d.gain[:] = self._k_min
+        self.diagnostics.clear(gain=self._k_min)
 
     def update(self, error) -> np.ndarray:
-        e = error.tolist() if isinstance(error, np.ndarray) else [float(x) for x in error]
+        e = self._differentiate(error)
         diff = self._diff
-        diff.update(e)
         frac = self._frac.update(e).tolist()
         z1, z2 = diff.z1, diff.z2
         k, integral, s_out = self.k, self.integral, self._s
@@ -212,9 +194,5 @@ class FoAstsmc(Controller):
             lim = self._ilim[i]
             integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
             s_out[i] = s
-        d = self.diagnostics
-        d.error_rate[:] = z1
-        d.error_accel[:] = z2
-        d.sliding[:] = s_out
-        d.gain[:] = k
+        self.diagnostics.show(z1, z2, s_out, k)
         return out

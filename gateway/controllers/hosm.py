@@ -35,6 +35,11 @@ import numpy as np
 
 LEVANT_RECURSIVE_GAINS = (1.1, 1.5, 2.0)   # (alpha0, alpha1, alpha2)
 
+# the differentiator's gains in every law's gain file, with their defaults (L has none: each law's own)
+GAIN_DEFAULTS = {"hosm_alpha0": 1.1, "hosm_alpha1": 1.5, "hosm_alpha2": 2.0, "hosm_lipschitz": None}
+# what the tuner keeps fixed of them: Levant's alphas (it tunes L, over the same range for every law)
+SEARCH_FIXED = {"common.hosm_alpha0": 1.1, "common.hosm_alpha1": 1.5, "common.hosm_alpha2": 2.0}
+
 
 class HosmDifferentiator:
     """n parallel 2nd-order differentiators sampled every `period` seconds.
@@ -60,6 +65,11 @@ class HosmDifferentiator:
         self.z0 = [0.0] * n
         self.z1 = [0.0] * n
         self.z2 = [0.0] * n
+
+    @classmethod
+    def from_gains(cls, g: dict, period: float) -> "HosmDifferentiator":
+        """The differentiator of a law's resolved gains (GAIN_DEFAULTS' keys)."""
+        return cls(g["hosm_alpha0"], g["hosm_alpha1"], g["hosm_alpha2"], g["hosm_lipschitz"], period)
 
     def reset(self, f0, rate0=0.0, accel0=0.0) -> None:
         """Initialise z0 = f(0) (and the derivatives, 0 unless known)."""

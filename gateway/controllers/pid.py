@@ -41,17 +41,14 @@ from __future__ import annotations
 import numpy as np
 
 from gateway.controllers.base import Controller, per_joint, register
-from gateway.controllers.hosm import HosmDifferentiator
+from gateway.controllers import hosm
 
 DEFAULTS = {
     "kp": None,
     "ki": 0.0,
     "kd": 0.0,
     "integral_limit": 1.0,
-    "hosm_alpha0": 1.1,
-    "hosm_alpha1": 1.5,
-    "hosm_alpha2": 2.0,
-    "hosm_lipschitz": None,
+    **hosm.GAIN_DEFAULTS,
 }
 
 # Search space of the shared tuner (exhil/tune.py): "section.gain": (low, high, scale). Same convention and
@@ -69,9 +66,7 @@ SEARCH_SPACE = {
 }
 SEARCH_FIXED = {
     "common.integral_limit": 1.0,
-    "common.hosm_alpha0": 1.1,
-    "common.hosm_alpha1": 1.5,
-    "common.hosm_alpha2": 2.0,
+    **hosm.SEARCH_FIXED,
 }
 
 
@@ -87,8 +82,7 @@ class Pid(Controller):
             raise ValueError("kp, ki, kd must be >= 0 (positive error needs a positive command)")
         if np.any(g["integral_limit"] <= 0) or np.any(g["integral_limit"] > 1.0):
             raise ValueError("integral_limit must be in (0, 1]")
-        self._diff = HosmDifferentiator(g["hosm_alpha0"], g["hosm_alpha1"], g["hosm_alpha2"],
-                                        g["hosm_lipschitz"], period)
+        self._diff = hosm.HosmDifferentiator.from_gains(g, period)
         f = lambda key: [float(v) for v in g[key]]  # noqa: E731
         self._kp = f("kp")
         self._kd = f("kd")
@@ -96,26 +90,15 @@ class Pid(Controller):
         self._ilim = f("integral_limit")
         self.integral = [0.0, 0.0, 0.0]
         self._out = np.zeros(3)
-        self._reset_diagnostics()
-
-    def _reset_diagnostics(self) -> None:
-        d = self.diagnostics
-        d.error_rate[:] = 0.0
-        d.error_accel[:] = 0.0
-        d.sliding[:] = np.nan
-        d.gain[:] = np.nan
+        self.diagnostics.clear(sliding=np.nan)
 
     def reset(self, error0) -> None:
-        e0 = np.broadcast_to(np.asarray(error0, dtype=float), (3,))
-        self._diff.reset(e0)
-        self.integral = [0.0, 0.0, 0.0]
-        self._out[:] = 0.0
-        self._reset_diagnostics()
+        self._restart(error0)
+        self.diagnostics.clear(sliding=np.nan)
 
     def update(self, error) -> np.ndarray:
-        e = error.tolist() if isinstance(error, np.ndarray) else [float(x) for x in error]
+        e = self._differentiate(error)
         diff = self._diff
-        diff.update(e)
         z1 = diff.z1
         integral, out = self.integral, self._out
         kp, kd, ki_T, ilim = self._kp, self._kd, self._ki_T, self._ilim
@@ -126,7 +109,5 @@ class Pid(Controller):
             ui += ki_T[i] * ei
             lim = ilim[i]
             integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
-        d = self.diagnostics
-        d.error_rate[:] = z1
-        d.error_accel[:] = diff.z2
+        self.diagnostics.show(z1, diff.z2)
         return out

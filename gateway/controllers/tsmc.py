@@ -69,7 +69,7 @@ import math
 import numpy as np
 
 from gateway.controllers.base import Controller, per_joint, register
-from gateway.controllers.hosm import HosmDifferentiator
+from gateway.controllers import hosm
 
 DEFAULTS = {
     "c": None,
@@ -81,10 +81,7 @@ DEFAULTS = {
     "phi": None,
     "k_int": 0.0,
     "integral_limit": 1.0,
-    "hosm_alpha0": 1.1,
-    "hosm_alpha1": 1.5,
-    "hosm_alpha2": 2.0,
-    "hosm_lipschitz": None,
+    **hosm.GAIN_DEFAULTS,
 }
 
 # Search space of the shared tuner (exhil/tune.py): "section.gain": (low, high, scale). Per joint: the
@@ -107,9 +104,7 @@ SEARCH_FIXED = {
     "common.p": 5,
     "common.q": 3,
     "common.integral_limit": 1.0,
-    "common.hosm_alpha0": 1.1,
-    "common.hosm_alpha1": 1.5,
-    "common.hosm_alpha2": 2.0,
+    **hosm.SEARCH_FIXED,
 }
 
 
@@ -138,8 +133,7 @@ class Tsmc(Controller):
                 raise ValueError(f"p and q must be odd positive integers, got p={pv}, q={qv}")
             if not 1.0 < pv / qv < 2.0:
                 raise ValueError(f"need 1 < p/q < 2, got p/q = {pv / qv}")
-        self._diff = HosmDifferentiator(g["hosm_alpha0"], g["hosm_alpha1"], g["hosm_alpha2"],
-                                        g["hosm_lipschitz"], period)
+        self._diff = hosm.HosmDifferentiator.from_gains(g, period)
         f = lambda key: [float(v) for v in g[key]]  # noqa: E731
         T = self.period
         r = [pv / qv for pv, qv in zip(f("p"), f("q"))]
@@ -160,26 +154,15 @@ class Tsmc(Controller):
         self.integral = [0.0, 0.0, 0.0]
         self._s = [0.0, 0.0, 0.0]
         self._out = np.zeros(3)
-        self._reset_diagnostics()
-
-    def _reset_diagnostics(self) -> None:
-        d = self.diagnostics
-        d.error_rate[:] = 0.0
-        d.error_accel[:] = 0.0
-        d.sliding[:] = 0.0
-        d.gain[:] = np.nan
+        self.diagnostics.clear()
 
     def reset(self, error0) -> None:
-        e0 = np.broadcast_to(np.asarray(error0, dtype=float), (3,))
-        self._diff.reset(e0)
-        self.integral = [0.0, 0.0, 0.0]
-        self._out[:] = 0.0
-        self._reset_diagnostics()
+        self._restart(error0)
+        self.diagnostics.clear()
 
     def update(self, error) -> np.ndarray:
-        e = error.tolist() if isinstance(error, np.ndarray) else [float(x) for x in error]
+        e = self._differentiate(error)
         diff = self._diff
-        diff.update(e)
         z1, z2 = diff.z1, diff.z2
         integral, s_out, out = self.integral, self._s, self._out
         copysign = math.copysign
@@ -198,8 +181,5 @@ class Tsmc(Controller):
             ui += kint_T * sat
             integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
             s_out[i] = s
-        d = self.diagnostics
-        d.error_rate[:] = z1
-        d.error_accel[:] = z2
-        d.sliding[:] = s_out
+        self.diagnostics.show(z1, z2, s_out)
         return out
