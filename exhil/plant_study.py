@@ -62,6 +62,9 @@ def run_study(controllers=("fo-astsmc", "pid"), scenario: str = "s1", progress=p
                         valves = {j: dataclasses.replace(v, deadband=deadband) for j, v in profile.valves.items()}
                         profile = dataclasses.replace(profile, valves=valves)
                 r = simulate(cfg, profile=profile)
+                if r.fault is not None:
+                    raise RuntimeError(f"{key} {controller}: the gateway latched {r.fault['fault']} at "
+                                       f"t = {r.fault['t']:.3f} s: {r.fault['reason']}")
                 m = r.metrics
                 row["results"][controller] = {
                     "rmse_mm": m["average"]["rmse_mm"], "maxe_mm": m["average"]["maxe_mm"],

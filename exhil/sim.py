@@ -5,11 +5,14 @@ to the signals, and nothing else, in the same order as the embedded lockstep run
 - positions are clamped and quantised exactly as the DBC encodes them (BusContract.quantise), valve
   commands too;
 - the spool command applied over [t_k, t_k+1] is the one computed at t_k-1 (one-period delay);
-- the gateway drives from the first tick at which every sensor has delivered a frame (tick 0 unless a
-  sensor's first frame is late: the supervisor's "all positions seen"; the valves neutral until then);
-  the lockstep handshake's START comes before tick 0;
-- the reference is the gateway's own sequencer (gateway/sequencer.py: hold where the machine stands,
-  the cycle after START_DELAY, the end pose when it is done), the command its own ControlCore;
+- each sensor frame's E2E counter advances whether or not the frame is lost, and the gateway's
+  counter check (dbc/e2e.py) and supervisor (gateway/supervisor.py) judge what arrives, as over the bus;
+  the ECU enables the valves throughout and the lockstep handshake's START comes before tick 0;
+- the tick's update is the gateway's own (gateway/drive.py: the START interlock, the sequencer that
+  holds where the machine stands, runs the cycle after START_DELAY and holds its end pose, the control
+  core): it drives from the first tick at which every sensor has delivered a frame, and a fault the
+  supervisor latches ends the run there, as it ends a run over the bus (SimResult.fault says which;
+  the metrics are those of the rows recorded until then, None if none);
 - the plant's load schedule follows the gateway's cycle clock through the status frames, with the
   plant node's own code (plant_server/cycle_clock.py): each status frame, its cycle time quantised as
   the DBC carries it, heard at the plant's next tick.
@@ -28,9 +31,14 @@ from exhil_lib.machine import JOINTS
 from exhil_lib.metrics import tracking_metrics
 from exhil.run import START_DELAY, RunConfig, build_control, resolve_profile
 from exhil_lib.scenario import external_forces
+from dbc.e2e import SequenceChecker
 from gateway.core import ControlCore
+from gateway.drive import Drive
 from gateway.feedforward import ValveOutputStage
+from gateway.interlock import StartInterlock
 from gateway.sequencer import Sequencer
+from gateway.supervisor import Limits, Supervisor
+from exhil_lib import roles
 from plant_server.cycle_clock import CycleClock
 from plant_server.model import ExcavatorPlant
 from plant_server.sensor_model import SensorModel
@@ -47,36 +55,47 @@ class SimResult:
     loads: np.ndarray         # (n, 3) N
     saturated: np.ndarray     # (n, 3) bool: |command| at its limit
     sensor_frames: dict = field(default_factory=dict)   # frames late / lost (plant_server/sensor_model.py)
+    fault: dict | None = None  # the fault the supervisor latched: {"fault", "joint", "reason", "t"}; None: none
 
 
 def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
     profile = profile or resolve_profile(cfg)
     machine, scenario, controller, table, ff = build_control(profile, cfg)
     contract = BusContract.from_profile(profile)
-    core = ControlCore(controller, ff, ValveOutputStage(profile.valves))
     cal = [profile.calibration[j] for j in JOINTS]
-    pos_roles = [f"{j}.position" for j in JOINTS]
-    cmd_roles = [f"{j}.valve_command" for j in JOINTS]
     limit = np.array([profile.valves[j].limit for j in JOINTS])
-    q_pos = [contract.quantiser(r) for r in pos_roles]
-    q_cmd = [contract.quantiser(r) for r in cmd_roles]
-    q_cycle_time = contract.quantiser("gateway.cycle_time")
-    T = profile.timing.period
+    q_pos = [contract.quantiser(r) for r in roles.POSITION]
+    q_cmd = [contract.quantiser(r) for r in roles.VALVE_COMMAND]
+    q_cycle_time = contract.quantiser(roles.GATEWAY_CYCLE_TIME)
+    timing = profile.timing
+    T = timing.period
 
     from exhil_lib.machine import with_plant_overrides
     plant_cfg = scenario.get("plant", {})
     plant = ExcavatorPlant(with_plant_overrides(machine, plant_cfg))
     sensors = SensorModel(plant.machine.sensors, T)          # the plant node's sensor model
     state = plant.reset(table.position[0])
+    # the gateway's parts, as GatewayNode wires them
+    strokes = np.array([machine.cylinders[j].stroke for j in JOINTS])
+    supervisor = Supervisor(timing, strokes, Limits.from_profile(profile))
     sequencer = Sequencer(table, START_DELAY)
+    interlock = StartInterlock(sequencer)
+    drive = Drive(supervisor, sequencer, interlock, ControlCore(controller, ff, ValveOutputStage(profile.valves)),
+                  strokes)
+    interlock.on_ecu(0, False, rejoined=True)         # the lockstep handshake: the ECU heard, then START
+    interlock.on_ecu(1, True, rejoined=False)
+    # the E2E counter check of each position frame that carries a counter (None: no counter to check)
+    counter_check = [SequenceChecker(max_delta=timing.max_counter_delta, resync_after=timing.sensor_timeout)
+                     if contract.codec_for_role(r).e2e.counter_signal else None for r in roles.POSITION]
+    counters = [0, 0, 0]                              # each sensor frame's E2E counter, lost or not
     cycle_clock = CycleClock()
-    status_every = max(1, int(round((contract.cycle_time("gateway.state") or 0.01) / T)))
+    status_every = max(1, int(round((contract.cycle_time(roles.GATEWAY_STATE) or 0.01) / T)))
     n = table.n
     rec = {k: np.zeros((n, 3)) for k in ("ref", "pos", "cmd", "true", "load")}
+    rows = 0                                          # rows of the cycle recorded so far
     applied = np.zeros(3)
-    measured = np.zeros(3)
-    seen = [False, False, False]      # a frame from each sensor yet (the gateway drives only then)
-    driving = False
+    measured = np.full(3, np.nan)
+    measured_time = np.full(3, -np.inf)
     neutral = np.zeros(3)
     last_tick = math.ceil(START_DELAY / T) + n + int(round(10.0 / T))
     k = -1
@@ -87,38 +106,43 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
         t = k * T
         # plant tick k: the valves take the newest command, the sensors sample, the model integrates
         for i, position, lost in sensors.readings(state.positions):    # the frames the gateway reads now
-            if not lost:
-                measured[i] = cal[i].to_position(q_pos[i](cal[i].to_signal(position)))
-                seen[i] = True
+            counter, counters[i] = counters[i], (counters[i] + 1) % 16
+            if lost or (counter_check[i] is not None and not supervisor.position_counter_ok(
+                    i, counter_check[i].check(counter, t), counter, t)):
+                continue
+            measured[i] = cal[i].to_position(q_pos[i](cal[i].to_signal(position)))
+            measured_time[i] = t
+            supervisor.on_position_value(i, measured[i], 0, t)
         true_pos = state.positions
         cycle_time = cycle_clock.at(t)
         loads = external_forces(scenario, cycle_time) if cycle_time is not None else np.zeros(3)
         state = plant.step(T, applied, loads)
-        # gateway tick k
-        if not driving and not (seen[0] and seen[1] and seen[2]):
+        # gateway tick k: supervise, update (the ECU enables the valves throughout)
+        verdict = supervisor.evaluate(t, measured, measured_time, ecu_age=0.0, ecu_enabled=True, estop=False,
+                                      last_command=drive.command)
+        if supervisor.fault_code:
+            break                         # the valves to neutral and the run ends, as over the bus
+        if not drive.update(t, verdict, measured):
             applied = neutral             # valves neutral, enable off: no position from every sensor yet
             continue
-        if sequencer.may_start(t) and sequencer.phase == "idle":
-            sequencer.start(t, measured)  # the START the lockstep handshake gave before tick 0
-        ref, ref_velocity, i, cycle_t = sequencer.reference(t)
-        if not driving:
-            held = sequencer.hold_here(measured)
-            if held is not None:
-                ref, ref_velocity = held
-            core.begin(ref - measured)
-            driving = True
-        error = ref - measured
-        command = core.command(ref_velocity, error)
+        command = drive.command
         applied = np.array([q_cmd[j](float(command[j])) for j in range(3)])
         if sequencer.phase == "cycle":
-            rec["ref"][i] = ref
+            i = drive.index
+            rec["ref"][i] = drive.reference
             rec["pos"][i] = measured
             rec["cmd"][i] = command
             rec["true"][i] = true_pos
             rec["load"][i] = loads
+            rows = i + 1
         if k % status_every == 0:         # the status frame, heard at the plant's next tick
             running = sequencer.phase == "cycle"
-            cycle_clock.on_status(q_cycle_time(min(cycle_t, 65.0)) if running else 0.0, (k + 1) * T)
-    metrics = tracking_metrics(rec["ref"], rec["pos"])
-    return SimResult(metrics, np.arange(n) * T, rec["ref"], rec["pos"], rec["cmd"], rec["true"], rec["load"],
-                     np.abs(rec["cmd"]) >= limit - 1e-9, sensors.summary())
+            cycle_clock.on_status(q_cycle_time(drive.cycle_time) if running else 0.0, (k + 1) * T)
+    fault = None
+    if supervisor.fault_code:
+        fault = {"fault": supervisor.fault.name, "joint": supervisor.fault_joint,
+                 "reason": supervisor.fault_reason, "t": supervisor.fault_time}
+        rec = {key: v[:rows] for key, v in rec.items()}
+    metrics = tracking_metrics(rec["ref"], rec["pos"]) if len(rec["ref"]) else None
+    return SimResult(metrics, np.arange(len(rec["ref"])) * T, rec["ref"], rec["pos"], rec["cmd"], rec["true"],
+                     rec["load"], np.abs(rec["cmd"]) >= limit - 1e-9, sensors.summary(), fault)

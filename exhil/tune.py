@@ -289,6 +289,8 @@ def evaluate(controller: str, gains: dict, scenario: str = "s1", weights: Object
         # zero reference would count all of a law's command as chattering
         ref = _feedforward_reference(scenario, "velocity", profile)
         cmd = r.command
+        if r.fault is not None:           # the gateway would have stopped the machine: not a candidate
+            raise RuntimeError(f"fault latched: {r.fault['fault']}: {r.fault['reason']}")
         if not np.all(np.isfinite(cmd)) or not np.all(np.isfinite(r.position)):
             raise FloatingPointError("non-finite command or position")
         tv = np.abs(np.diff(cmd, axis=0)).sum(axis=0) / ref["duration"]

@@ -58,3 +58,23 @@ def why_no_result(gw) -> str | None:
     if gw.ecu_mode != gw.inputs.ecu_auto or not gw.ecu_enable:
         return "the dig cycle never started: the ECU never enabled the valves (not in AUTO)"
     return "the dig cycle never started: no START from the ECU (exhil ecu start)"
+
+
+def metrics(gw) -> dict:
+    """RMSE and MAXE of the cycle recorded (why_no_result() says whether it is a whole cycle)."""
+    m = gw.record.metrics()
+    if m is None:
+        raise RuntimeError(gw.why_no_result() or "no dig cycle recorded")
+    return m
+
+
+def loop_summary(gw, clock) -> dict:
+    """The loop's figures (ticks, compute and latency percentiles, frames, overruns) and the faults."""
+    out = gw.stats.summary(clock, gw.inbox, gw.frames_out, gw.send_errors)
+    out["faults"] = gw.supervisor.history_summary()
+    return out
+
+
+def recording(gw) -> dict:
+    """The cycle as the gateway saw it: per tick reference, measured position and command."""
+    return gw.record.as_dict()

@@ -356,8 +356,9 @@ value = {loss}
     c, sc, gains = campaign(1.0e-2)
     sim = run_sample(make_job(c, 0, sc, gains))
     bus = run_sample(make_job(c, 0, sc, gains, over_bus=True))
-    assert sim["status"] == "failed" and "sensor frame(s) lost" in sim["reason"]
+    # the bus-free run has the gateway's own supervisor and counter check: the same fault, said the same way
     assert bus["status"] == "failed" and bus["reason"].startswith("fault latched: E2E_SEQUENCE")
+    assert (sim["status"], sim["reason"]) == (bus["status"], bus["reason"])
 
 
 def test_a_worker_killed_mid_campaign_costs_no_sample_and_duplicates_none(tmp_path):

@@ -221,3 +221,22 @@ def test_a_socketcan_node_that_stalls_loses_no_frame_of_a_long_burst():
         assert got == list(range(2000))
     finally:
         reader.shutdown()
+
+
+def test_the_bus_free_simulation_latches_the_faults_the_gateway_latches(tmp_path):
+    """The simulation runs the gateway's own supervisor and E2E counter check, not a copy of their
+    rules: a lost sensor frame (max_counter_delta = 1 on the bench) ends both runs with the same fault,
+    at the same tick, on the same joint, after the same recorded rows."""
+    scenario = tmp_path / "lossy.toml"
+    scenario.write_text('base = "s1"\n[plant]\nsensors.frame_loss = 2e-4\nsensors.seed = 3\n')
+    cfg = RunConfig(scenario=str(scenario), controller="fo-astsmc")
+    gateway, clock, wall, nodes = run_embedded_lockstep(cfg, resolve_profile(cfg))
+    sup = gateway.supervisor
+    assert sup.fault.name == "E2E_SEQUENCE" and nodes["plant"].sensors.summary()["frames_lost"] >= 1
+    sim = simulate(cfg)
+    assert sim.fault == {"fault": sup.fault.name, "joint": sup.fault_joint, "reason": sup.fault_reason,
+                         "t": sup.fault_time}
+    rec = gateway.recording()
+    assert len(sim.position) == len(rec["position"]) > 0
+    _same_recording(sim, gateway)
+    _same_metrics(sim.metrics, gateway.metrics())

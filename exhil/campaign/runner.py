@@ -13,9 +13,10 @@ A sample fails, with its reason, when
 - over the bus, the gateway's supervisor latched a fault (status "failed": its code and reason; the
   bus-free simulation has no supervisor, so this only happens with over_bus), or the cycle gave no
   result for another reason (status "failed": the gateway's why_no_result), or
-- checks on the run's own outputs fail (status "failed"): a non-finite position or command (bus-free),
-  a lost sensor frame where the profile's max_counter_delta = 1 would make it a fault over the bus
-  (bus-free; sensors.frame_loss), or a cylinder's MAXE over MAXE_LIMIT_MM.
+- the gateway's supervisor latched a fault (status "failed"), over the bus or bus-free (exhil/sim.py runs
+  the same supervisor and E2E counter check: a lost sensor frame under max_counter_delta = 1 is an
+  E2E_SEQUENCE fault in both), or checks on the run's own outputs fail: a non-finite position or
+  command (bus-free), or a cylinder's MAXE over MAXE_LIMIT_MM.
 """
 
 from __future__ import annotations
@@ -107,13 +108,6 @@ def _judge(metrics: dict) -> str | None:
     return None
 
 
-def _lost_frame_is_a_fault(cfg) -> bool:
-    """The bus-free run has no supervisor: with max_counter_delta = 1 the gateway latches E2E_SEQUENCE
-    on the counter gap a lost sensor frame leaves, so such a run counts as the bus run would."""
-    from exhil.run import resolve_profile
-    return resolve_profile(cfg).timing.max_counter_delta < 2
-
-
 def run_sample(job: dict) -> dict:
     """The row of one sample: its identity, values, status, reason and metrics (mm), and how long it took."""
     t0 = time.perf_counter()
@@ -136,14 +130,12 @@ def run_sample(job: dict) -> dict:
                 metrics = gateway.metrics()
         else:
             from exhil.sim import simulate
-            r = simulate(cfg)
+            r = simulate(cfg)             # the gateway's own supervisor judges it, as over the bus
             metrics = r.metrics
-            if not (np.all(np.isfinite(r.position)) and np.all(np.isfinite(r.command))):
+            if r.fault is not None:
+                row["status"], row["reason"] = "failed", f"fault latched: {r.fault['fault']}: {r.fault['reason']}"
+            elif not (np.all(np.isfinite(r.position)) and np.all(np.isfinite(r.command))):
                 row["status"], row["reason"] = "failed", "non-finite position or command"
-            elif r.sensor_frames.get("frames_lost") and _lost_frame_is_a_fault(cfg):
-                row["status"], row["reason"] = "failed", (
-                    f"{r.sensor_frames['frames_lost']} sensor frame(s) lost: a counter gap the profile's "
-                    f"max_counter_delta = 1 makes an E2E sequence fault over the bus")
         if metrics is not None and row["status"] == "ok":
             why = _judge(metrics)
             if why:
