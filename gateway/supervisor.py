@@ -54,6 +54,14 @@ class Fault(enum.IntEnum):
     SENSOR_NOISE = 16
     BUS_FLOOD = 17
     LOCKSTEP_CLOCK = 18          # lockstep: the plant's tick frame corrupt, repeated or implausible
+    # CANopen machines (gateway/device_supervision.py, gateway/canopen_master.py)
+    CANOPEN_HEARTBEAT_LOST = 19      # a device's heartbeat older than the consumer time
+    CANOPEN_EMCY = 20                # a device sent an EMCY with a non-zero error code
+    CANOPEN_NMT_STATE = 21           # a device left OPERATIONAL (pre-operational, stopped, boot-up)
+    CANOPEN_VALVE_NOT_ACTIVE = 22    # a CiA 408 valve's status word left DEVICE_MODE_ACTIVE
+    CANOPEN_SDO_ABORT = 23           # bring-up: a device aborted an SDO transfer of its configuration
+    CANOPEN_IDENTITY = 24            # bring-up: a device's identity (1018h) is not its EDS's
+    CANOPEN_NODE_MISSING = 25        # bring-up: a device the profile names does not answer
 
 
 @dataclass
@@ -280,6 +288,10 @@ class Supervisor:
 
     def bus_error(self, exc: Exception, now: float = math.nan) -> None:
         self._pending.append((Fault.BUS_ERROR, 0, f"send failed: {type(exc).__name__}: {exc}"))
+
+    def device_fault(self, fault: Fault, joint: int, reason: str, now: float) -> None:
+        """A fault found outside this class (the CANopen device supervision, gateway/device_supervision.py)."""
+        self._raise(fault, joint, reason, now)
 
     def sim_clock(self, reason: str, now: float) -> None:
         """Lockstep: the simulated clock (role sim.tick) is corrupt or implausible; time itself is in doubt."""
