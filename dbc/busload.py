@@ -70,15 +70,16 @@ def bus_load(db: cantools.database.Database, bitrate: int) -> tuple[float, list[
 
 def report(db: cantools.database.Database, bitrate: int, source: str = "") -> str:
     percent, loads = bus_load(db, bitrate)
+    w = max([22] + [len(f.name) + 1 for f in loads])      # the frame-name column fits the longest name
     lines = [f"worst-case bus load of {source or 'the DBC'} at {bitrate} bit/s "
              "(worst-case bit stuffing, interframe space included)", "",
-             f"{'frame':<22}{'id':>11}{'dlc':>5}{'every':>10}{'bits':>7}{'kbit/s':>9}{'share':>8}"]
+             f"{'frame':<{w}}{'id':>11}{'dlc':>5}{'every':>10}{'bits':>7}{'kbit/s':>9}{'share':>8}"]
     for f in loads:
         fid = f"0x{f.frame_id:08X}" if f.extended else f"0x{f.frame_id:03X}"
         every = f"{f.interval_ms:g} ms" if f.interval_ms else "event"
         kbps = f.bits_per_second / 1000.0
         share = 100.0 * f.bits_per_second / bitrate
-        lines.append(f"{f.name:<22}{fid:>11}{f.length:>5}{every:>10}{f.bits:>7}{kbps:>9.1f}{share:>7.1f}%"
+        lines.append(f"{f.name:<{w}}{fid:>11}{f.length:>5}{every:>10}{f.bits:>7}{kbps:>9.1f}{share:>7.1f}%"
                      + ("" if f.kind == "cyclic" else f"  ({f.kind})"))
     sim = [m.name for m in db.messages if _attr(m, "SimulationOnly")]
     if sim:

@@ -13,6 +13,7 @@
     exhil replay     a recorded log fed back through the gateway, offline: the same commands bit for bit
     exhil preflight  the checks before AUTO: every sensor present, plausible, fresh; valves answering; ECU
     exhil jog        bring-up: one cylinder, a small bounded command, a dead man's handle
+    exhil canopen    a CANopen machine: scan its nodes, bring them up, generate its DBC, emulate its devices
     exhil uml        run a command inside user-mode Linux with vcan0 (kernels without SocketCAN)
 """
 
@@ -73,11 +74,13 @@ def cmd_run(args) -> int:
 def cmd_preflight(args) -> int:
     from exhil_lib.busio import open_bus
     from exhil_lib.profile import load_profile
+    from exhil.canopen_cli import preflight_lines
     from gateway.preflight import passed, preflight
     profile = load_profile(args.profile).with_bus(args.bus)
     bus = open_bus(profile.bus, listen_only=True)
     try:
-        checks = preflight(bus, profile, duration=args.duration)
+        # a CANopen profile: the per-node scan first (its devices send PDOs only once a master started them)
+        checks = preflight_lines(bus, profile, args.duration) or preflight(bus, profile, duration=args.duration)
     finally:
         bus.shutdown()
     print("\n".join(str(c) for c in checks))
@@ -252,6 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--bus")
     pf.add_argument("--duration", type=positive(float), default=1.0, help="how long to listen, s")
     pf.set_defaults(func=cmd_preflight)
+
+    from exhil.canopen_cli import add_parser as add_canopen_parser
+    add_canopen_parser(sub)
 
     jg = sub.add_parser("jog", help="bring-up: move one cylinder with a small bounded command, dead man's handle")
     _add_node_args(jg, scenario=False)

@@ -4,6 +4,7 @@ A profile, a machine, a scenario, a gain set (and any later kind: a campaign, an
 to a file or a name looked up in its package's data folder (installed with the package):
 
     path = find_resource("scenario", "s1", "exhil_lib.scenarios")     # .../scenarios/s1.toml
+    path = find_resource("EDS", "cia408_valve", "dbc", suffix=".eds", folder="eds")   # .../dbc/eds/cia408_valve.eds
 
 A name that is neither raises `NotFound` with the names that do exist.
 """
@@ -16,26 +17,28 @@ from pathlib import Path
 from exhil_lib.errors import BadValue, NotFound
 
 
-def data_dir(package: str) -> Path:
-    """The folder of a data package (e.g. exhil_lib.profiles -> profiles/)."""
-    return Path(str(resources.files(package)))
+def data_dir(package: str, folder: str = "") -> Path:
+    """The folder of a data package (e.g. exhil_lib.profiles -> profiles/), or a data folder inside a
+    package (e.g. dbc, "eds" -> dbc/eds/, the contract's EDS files)."""
+    root = Path(str(resources.files(package)))
+    return root / folder if folder else root
 
 
-def known_names(package: str, suffix: str = ".toml") -> list[str]:
-    """The names a data package offers: its files with `suffix`, in subfolders as sub/name."""
-    root = data_dir(package)
+def known_names(package: str, suffix: str = ".toml", folder: str = "") -> list[str]:
+    """The names a data package (or its data folder) offers: its files with `suffix`, in subfolders as sub/name."""
+    root = data_dir(package, folder)
     return sorted(str(p.relative_to(root).with_suffix("")) for p in root.rglob(f"*{suffix}"))
 
 
 def find_resource(kind: str, name_or_path: str | Path, package: str, *, suffix: str = ".toml",
-                  aliases=None) -> Path:
-    """A file given as a path (with `suffix`), or by name in `package`'s folder.
+                  aliases=None, folder: str = "") -> Path:
+    """A file given as a path (with `suffix`), or by name in `package`'s folder (or its data `folder`).
 
     aliases: a function giving other spellings of a name to try (e.g. mini-excavator -> mini_excavator)."""
     p = Path(name_or_path)
     if p.suffix == suffix and p.is_file():
         return p
-    root = data_dir(package)
+    root = data_dir(package, folder)
     names = [str(name_or_path)] + (list(aliases(str(name_or_path))) if aliases else [])
     for name in names:
         candidate = root / f"{name}{suffix}"
@@ -43,7 +46,7 @@ def find_resource(kind: str, name_or_path: str | Path, package: str, *, suffix: 
             return candidate
     if p.suffix == suffix:
         raise NotFound(f"no {kind} file {str(name_or_path)!r}")
-    known = known_names(package, suffix)
+    known = known_names(package, suffix, folder)
     raise NotFound(f"no {kind} {str(name_or_path)!r}: not a {suffix} file, and not one of "
                    f"{', '.join(known) if known else '(none)'}")
 

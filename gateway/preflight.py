@@ -31,6 +31,19 @@ class Check:
         return f"{self.status:<5} {self.name:<24} {self.detail}"
 
 
+def frames_from_now(bus, duration: float):
+    """The frames that arrive within `duration` s from now. Frames queued before the check began say
+    nothing about now (a node that has just died would pass): they are dropped first (for at most 0.5 s)."""
+    drain_until = time.monotonic() + 0.5
+    while bus.recv(0) is not None and time.monotonic() < drain_until:
+        pass
+    end = time.monotonic() + duration
+    while time.monotonic() < end:
+        msg = bus.recv(max(0.0, end - time.monotonic()))
+        if msg is not None:
+            yield msg
+
+
 def preflight(bus, profile, duration: float = 1.0) -> list[Check]:
     contract = BusContract.from_profile(profile)
     strokes = load_machine(profile.machine).strokes
@@ -47,15 +60,7 @@ def preflight(bus, profile, duration: float = 1.0) -> list[Check]:
     valve_states: dict[int, set] = {i: set() for i in vs_msg.values()}
     ecu: list[dict] = []
     total = 0
-    # frames queued before the check began say nothing about now: a node that has just died would pass
-    drain_until = time.monotonic() + 0.5
-    while bus.recv(0) is not None and time.monotonic() < drain_until:
-        pass
-    end = time.monotonic() + duration
-    while time.monotonic() < end:
-        msg = bus.recv(max(0.0, end - time.monotonic()))
-        if msg is None:
-            continue
+    for msg in frames_from_now(bus, duration):
         total += 1
         f = contract.decode(msg)
         if f is None:

@@ -1,0 +1,163 @@
+"""`exhil canopen ...`: bring-up tools for a CANopen machine.
+
+    exhil canopen scan [--read-identity]   the profile's nodes on the bus: NMT state, what they send, identity
+    exhil canopen bringup [--hold S]       bring the devices up (report), hold S s at neutral, shut them down
+    exhil canopen dbc [-o FILE] [--check]  the DBC of a profile's [canopen] table and EDS files
+    exhil canopen devices                  the emulated devices of a profile alone on a bus (their own process)
+
+`exhil preflight` on a CANopen profile runs the scan first (`preflight_lines`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+
+def add_parser(sub) -> None:
+    c = sub.add_parser("canopen", help="CANopen machine: scan, bring-up, DBC, emulated devices")
+    cs = c.add_subparsers(dest="canopen_command", required=True)
+    s = cs.add_parser("scan", help="the profile's nodes on the bus (listens only; --read-identity adds SDO uploads)")
+    _common(s)
+    s.add_argument("--duration", type=float, default=1.0)
+    s.add_argument("--read-identity", action="store_true",
+                   help="read 1000h and 1018h of each node over SDO (uploads only: nothing is written or started)")
+    s.set_defaults(func=_scan)
+    b = cs.add_parser("bringup", help="bring the devices up, hold them at neutral, shut them down")
+    _common(b)
+    b.add_argument("--hold", type=float, default=1.0, help="s at neutral set points (with SYNC) before the shutdown")
+    b.add_argument("--json", help="write the bring-up report here")
+    b.set_defaults(func=_bringup)
+    d = cs.add_parser("dbc", help="the DBC of the profile's [canopen] table and EDS files")
+    d.add_argument("--profile", default="canopen")
+    d.add_argument("-o", "--output")
+    d.add_argument("--check", action="store_true")
+    d.set_defaults(func=lambda a: __import__("dbc.canopen_map", fromlist=["main"]).main(
+        ["--profile", a.profile] + (["-o", a.output] if a.output else []) + (["--check"] if a.check else [])))
+    add_device_arguments(cs.add_parser("devices", help="the emulated devices of a profile alone on a bus"))
+
+
+def _common(p) -> None:
+    p.add_argument("--profile", default="canopen")
+    p.add_argument("--bus", help="INTERFACE:CHANNEL (default: the profile's)")
+
+
+def _setup(args, listen_only: bool):
+    profile, cfg = _canopen_profile(args)
+    from exhil_lib.busio import open_bus
+    return profile, cfg, open_bus(profile.bus, listen_only=listen_only)
+
+
+def _canopen_profile(args):
+    from dbc.canopen_map import canopen_config
+    from exhil_lib.errors import BadValue
+    from exhil_lib.profile import load_profile
+    profile = load_profile(args.profile).with_bus(args.bus)
+    cfg = canopen_config(profile)
+    if cfg is None:
+        raise BadValue(f"profile {profile.name} has no [canopen] table")
+    return profile, cfg
+
+
+def _scan(args) -> int:
+    from gateway.canopen_master import scan
+    from gateway.preflight import passed
+    profile, cfg, bus = _setup(args, listen_only=not args.read_identity)
+    try:
+        checks = scan(bus, cfg, args.duration, read_identity=args.read_identity)
+    finally:
+        bus.shutdown()
+    print("\n".join(str(c) for c in checks))
+    return 0 if passed(checks) else 1
+
+
+def _bringup(args) -> int:
+    from dbc.codec import BusContract
+    from gateway.canopen_loop import CanopenGateway
+    profile, cfg, bus = _setup(args, listen_only=False)
+    try:
+        gw = CanopenGateway(cfg, BusContract.from_profile(profile))
+        report = gw.bring_up(bus)
+        print("\n".join(report.lines()))
+        print(f"bring-up: {len(report.nodes)} nodes operational in {report.seconds:.2f} s")
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(report.as_dict(), f, indent=1)
+        from gateway.canopen_master import neutral_frames
+        end = time.monotonic() + args.hold
+        frames = neutral_frames(gw.contract, cfg)
+        while time.monotonic() < end:          # neutral set points (and SYNC) at the loop's rate
+            for msg in frames:
+                bus.send(msg, timeout=0.01)
+            time.sleep(profile.timing.period)
+        gw.shutdown(bus)
+        print("shutdown: set points neutral, nodes pre-operational")
+    finally:
+        bus.shutdown()
+    return 0
+
+
+def preflight_lines(bus, profile, duration: float) -> list | None:
+    """`exhil preflight` on a CANopen profile: the per-node scan (listen-only), then the usual bus and ECU
+    checks (its sensor and valve checks need PDOs, which a device sends only once a master started it).
+    None for a profile without [canopen]."""
+    from dbc.canopen_map import canopen_config
+    from gateway.canopen_master import scan
+    from gateway.preflight import preflight
+    cfg = canopen_config(profile)
+    if cfg is None:
+        return None
+    checks = scan(bus, cfg, duration)
+    return checks + [c for c in preflight(bus, profile, duration=duration) if c.name in ("bus", "ECU")]
+
+
+# ------------------------------------------------------------------ the emulated devices as a process
+def inject_arg(text: str):
+    """--inject NODE:ACTION[:KEY=VALUE,...], e.g. arm_valve:wrong_identity:product=0x409"""
+    from exhil_lib.errors import BadValue
+    parts = text.split(":", 2)
+    if len(parts) < 2:
+        raise BadValue(f"--inject {text!r}: NODE:ACTION[:KEY=VALUE,...]")
+    kw = {}
+    for item in (parts[2].split(",") if len(parts) == 3 and parts[2] else []):
+        k, _, v = item.partition("=")
+        kw[k] = v if k == "to" else int(v, 0)
+    return parts[0], parts[1], kw
+
+
+def add_device_arguments(d) -> None:
+    """The options of `exhil canopen devices`."""
+    d.add_argument("--profile", default="canopen")
+    d.add_argument("--bus", help="INTERFACE:CHANNEL (default: the profile's)")
+    d.add_argument("--duration", type=float, help="stop after this long, s (default: until interrupted)")
+    d.add_argument("--positions", default="0.3,0.4,0.2", help="cylinder positions the sensors report, m")
+    d.add_argument("--inject", action="append", default=[],
+                   help="a fault before starting: NODE:ACTION[:KEY=VALUE,...] (e.g. arm_valve:wrong_identity:product=0x409)")
+    d.set_defaults(func=run_devices)
+
+
+def run_devices(args) -> int:
+    """The emulated devices of a CANopen profile (plant_server/canopen_devices.py) alone on a bus: a machine
+    to try a master against, or the devices in their own process."""
+    from exhil_lib.busio import open_bus
+    from exhil_lib.errors import BadValue
+    from plant_server.canopen_devices import CanopenDevices
+    profile, cfg = _canopen_profile(args)
+    positions = [float(x) for x in args.positions.split(",")]
+    devices = CanopenDevices(cfg)
+    for node, action, kw in map(inject_arg, args.inject):
+        if node not in devices.devices or not callable(getattr(devices[node], action, None)):
+            raise BadValue(f"--inject {node}:{action}: no such node or action (nodes: {', '.join(devices.devices)})")
+        devices.inject(node, action, **kw)
+    bus = open_bus(profile.bus)
+    end = None if args.duration is None else time.monotonic() + args.duration
+    print(f"CANopen devices of {profile.name} on {profile.bus}: " +
+          ", ".join(f"{d.name} 0x{d.node_id:02X}" for d in devices.devices.values()), flush=True)
+    try:
+        devices.serve(bus, lambda: (positions, devices.spool_commands),
+                      until=None if end is None else (lambda: time.monotonic() >= end))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.shutdown()
+    return 0

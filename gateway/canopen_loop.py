@@ -1,0 +1,61 @@
+"""What a gateway node on a CANopen profile adds to its loop, in one object with small entry points.
+
+    canopen = CanopenGateway.for_profile(profile, contract)      # None for a profile without [canopen]
+    report = canopen.bring_up(bus)          # before the loop (not in listen-only); BringUpRefused on a refusal
+    canopen.start(t0)                       # at the first tick: heartbeats due from now, state changes are faults
+    ... each received frame: if canopen.on_frame(frame, now): it was a device frame (heartbeat/EMCY/status) ...
+    ... each tick, before supervisor.evaluate():  canopen.check(now, supervisor)
+    ... each tick, after the set-point frames:    for msg in canopen.after_commands(): send(msg)   (SYNC)
+    canopen.shutdown(bus)                   # after the loop: neutral set points + SYNC, then pre-operational
+
+The set points (RPDOs) and positions (TPDOs) are ordinary roles of the contract (`<joint>.valve_command`,
+`<joint>.position`): the node's existing encode and decode path carries them; nothing here runs an SDO
+or the CANopen library in the tick.
+"""
+
+from __future__ import annotations
+
+from dbc.canopen_map import CanopenConfig, canopen_config, sync_frame
+from gateway.canopen_master import BringUpReport, CanopenMaster, neutral_frames
+from gateway.device_supervision import DeviceSupervision
+
+
+class CanopenGateway:
+    def __init__(self, cfg: CanopenConfig, contract):
+        self.cfg = cfg
+        self.contract = contract
+        self.supervision = DeviceSupervision.from_contract(cfg, contract)
+        self._sync = [sync_frame(contract)] if cfg.sync else []
+        self.master: CanopenMaster | None = None
+        self.report: BringUpReport | None = None
+
+    @classmethod
+    def for_profile(cls, profile, contract) -> "CanopenGateway | None":
+        cfg = canopen_config(profile)
+        return None if cfg is None else cls(cfg, contract)
+
+    def bring_up(self, bus) -> BringUpReport:
+        self.master = CanopenMaster(bus, self.cfg)
+        self.report = self.master.bring_up()
+        return self.report
+
+    def start(self, now: float) -> None:
+        self.supervision.start(now)
+
+    def on_frame(self, frame, now: float) -> bool:
+        return self.supervision.on_frame(frame, now)
+
+    def check(self, now: float, supervisor) -> list:
+        faults = self.supervision.poll(now)
+        for f in faults:
+            supervisor.device_fault(f.fault, f.joint, f.reason, now)
+        return faults
+
+    def after_commands(self) -> list:
+        """The frames that follow the set points each tick: the SYNC where the profile asks for one (the
+        same frame object every tick: it carries no data)."""
+        return self._sync
+
+    def shutdown(self, bus) -> None:
+        master = self.master or CanopenMaster(bus, self.cfg)
+        master.shutdown(neutral_frames(self.contract, self.cfg))

@@ -1,0 +1,568 @@
+"""A CANopen machine (issue 13), the parts that stand on their own, on a real python-can bus:
+
+- the EDS files, the emulated devices built from them (durand) and the DBC generated from the profile;
+- a listener that no one here wrote, the `canopen` library, sees the bus as CiA 301 specifies it: its
+  RemoteNode, built from the shipped EDS, reads each device's identity and state over SDO, and decodes
+  the heartbeats, the NMT commands, the PDOs and EMCY with the EDS;
+- the master's bring-up configures and starts the devices, and each refusal is one clear line;
+- the device supervision detects each fault with its own code, and a loop made of the real parts puts
+  the set points on the bus to neutral in the tick of the frame that shows the fault;
+- the bus load of the profile, and the devices in a separate process over udp_multicast.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+import uuid
+
+import can
+import canopen
+import pytest
+
+from dbc.canopen_map import (DSM_ACTIVE, INTERLOCK_MESSAGES, bus_ids, canopen_config, main as canopen_map_main,
+                             measuring_step, standard_roles, sync_frame)
+from dbc.codec import BusContract, choice_table
+from exhil_lib.errors import UserError
+from exhil_lib.machine import JOINTS
+from exhil_lib.profile import load_profile
+from gateway.canopen_loop import CanopenGateway
+from gateway.canopen_master import BringUpRefused, CanopenMaster, scan
+from exhil_lib.busio import Inbox
+from gateway.device_supervision import DeviceSupervision
+from gateway.inputs import GatewayInputs
+from gateway.supervisor import Fault, Limits, Supervisor
+from plant_server.canopen_devices import CanopenDevices
+
+POSITIONS = [0.31, 0.42, 0.23]
+
+
+@pytest.fixture(scope="module")
+def profile():
+    return load_profile("canopen")
+
+
+@pytest.fixture(scope="module")
+def cfg(profile):
+    return canopen_config(profile)
+
+
+@pytest.fixture(scope="module")
+def contract(profile):
+    return BusContract.from_profile(profile)
+
+
+def _channel() -> str:
+    return f"canopen-{uuid.uuid4().hex[:8]}"
+
+
+class Served:
+    """The devices on a thread on their own virtual bus, as the plant serves them during a bring-up."""
+
+    def __init__(self, cfg, channel):
+        self.devices = CanopenDevices(cfg)
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.feedback = [0.0, 0.0, 0.0]
+        self.devices.start_thread(self.bus, lambda: (POSITIONS, self.feedback))
+
+    def close(self):
+        self.devices.stop_thread()
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def served(cfg):
+    channel = _channel()
+    s = Served(cfg, channel)
+    s.channel = channel
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def gateway_bus(served):
+    bus = can.Bus(interface="virtual", channel=served.channel)
+    yield bus
+    bus.shutdown()
+
+
+# ------------------------------------------------------------------------------------------- EDS and DBC
+def test_each_eds_parses_and_states_its_profile_and_identity(cfg):
+    for spec in cfg.nodes:
+        od = spec.od
+        dtype = int(od[0x1000].default)
+        assert dtype & 0xFFFF == {"sensor": 406, "valve": 408}[spec.device]       # CiA 301: profile number, low word
+        ident = od[0x1018]
+        assert (int(ident[1].default), int(ident[2].default), int(ident[3].default)) == spec.identity
+        for index in (0x1000, 0x1001, 0x1003, 0x1017, 0x1018, 0x1200, 0x1800, 0x1A00):
+            assert index in od, f"{spec.eds.name} lacks {index:04X}h"
+    valve, sensor = cfg.node("boom_valve").od, cfg.node("boom_sensor").od
+    for index in (0x6040, 0x6041, 0x6042, 0x6300, 0x6301, 0x6311, 0x1400, 0x1600):
+        assert index in valve
+    assert int(sensor[0x6005][1].default) == 5000 and measuring_step(cfg.node("boom_sensor")) == 5e-6
+
+
+def test_the_emulated_devices_are_their_eds(cfg):
+    """Every object of each EDS is in the emulated device with its data type and access, and the device has
+    no object its EDS does not describe: the EDS is the one description of the device."""
+    devices = CanopenDevices(cfg)
+    access = {"rwr": "rw", "rww": "rw"}
+    for d in devices.devices.values():
+        eds_objects = set()
+        for obj in d.eds.values():
+            subs = [obj] if hasattr(obj, "data_type") else [s for s in obj.values()]
+            for s in subs:
+                sub = 0 if hasattr(obj, "data_type") else s.subindex
+                eds_objects.add((obj.index, sub))
+                var = d.od.lookup(obj.index, sub)
+                assert int(var.datatype) == s.data_type, (d.name, hex(obj.index), sub)
+                if sub or hasattr(obj, "data_type"):
+                    assert var.access == access.get(s.access_type, s.access_type), (d.name, hex(obj.index), sub)
+        device_objects = set()
+        for index, obj in d.od:
+            if hasattr(obj, "datatype"):
+                device_objects.add((index, 0))
+            else:
+                device_objects.update((index, sub) for sub, _ in obj)
+        assert device_objects == eds_objects, (d.name, sorted(device_objects ^ eds_objects))
+
+
+def test_the_shipped_dbcs_are_what_the_profiles_and_eds_give(capsys):
+    for name in ("canopen", "canopen-cyclic"):
+        assert canopen_map_main(["--profile", name, "--check"]) == 0, capsys.readouterr().out
+
+
+def test_the_profile_maps_every_canopen_role(profile, cfg, contract):
+    for role, target in standard_roles(cfg).items():
+        assert profile.signals.get(role) == target, role
+    for j in JOINTS:
+        for role in (f"{j}.position", f"{j}.valve_command", f"{j}.spool_feedback", f"{j}.valve_status_word"):
+            assert contract.has_role(role)
+    # the loop's frames all take the fast integer layout (dbc/codec.py IntelLayout), not cantools' generic path
+    assert all(c._layout is not None for c in contract.codecs.values())
+
+
+def test_no_id_collision_on_the_canopen_bus(cfg, contract):
+    ids = bus_ids(cfg)                                   # raises on a CANopen ID used twice
+    db = contract.db
+    for name in INTERLOCK_MESSAGES:
+        fid = db.get_message_by_name(name).frame_id
+        assert fid not in ids, f"{name} 0x{fid:03X} collides with {ids.get(fid)}"
+    assert "VALVE_CMD" not in {m.name for m in db.messages}        # 080h is SYNC here
+    frame_ids = [m.frame_id for m in db.messages]
+    assert len(frame_ids) == len(set(frame_ids))
+    assert {m.frame_id for m in db.messages} - {0x7F0} <= set(ids) | {
+        db.get_message_by_name(n).frame_id for n in INTERLOCK_MESSAGES}
+
+
+@pytest.mark.parametrize("name", ["bench", "foreign-j1939", "canopen", "canopen-cyclic"])
+def test_every_contract_carries_the_gateway_fault_codes(name):
+    """The gateway's fault codes (gateway/supervisor.py Fault, the CANopen ones 19-25 after LOCKSTEP_CLOCK)
+    are the value table of its status frame in every shipped DBC, the generated CANopen ones too."""
+    contract = BusContract.from_profile(load_profile(name))
+    assert choice_table(contract, "gateway.fault") == {f.name: int(f) for f in Fault}
+    assert [int(Fault[n]) for n in ("LOCKSTEP_CLOCK", "CANOPEN_HEARTBEAT_LOST", "CANOPEN_NODE_MISSING")] == [18, 19, 25]
+
+
+def _busload(profile_name: str) -> tuple[str, float]:
+    out = subprocess.run([sys.executable, "-m", "exhil.cli", "busload", "--profile", profile_name],
+                         capture_output=True, text=True, timeout=60, check=True).stdout
+    last = out.strip().splitlines()[-1]
+    assert last.startswith("bus load: ")
+    return out, float(last.split()[2])
+
+
+def test_busload_prints_the_canopen_figures():
+    # worst-case bits (55 + 10 n for n data bytes) per ms at 1 Mbit/s: the interlock frames (ECU 6 bytes and
+    # gateway status 8 bytes every 10 ms, the bench request 3 bytes every 100 ms), 6 one-byte heartbeats
+    # every 10 ms, the valves' 4-byte status every 20 ms, and every ms the 3 sensors' 4-byte TPDOs ...
+    common = 115 / 10 + 135 / 10 + 85 / 100 + 6 * 65 / 10 + 3 * 95 / 20 + 3 * 95
+    out, percent = _busload("canopen")
+    assert "SYNC" in out and "VALVES_RPDO1" in out and "BOOM_SENSOR_TPDO1" in out and "BUCKET_VALVE_HEARTBEAT" in out
+    assert percent == pytest.approx((common + 55 + 115) / 10, abs=0.05)      # ... a SYNC and one 6-byte RPDO
+    out, percent = _busload("canopen-cyclic")
+    assert "SYNC" not in out and "BOOM_VALVE_RPDO1" in out
+    assert percent == pytest.approx((common + 3 * 75) / 10, abs=0.05)        # ... three 2-byte RPDOs, no SYNC
+
+
+# ------------------------------------------------------------------------------------------- the listener
+def _listener(channel, cfg):
+    net = canopen.Network(can.Bus(interface="virtual", channel=channel))
+    net.connect()
+    nodes = {s.name: net.add_node(s.node_id, str(s.eds)) for s in cfg.nodes}
+    nmt = []
+    net.subscribe(0x000, lambda cob, data, ts: nmt.append((data[0], data[1])))
+    return net, nodes, nmt
+
+
+def _wait(pred, timeout=2.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.005)
+    return pred()
+
+
+def _with_rpdo_deadline(cfg, seconds):
+    """The profile's configuration with another RPDO deadline (a threaded test cannot keep 3 ms)."""
+    from dataclasses import replace
+    return replace(cfg, nodes=tuple(replace(n, pdos=tuple(replace(p, event_timer=seconds) if p.direction == "rpdo"
+                                                          else p for p in n.pdos)) for n in cfg.nodes))
+
+
+def test_a_canopen_listener_sees_the_bus_as_cia_301_specifies(served, gateway_bus, cfg, contract):
+    net, nodes, nmt = _listener(served.channel, cfg)
+    try:
+        # before the bring-up: heartbeats say pre-operational; identity and the valves' state over SDO
+        assert _wait(lambda: all(n.nmt.state == "PRE-OPERATIONAL" for n in nodes.values()))
+        for spec in cfg.nodes:
+            n = nodes[spec.name]
+            vendor, product, revision = spec.identity
+            assert (n.sdo[0x1018][1].raw, n.sdo[0x1018][2].raw, n.sdo[0x1018][3].raw) == (vendor, product, revision)
+            assert n.sdo[0x1018][4].raw == spec.serial
+            assert n.sdo["Manufacturer device name"].raw == spec.od[0x1008].default
+            if spec.device == "valve":
+                assert n.sdo[0x6041].raw & 0x0F == 0b1000            # CiA 408 INIT before the bring-up
+        report = CanopenMaster(gateway_bus, _with_rpdo_deadline(cfg, 0.1)).bring_up()
+        assert [n.nmt_state for n in report.nodes] == ["OPERATIONAL"] * 6
+        # the master's NMT commands decode as CiA 301 ones: a reset communication, then a start, per node
+        ids = [s.node_id for s in cfg.nodes]
+        assert [(0x82, i) for i in ids] == [c for c in nmt if c[0] == 0x82]
+        assert [(0x01, i) for i in ids] == [c for c in nmt if c[0] == 0x01]
+        assert _wait(lambda: all(n.nmt.state == "OPERATIONAL" for n in nodes.values()))
+        for spec in cfg.devices("valve"):
+            assert nodes[spec.name].sdo[0x6041].raw & 0x0F == DSM_ACTIVE
+        # the listener learns the PDO layouts from the devices over SDO (its own reading of CiA 301)
+        for n in nodes.values():
+            n.tpdo.read()
+        for spec in cfg.devices("valve"):
+            nodes[spec.name].rpdo.read()
+        got = {}
+        for spec in cfg.devices("sensor"):
+            nodes[spec.name].tpdo[1].add_callback(lambda m, j=spec.joint: got.setdefault(j, m["Position value"].raw))
+        set_points = {"boom": 0.5, "arm": -0.25, "bucket": 0.125}
+        # the gateway's side of the loop: set points through the contract, then SYNC, as the tick sends them
+        sync = sync_frame(contract)
+        for k in range(30):
+            for msg in contract.encode_roles({f"{j}.valve_command": v for j, v in set_points.items()}):
+                gateway_bus.send(msg)
+            gateway_bus.send(sync)
+            time.sleep(0.002)
+            if k == 20:
+                applied = served.devices.spool_commands
+        assert _wait(lambda: len(got) == 3)
+        for i, j in enumerate(JOINTS):
+            assert got[j] == round(POSITIONS[i] / 5e-6)                   # 6004h in 5 um steps
+        for spec in cfg.devices("valve"):
+            rpdo = nodes[spec.name].rpdo[1]
+            assert rpdo["Spool position set-point.Set-point"].raw == round(set_points[spec.joint] * 16384)
+        assert applied == pytest.approx([0.5, -0.25, 0.125])
+        # EMCY decodes with the library's consumer
+        served.devices.inject("arm_valve", "emcy", code=0x5000)
+        assert _wait(lambda: any(e.code == 0x5000 for e in nodes["arm_valve"].emcy.log))
+        # the set points stopped with the loop: each valve's RPDO deadline (here 100 ms) ran out, and the listener
+        # sees its EMCY 8250h (RPDO timeout) and its status TPDO go to FAULT_DISABLED (RMHD 0001)
+        for spec in cfg.devices("valve"):
+            n = nodes[spec.name]
+            assert _wait(lambda: any(e.code == 0x8250 for e in n.emcy.log))
+            status = n.tpdo[1]
+            assert _wait(lambda: status.is_received and status["Status word"].raw & 0x0F == 0b0001)
+        assert served.devices.spool_commands == [0.0, 0.0, 0.0]
+    finally:
+        net.disconnect()
+
+
+# ------------------------------------------------------------------------------------------- bring-up
+def test_bringup_configures_and_starts_every_device(served, gateway_bus, cfg):
+    report = CanopenMaster(gateway_bus, cfg).bring_up()
+    dev = served.devices
+    for spec in cfg.nodes:
+        d = dev[spec.name]
+        assert d.nmt_state == 5
+        assert d.od.read(0x1017, 0) == 10                       # heartbeat 10 ms from the profile
+        for p in spec.pdos:
+            comm = (0x1800 if p.direction == "tpdo" else 0x1400) + p.number - 1
+            mapping = comm + 0x200
+            assert d.od.read(comm, 2) == p.transmission
+            assert d.od.read(comm, 5) == round(p.event_timer * 1000)
+            assert d.od.read(mapping, 0) == len(p.mapping)
+            assert [d.od.read(mapping, k + 1) >> 8 for k in range(len(p.mapping))] == [(i << 8) | s for i, s in p.mapping]
+            assert not d.od.read(comm, 1) & 0x80000000          # enabled
+    for v in dev.valves:
+        assert v.state == "ACTIVE"
+    rep = {n.name: n for n in report.nodes}
+    assert rep["bucket_valve"].dsm_state == "ACTIVE" and rep["arm_sensor"].identity["serial"] == 0x1012
+    assert report.seconds < 5.0
+
+
+def _refusal(gateway_bus, cfg):
+    with pytest.raises(BringUpRefused) as e:
+        CanopenMaster(gateway_bus, cfg).bring_up()
+    assert isinstance(e.value, UserError) and "\n" not in str(e.value)
+    return e.value
+
+
+def test_bringup_refuses_a_wrong_identity(served, gateway_bus, cfg):
+    served.devices.inject("arm_valve", "wrong_identity", product=0x409)
+    err = _refusal(gateway_bus, cfg)
+    assert err.fault is Fault.CANOPEN_IDENTITY and err.node == "arm_valve"
+    assert "arm_valve (node 0x22)" in str(err) and "product code 0x00000409, the EDS says 0x00000408" in str(err)
+    assert "cia408_valve.eds" in str(err)
+
+
+def test_bringup_refuses_an_sdo_abort_naming_the_object(served, gateway_bus, cfg):
+    served.devices.inject("bucket_sensor", "abort_sdo", index=0x1800, sub=2, code=0x08000022)
+    err = _refusal(gateway_bus, cfg)
+    assert err.fault is Fault.CANOPEN_SDO_ABORT and err.node == "bucket_sensor"
+    assert "08000022h" in str(err) and "1800h:02" in str(err) and "Transmission type" in str(err)
+    assert served.devices["bucket_sensor"].nmt_state == 0x7F        # nothing was started
+
+
+def test_bringup_refuses_a_missing_node(served, gateway_bus, cfg):
+    served.devices.inject("boom_sensor", "go_silent")
+    err = _refusal(gateway_bus, cfg)
+    assert err.fault is Fault.CANOPEN_NODE_MISSING and err.node == "boom_sensor" and "no boot-up" in str(err)
+
+
+def test_preflight_scan_listens_only_and_names_what_is_wrong(served, gateway_bus, cfg):
+    tap = can.Bus(interface="virtual", channel=served.channel)
+    try:
+        served.devices.inject("arm_valve", "wrong_identity", product=0x406)
+        checks = {c.name.split()[0]: c for c in scan(gateway_bus, cfg, 0.4)}
+        assert all(c.status == "PASS" for c in checks.values()), checks
+        assert "PRE_OPERATIONAL" in checks["boom_valve"].detail and "identity not read" in checks["boom_valve"].detail
+        sent = []
+        while (m := tap.recv(0)) is not None:
+            sent.append(m)
+        assert not [m for m in sent if m.arbitration_id < 0x80 or 0x600 <= m.arbitration_id < 0x680]   # no NMT, no SDO
+        assert all(d.nmt_state == 0x7F for d in served.devices.devices.values())      # nothing started
+        checks = {c.name.split()[0]: c for c in scan(gateway_bus, cfg, 0.3, read_identity=True)}
+        assert checks["boom_sensor"].status == "PASS" and "matches cia406_linear_sensor.eds" in checks["boom_sensor"].detail
+        bad = checks["arm_valve"]
+        assert bad.status == "FAIL" and "matches cia406_linear_sensor.eds" in bad.detail and "cia408_valve.eds" in bad.detail
+        served.devices.inject("bucket_valve", "go_silent")
+        time.sleep(0.15)
+        checks = {c.name.split()[0]: c for c in scan(gateway_bus, cfg, 0.3)}
+        assert checks["bucket_valve"].status == "FAIL" and "not seen" in checks["bucket_valve"].detail
+    finally:
+        tap.shutdown()
+
+
+# ------------------------------------------------------------------------------------------- lockstep loop
+class MiniLoop:
+    """The devices in lockstep (no threads) and a gateway tick made of the real parts the node loop will
+    use: the node's inbox and inputs (positions on their fast paths, every other frame decoded by the
+    contract), the Supervisor, the CANopen device supervision (fed each device frame before the inputs see
+    it, polled before the verdict) and the SYNC, over a virtual bus. The controller is a constant command."""
+
+    def __init__(self, profile, cfg, command=(0.4, -0.3, 0.2)):
+        channel = _channel()
+        self.plant_bus = can.Bus(interface="virtual", channel=channel)
+        self.gw_bus = can.Bus(interface="virtual", channel=channel)
+        self.contract = BusContract.from_profile(profile)
+        self.devices = CanopenDevices(cfg)
+        self.cfg = cfg
+        self.canopen = CanopenGateway(cfg, self.contract)
+        self.supervisor = Supervisor(profile.timing, [1.0, 1.0, 1.0], Limits.from_profile(profile))
+        self.inputs = GatewayInputs(self.contract, profile, self.supervisor, interlock=None)
+        self.inbox = Inbox(self.gw_bus, self.contract, self._on_frame)
+        self.inputs.route(self.inbox)
+        self.command = command
+        self.period = profile.timing.period
+        self.k = 0
+        self.sent: list[tuple[int, dict]] = []          # (tick, set points on the bus)
+
+    def _on_frame(self, frame, msg, now):
+        if frame is not None and self.canopen.on_frame(frame, now):
+            return                                       # a device's heartbeat, EMCY or status word
+        self.inputs.on_frame(frame, msg, now)
+
+    def bring_up(self):
+        self.devices.start_thread(self.plant_bus, lambda: (POSITIONS, self.devices.spool_commands))
+        try:
+            self.canopen.bring_up(self.gw_bus)
+        finally:
+            self.devices.stop_thread()
+        self.inbox.discard_pending()                     # what the bring-up left queued
+        self.devices.set_clock(0.0)
+        self.canopen.start(0.0)
+
+    def tick(self):
+        t = self.k * self.period
+        # plant: the frames of the last tick, then this tick's device frames
+        while (m := self.plant_bus.recv(0)) is not None:
+            self.devices.receive(m)
+        for f in self.devices.tick(t, POSITIONS, self.devices.spool_commands):
+            self.plant_bus.send(f)
+        # gateway: read, supervise, write
+        inputs = self.inputs
+        self.inbox.drain(t)
+        positions = {j: inputs.pos[i] for i, j in enumerate(JOINTS) if inputs.pos_time[i] == t}   # read this tick
+        self.canopen.check(t, self.supervisor)
+        verdict = self.supervisor.evaluate(t, inputs.pos, inputs.pos_time, ecu_age=0.0,
+                                           ecu_enabled=True, estop=False)
+        values = {f"{j}.valve_command": (self.command[i] if verdict.drive else 0.0) for i, j in enumerate(JOINTS)}
+        for msg in self.contract.encode_roles(values) + self.canopen.after_commands():
+            self.gw_bus.send(msg)
+        self.sent.append((self.k, values))
+        self.k += 1
+        return positions, verdict
+
+    def run(self, n):
+        for _ in range(n):
+            out = self.tick()
+        return out
+
+    def close(self):
+        self.plant_bus.shutdown()
+        self.gw_bus.shutdown()
+
+
+@pytest.fixture
+def loop(profile, cfg):
+    lp = MiniLoop(profile, cfg)
+    lp.bring_up()
+    yield lp
+    lp.close()
+
+
+def test_lockstep_loop_runs_the_pdos_through_the_contract(loop):
+    positions, verdict = loop.run(50)
+    assert verdict.drive and verdict.fault is Fault.NONE
+    assert positions == {j: round(p / 5e-6) * 5e-6 for j, p in zip(JOINTS, POSITIONS)}
+    assert loop.devices.spool_commands == pytest.approx([0.4, -0.3, 0.2], abs=1 / 16384)
+    assert loop.supervisor.fault is Fault.NONE
+
+
+@pytest.mark.parametrize("node, action, kw, fault", [
+    ("arm_valve", "emcy", {"code": 0x2310}, Fault.CANOPEN_EMCY),
+    ("boom_valve", "enter_pre_operational", {}, Fault.CANOPEN_NMT_STATE),
+    ("bucket_valve", "leave_active", {"to": "DISABLED"}, Fault.CANOPEN_VALVE_NOT_ACTIVE),
+    ("arm_sensor", "stop_heartbeat", {}, Fault.CANOPEN_HEARTBEAT_LOST),
+])
+def test_each_device_fault_puts_the_set_points_to_neutral_in_its_tick(loop, node, action, kw, fault):
+    loop.run(20)
+    assert loop.supervisor.fault is Fault.NONE
+    injected_at = loop.k
+    loop.devices.inject(node, action, **kw)
+    for _ in range(60):
+        _, verdict = loop.tick()
+        if verdict.fault is not Fault.NONE:
+            break
+    assert verdict.fault is fault, loop.supervisor.history_summary()
+    detected_at = loop.k - 1
+    reason = loop.supervisor.fault_reason
+    spec = loop.cfg.node(node)
+    assert f"{node} (node 0x{spec.node_id:02X})" in reason
+    assert loop.supervisor.fault_joint == JOINTS.index(spec.joint) + 1
+    if fault is Fault.CANOPEN_EMCY:
+        assert "2310h" in reason and "current" in reason
+    # the set points of the tick that saw the fault are neutral on the bus
+    assert all(v == 0.0 for v in loop.sent[detected_at][1].values())
+    if fault is Fault.CANOPEN_HEARTBEAT_LOST:
+        # no frame shows a lost heartbeat: it is found the tick after the consumer time has run out
+        assert (detected_at - injected_at) * loop.period <= loop.cfg.heartbeat_consumer_time + loop.cfg.heartbeat_time + 0.002
+    else:
+        # the frame that shows it is read by the gateway the tick after the plant sent it (one period)
+        assert detected_at - injected_at <= 2
+    loop.run(3)
+    assert loop.devices.spool_commands == [0.0, 0.0, 0.0]
+
+
+def test_a_valve_without_set_points_goes_to_its_fault_state_on_its_deadline(loop):
+    loop.run(10)
+    valve = loop.devices["boom_valve"]
+    assert valve.state == "ACTIVE"
+    deadline = valve.od.read(0x1400, 5) / 1000.0
+    # the gateway stops sending; the plant runs on alone (as after a killed gateway)
+    t = loop.k * loop.period
+    emcys = []
+    for k in range(10):
+        frames = loop.devices.tick(t + (k + 1) * loop.period, POSITIONS, [0, 0, 0])
+        emcys += [f for f in frames if f.arbitration_id == 0x80 + valve.node_id]
+        if valve.state != "ACTIVE":
+            break
+    assert valve.state == "FAULT_DISABLED" and (k + 1) * loop.period <= deadline + loop.period + 1e-9
+    assert loop.devices.spool_commands == [0.0, 0.0, 0.0]
+    assert emcys and int.from_bytes(emcys[0].data[:2], "little") == 0x8250       # CiA 301: RPDO timeout
+
+
+def test_device_supervision_is_pure_and_latches_nothing_itself(cfg, contract):
+    sup = DeviceSupervision.from_contract(cfg, contract)
+    hb = contract.encode_roles({"boom_valve.nmt_state": 0x7F})[0]
+    assert sup.on_frame(contract.decode(hb), 0.0) and sup.poll(0.0) == []      # before start: bring-up states
+    sup.start(1.0)
+    assert sup.poll(1.02) == []
+    faults = sup.poll(1.2)
+    assert {f.fault for f in faults} == {Fault.CANOPEN_HEARTBEAT_LOST} and len(faults) == 6
+    assert sup.poll(1.3) == []                                      # each loss reported once
+    ok = contract.encode_roles({"boom_valve.nmt_state": 0x05})[0]
+    sup.on_frame(contract.decode(ok), 1.31)
+    reset = contract.encode_roles({"boom_valve.emcy_code": 0, "boom_valve.emcy_register": 0})[0]
+    sup.on_frame(contract.decode(reset), 1.31)
+    assert sup.poll(1.31) == []                                     # code 0000h: errors gone, no fault
+
+
+# ------------------------------------------------------------------------------------------- cyclic profile
+def test_cyclic_profile_sends_positions_on_the_event_timer_without_sync():
+    profile = load_profile("canopen-cyclic")
+    cfg = canopen_config(profile)
+    assert not cfg.sync
+    lp = MiniLoop(profile, cfg)
+    try:
+        lp.bring_up()
+        assert lp.canopen.after_commands() == []
+        seen = 0
+        for _ in range(20):
+            positions, verdict = lp.tick()
+            seen += len(positions) == 3
+        assert seen >= 18 and verdict.drive
+        assert lp.devices.spool_commands == pytest.approx([0.4, -0.3, 0.2], abs=1 / 16384)
+    finally:
+        lp.close()
+
+
+# ------------------------------------------------------------------------------------------- processes
+def test_devices_in_their_own_process_over_udp_multicast(cfg, profile):
+    """The devices as a child process (`exhil canopen devices`), the master here: only the
+    bus joins them. Needs IPv4 multicast on lo (run the tests in a network namespace with a 224/4 route)."""
+    group = f"udp_multicast:239.74.171.{os.getpid() % 200 + 20}:43711"
+    child = subprocess.Popen([sys.executable, "-m", "exhil.cli", "canopen", "devices", "--profile", "canopen",
+                              "--bus", group, "--duration", "30", "--positions", ",".join(map(str, POSITIONS))],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    from exhil_lib.busio import open_bus
+    bus = open_bus(profile.with_bus(group).bus)
+    try:
+        assert "CANopen devices of canopen" in child.stdout.readline()
+        checks = scan(bus, cfg, 0.5)
+        if not any(c.status == "PASS" for c in checks):
+            pytest.fail("no device frames over udp_multicast: " + "; ".join(map(str, checks)))
+        report = CanopenMaster(bus, cfg).bring_up()
+        assert [n.nmt_state for n in report.nodes] == ["OPERATIONAL"] * 6
+        assert [n.dsm_state for n in report.nodes if n.device == "valve"] == ["ACTIVE"] * 3
+        contract = BusContract.from_profile(profile)
+        got = {}
+        for _ in range(50):
+            bus.send(sync_frame(contract))
+            time.sleep(0.002)
+            while (m := bus.recv(0)) is not None:
+                f = contract.decode(m)
+                if f is not None:
+                    got.update(f.values)
+        for i, j in enumerate(JOINTS):
+            assert got[f"{j}.position"] == pytest.approx(POSITIONS[i], abs=5e-6)
+    finally:
+        bus.shutdown()
+        child.terminate()
+        child.wait(timeout=10)
+
+
+def test_the_device_runner_refuses_a_malformed_injection():
+    from exhil.canopen_cli import inject_arg
+    from exhil_lib.errors import BadValue
+    assert inject_arg("arm_valve:wrong_identity:product=0x409") == ("arm_valve", "wrong_identity", {"product": 0x409})
+    with pytest.raises(BadValue, match="NODE:ACTION"):
+        inject_arg("nonsense")
