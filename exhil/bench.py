@@ -50,7 +50,7 @@ PROBES = 500
 def bench_controller(cfg, profile, errors: np.ndarray) -> dict:
     from exhil.run import resolve_gains
     from gateway.controllers.base import make_controller
-    ctrl = make_controller(cfg.controller, resolve_gains(cfg), profile.timing.period)
+    ctrl = make_controller(cfg.controller, resolve_gains(cfg, profile), profile.timing.period)
     ctrl.reset(errors[0])
     times = np.empty(errors.shape[0])
     clock = time.perf_counter

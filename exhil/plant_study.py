@@ -42,16 +42,19 @@ def run_study(controllers=("fo-astsmc", "pid"), scenario: str = "s1", progress=p
     rows = []
     realistic = load_machine("realistic")
     with tempfile.TemporaryDirectory() as tmp:
-        cases = [("paper", "the paper's machine (everything off)", {}, None)]
-        cases += [(key, ni.label, ni.overrides, ni.deadband) for key, ni in one_at_a_time(realistic)]
-        cases += [("realistic", "the realistic machine: everything on (profile realistic)", None, None)]
-        cases += [("realistic-tuned", "the realistic machine, gains tuned on it (gains/realistic/)", None, None)]
-        for key, label, overrides, deadband in cases:
+        # (key, label, the paper's machine with these overrides (None: the realistic machine), deadband,
+        # gains: "paper" the set tuned on the paper's machine, "profile" the set the profile picks)
+        cases = [("paper", "the paper's machine (everything off)", {}, None, "paper")]
+        cases += [(key, ni.label, ni.overrides, ni.deadband, "paper") for key, ni in one_at_a_time(realistic)]
+        cases += [("realistic", "the realistic machine: everything on (profile realistic)", None, None, "paper")]
+        cases += [("realistic-tuned", "the realistic machine, gains tuned on it (gains/realistic/)", None, None,
+                   "profile")]
+        for key, label, overrides, deadband, gain_choice in cases:
             row = {"key": key, "label": label, "results": {}}
             for controller in controllers:
                 t0 = time.perf_counter()
-                if overrides is None:      # the realistic machine: on today's gains, or on those tuned on it
-                    gains = None if key == "realistic-tuned" else default_gain_set(controller)
+                if overrides is None:      # the realistic machine
+                    gains = default_gain_set(controller) if gain_choice == "paper" else None
                     cfg = RunConfig(scenario=scenario, controller=controller, profile="realistic", gains=gains)
                     profile = resolve_profile(cfg)
                 else:

@@ -77,7 +77,7 @@ def check_config(cfg: RunConfig) -> Profile:
     scenario, the controller and its gains, and a bus that opens. Raises the user's error in one line."""
     profile = resolve_profile(cfg)
     Limits.from_profile(profile)                      # a [supervision] table the gateway cannot take
-    resolve_gains(cfg)
+    resolve_gains(cfg, profile)
     load_scenario(cfg.scenario)
     if profile.bus.interface not in IN_PROCESS:
         open_bus(profile.bus).shutdown()
@@ -98,15 +98,17 @@ def build_cycle(scenario: dict, machine) -> DigCycle:
     return DigCycle.from_scenario(scenario, Linkage(machine.linkage_geometry))
 
 
-def gain_set(cfg: RunConfig):
+def gain_set(cfg: RunConfig, profile: Profile | None = None):
     """The gain file (name or path) a run uses: --gains, else the set tuned with its feedforward on its
-    profile's machine."""
-    return cfg.gains or default_gain_set(cfg.controller, cfg.feedforward, load_profile(cfg.profile).gains)
+    profile's machine (`profile`: the run's, when the caller has it already)."""
+    if cfg.gains:
+        return cfg.gains
+    return default_gain_set(cfg.controller, cfg.feedforward, (profile or load_profile(cfg.profile)).gains)
 
 
-def resolve_gains(cfg: RunConfig) -> dict:
+def resolve_gains(cfg: RunConfig, profile: Profile | None = None) -> dict:
     controller_class(cfg.controller)                  # before its gain file: name the real mistake
-    gains = cfg.gains if isinstance(cfg.gains, dict) else load_gains(gain_set(cfg))
+    gains = cfg.gains if isinstance(cfg.gains, dict) else load_gains(gain_set(cfg, profile))
     for key, value in cfg.gain_overrides.items():
         section, _, name = key.rpartition(".")
         gains.setdefault(section or "common", {})[name] = value
@@ -118,7 +120,7 @@ def build_control(profile: Profile, cfg: RunConfig):
     gateway node and the bus-free simulation)."""
     machine = load_machine(profile.machine)
     scenario = load_scenario(cfg.scenario)
-    controller = make_controller(cfg.controller, resolve_gains(cfg), profile.timing.period)
+    controller = make_controller(cfg.controller, resolve_gains(cfg, profile), profile.timing.period)
     table = cycle_table(scenario, machine, profile.timing.period)
     return machine, scenario, controller, table, VelocityFeedforward(machine, cfg.feedforward)
 
@@ -148,7 +150,7 @@ def build_gateway(bus, profile: Profile, cfg: RunConfig, *, telemetry=None, tran
     if cfg.log:
         from exhil.framelog import FrameLog
         meta = {"node": "gateway", "profile": str(profile.source), "timing": dataclasses.asdict(profile.timing),
-                "scenario": cfg.scenario, "controller": cfg.controller, "gains": resolve_gains(cfg),
+                "scenario": cfg.scenario, "controller": cfg.controller, "gains": resolve_gains(cfg, profile),
                 "feedforward": cfg.feedforward, "mode": cfg.mode, "bus": str(profile.bus)}
         # lockstep: a full ring waits for the writer (nothing lost); real time: never waits
         gateway.attach_log(FrameLog(cfg.log, channel=profile.bus.channel, meta=meta, lossless=cfg.mode == "lockstep"))
@@ -227,7 +229,7 @@ def result_dict(cfg: RunConfig, profile: Profile, gateway: GatewayNode, clock, w
         "wall_time_s": wall,
         "cycle_duration_s": gateway.table.duration,
         "speed_x_realtime": (gateway.stats.ticks * profile.timing.period) / wall if wall > 0 else None,
-        "gains": gain_set(cfg),
+        "gains": gain_set(cfg, profile),
     }
     if why is None:
         metrics = gateway.metrics()

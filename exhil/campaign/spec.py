@@ -229,8 +229,9 @@ class Campaign:
 
         gains = dict(self.gains)
         for c in self.controllers:
-            if c not in gains and self.gain_set(c) != default_gain_set(c, self.feedforward):
-                gains[c] = self.gain_set(c)
+            picked = self.gain_set(c)
+            if c not in gains and picked != default_gain_set(c, self.feedforward):
+                gains[c] = picked
         return {"seed": self.seed, "scenarios": list(self.scenarios), "controllers": list(self.controllers),
                 "feedforward": self.feedforward, "horizon": self.horizon, "profile": self.profile,
                 "gains": dict(sorted(gains.items())),
