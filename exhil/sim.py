@@ -34,6 +34,7 @@ from exhil_lib.scenario import external_forces
 from dbc.e2e import SequenceChecker
 from gateway.core import ControlCore
 from gateway.drive import Drive
+from gateway import outputs
 from gateway.feedforward import ValveOutputStage
 from gateway.interlock import StartInterlock
 from gateway.sequencer import Sequencer
@@ -89,7 +90,7 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
                      if contract.codec_for_role(r).e2e.counter_signal else None for r in roles.POSITION]
     counters = [0, 0, 0]                              # each sensor frame's E2E counter, lost or not
     cycle_clock = CycleClock()
-    status_every = max(1, int(round((contract.cycle_time(roles.GATEWAY_STATE) or 0.01) / T)))
+    status_every = outputs.status_every(contract, T)
     n = table.n
     rec = {k: np.zeros((n, 3)) for k in ("ref", "pos", "cmd", "true", "load")}
     rows = 0                                          # rows of the cycle recorded so far
@@ -135,9 +136,8 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
             rec["true"][i] = true_pos
             rec["load"][i] = loads
             rows = i + 1
-        if k % status_every == 0:         # the status frame, heard at the plant's next tick
-            running = sequencer.phase == "cycle"
-            cycle_clock.on_status(q_cycle_time(drive.cycle_time) if running else 0.0, (k + 1) * T)
+        if status_every and k % status_every == 0:    # the status frame, heard at the plant's next tick
+            cycle_clock.on_status(q_cycle_time(drive.reported_cycle_time), (k + 1) * T)
     fault = None
     if supervisor.fault_code:
         fault = {"fault": supervisor.fault.name, "joint": supervisor.fault_joint,

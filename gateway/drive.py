@@ -35,6 +35,11 @@ class Drive:
         self.cycle_time = 0.0           # s into the cycle (0 outside one)
         self._zero3 = [0.0, 0.0, 0.0]
 
+    @property
+    def reported_cycle_time(self) -> float:
+        """The cycle time the status frame carries: this tick's while a cycle runs, else 0."""
+        return self.cycle_time if self.sequencer.phase == "cycle" else 0.0
+
     def update(self, t: float, verdict, positions: np.ndarray) -> bool:
         """This tick's reference and command; True if the valves follow it (False: neutral)."""
         interlock, sequencer = self.interlock, self.sequencer

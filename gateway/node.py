@@ -119,11 +119,11 @@ class GatewayNode(NodeRuntime):
         # time the valve frame does (the actuation does not wait for a status frame)
         status_due = outputs.status_due(self._tick, self.supervisor.fault_code)
         if status_due and not self._valves_first:
-            outputs.send_status(drive.cycle_time)
+            outputs.send_status(drive.reported_cycle_time)
         self._send_valves(drive.command if driving else None)
         t_valves = time.perf_counter()
         if status_due and self._valves_first:
-            outputs.send_status(drive.cycle_time)
+            outputs.send_status(drive.reported_cycle_time)
 
         # observe
         if self.sequencer.phase == "cycle":

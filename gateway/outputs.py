@@ -19,6 +19,14 @@ from exhil_lib import roles
 STATUS_ROLES = roles.GATEWAY_STATUS_ROLES
 
 
+def status_every(contract: BusContract, period: float) -> int | None:
+    """Ticks between two status frames: the DBC's cycle time of the status message (10 ms if it names
+    none) in periods; None: the contract carries no status frame."""
+    if not contract.has_role(roles.GATEWAY_STATE):
+        return None
+    return max(1, int(round((contract.cycle_time(roles.GATEWAY_STATE) or 0.01) / period)))
+
+
 class GatewayOutputs:
     def __init__(self, contract: BusContract, period: float, node):
         self.node = node          # its send counts and logs each frame (and a replay takes them instead)
@@ -34,11 +42,9 @@ class GatewayOutputs:
         self._valve_encoders = [(codec.encoder([r for _, r in spools] + enables), [k for k, _ in spools],
                                  [0.0] * (len(spools) + len(enables)), len(spools))
                                 for codec, spools, enables in self.valve_frames]
-        self.status_every: int | None = None         # ticks between status frames (None: no status)
+        self.status_every = status_every(contract, period)    # ticks between status frames (None: none)
         self._status_fault = 0                        # the fault code in the last status frame sent
-        if contract.has_role(roles.GATEWAY_STATE):
-            ct = contract.cycle_time(roles.GATEWAY_STATE) or 0.01
-            self.status_every = max(1, int(round(ct / period)))
+        if self.status_every:
             self.state_codes = choice_table(contract, roles.GATEWAY_STATE)
             carried = [r for r in STATUS_ROLES if contract.has_role(r)]
             self._status_slots = [STATUS_ROLES.index(r) for r in carried]
@@ -76,8 +82,8 @@ class GatewayOutputs:
         return bool(every) and (tick % every == 0 or fault_code != self._status_fault)
 
     def send_status(self, cycle_time: float) -> None:
-        """The node's status frame as it stands: state, latched fault, the cycle time while a cycle runs,
-        overruns, and the last tick's load in % of the period."""
+        """The node's status frame as it stands: state, latched fault, the cycle time (Drive.
+        reported_cycle_time: 0 outside a cycle), overruns, and the last tick's load in % of the period."""
         if not self.status_every:
             return
         node = self.node
@@ -86,5 +92,5 @@ class GatewayOutputs:
         if node.transmit:
             load = 100.0 * (stats.compute[stats.n - 1] / node.period) if stats.n else 0.0
             self.status(node.state, sup.fault_code, sup.fault_joint,
-                        cycle_time if node.sequencer.phase == "cycle" else 0.0, node.overruns, load,
+                        cycle_time, node.overruns, load,
                         node.inputs.ecu_reset_seq or 0)
