@@ -20,7 +20,10 @@ import pytest
 from exhil_lib.busio import socketcan_available
 
 ROOT = Path(__file__).resolve().parent.parent
-ABSENT_GROUP = "udp_multicast:239.74.199.77:43999"     # a multicast group nobody speaks on
+# a multicast group nobody speaks on. Its port is this run's own: Linux delivers a datagram to every
+# socket bound to its port that joined any group (IP_MULTICAST_ALL), so a port that another run's ECU
+# uses on another group would answer
+ABSENT_GROUP = f"udp_multicast:239.74.199.77:{47000 + os.getpid() % 2000}"
 
 # (command line, text the one line must contain)
 CASES = [
