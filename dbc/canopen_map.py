@@ -567,6 +567,16 @@ def sync_frame(contract):
     return CanFrame.build(m.frame_id, bytearray(m.length), m.is_extended_frame)
 
 
+def device_reads(cfg: CanopenConfig) -> list[int]:
+    """The CAN IDs the machine's devices read: NMT, SYNC (where the profile has it), the set-point RPDOs
+    and every node's SDO requests (the plant's receive filter on a CANopen profile)."""
+    ids = [NMT_ID] + ([SYNC_ID] if cfg.sync else [])
+    for n in cfg.nodes:
+        ids.append(SDO_RX_BASE + n.node_id)
+        ids += [p.cob_id(n.node_id) for p in n.pdos if p.direction == "rpdo"]
+    return sorted(set(ids))
+
+
 def bus_ids(cfg: CanopenConfig) -> dict[int, str]:
     """Every CAN ID a CANopen machine's devices may use (PDOs, EMCY, heartbeat, both SDO channels), plus
     NMT and SYNC: for the collision check. An ID used twice raises."""

@@ -25,6 +25,7 @@ import numpy as np
 
 from dbc.codec import BusContract
 from ecu_sim.node import EcuNode
+from dbc.canopen_map import canopen_config, device_reads
 from exhil_lib.busio import IN_PROCESS, open_bus
 from exhil_lib.errors import BadValue
 from exhil_lib.clock import LockstepClock, LockstepStalled, RealTimeClock
@@ -200,11 +201,32 @@ def make_clock(node, mode: str, *, capacity_s: float = 0.0, stall_timeout: float
 
 def open_node_bus(profile: Profile, roles, contract: BusContract | None = None):
     """A node's bus, filtered to the frames it reads; roles None: unfiltered (the gateway watches
-    the whole bus, so that a flood of unknown frames is seen, not silently dropped by a filter)."""
+    the whole bus, so that a flood of unknown frames is seen, not silently dropped by a filter). The
+    plant of a CANopen machine also reads what its devices do: NMT, SYNC, the set points, SDO requests."""
     if roles is None:
         return open_bus(profile.bus)
     contract = contract or BusContract.from_profile(profile)
-    return open_bus(profile.bus, can_filters=node_filters(contract, roles))
+    filters = node_filters(contract, roles)
+    cfg = canopen_config(profile) if roles is PLANT_READS else None
+    if cfg is not None:
+        known = {f["can_id"] for f in filters if not f["extended"]}
+        filters += [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in device_reads(cfg) if i not in known]
+    return open_bus(profile.bus, can_filters=filters)
+
+
+def bring_up_devices(plant: PlantNode, gateway: GatewayNode) -> None:
+    """One process, a CANopen machine: the gateway's bring-up (its NMT master over SDO, in wall time) with
+    the plant's devices answering on a thread meanwhile; then the devices go on on the run's clock."""
+    if gateway.canopen is None or plant.canopen is None or not gateway.transmit:
+        return
+    devices = plant.canopen.devices
+    devices.start_thread(plant.bus, lambda: (plant.state.positions, plant.state.spools))
+    try:
+        gateway.bring_up()
+    finally:
+        devices.stop_thread()
+        plant.inbox.discard_pending()
+        devices.set_clock(0.0)
 
 
 # ---------------------------------------------------------------------------- results
@@ -271,6 +293,7 @@ def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_fa
         clock = make(profile.timing.period, int(limit / profile.timing.period) + 10)
         for node in (plant, ecu, gateway):
             node.use_clock(clock)
+        bring_up_devices(plant, gateway)
         gateway.start()
         ecu.start()
         # the start handshake, before time begins: the gateway hears the ECU (and takes its cycle

@@ -3,10 +3,11 @@
     canopen = CanopenGateway.for_profile(profile, contract)      # None for a profile without [canopen]
     report = canopen.bring_up(bus)          # before the loop (not in listen-only); BringUpRefused on a refusal
     canopen.start(t0)                       # at the first tick: heartbeats due from now, state changes are faults
+    canopen.read(now, inbox, supervisor)    # the node's read each tick: start (first), inbox.drain, check
     ... each received frame: if canopen.on_frame(frame, now): it was a device frame (heartbeat/EMCY/status) ...
     ... each tick, before supervisor.evaluate():  canopen.check(now, supervisor)
     ... each tick, after the set-point frames:    for msg in canopen.after_commands(): send(msg)   (SYNC)
-    canopen.shutdown(bus)                   # after the loop: neutral set points + SYNC, then pre-operational
+    canopen.shutdown(bus, send)             # after the loop: neutral set points + SYNC, then pre-operational
 
 The set points (RPDOs) and positions (TPDOs) are ordinary roles of the contract (`<joint>.valve_command`,
 `<joint>.position`): the node's existing encode and decode path carries them; nothing here runs an SDO
@@ -28,19 +29,32 @@ class CanopenGateway:
         self._sync = [sync_frame(contract)] if cfg.sync else []
         self.master: CanopenMaster | None = None
         self.report: BringUpReport | None = None
+        self.started = False
 
     @classmethod
     def for_profile(cls, profile, contract) -> "CanopenGateway | None":
         cfg = canopen_config(profile)
         return None if cfg is None else cls(cfg, contract)
 
-    def bring_up(self, bus) -> BringUpReport:
+    def bring_up(self, bus, inbox=None) -> BringUpReport:
+        """inbox: the node's, emptied afterwards of what the bring-up left queued."""
         self.master = CanopenMaster(bus, self.cfg)
         self.report = self.master.bring_up()
+        if inbox is not None:
+            inbox.discard_pending()
         return self.report
 
     def start(self, now: float) -> None:
         self.supervision.start(now)
+        self.started = True
+
+    def read(self, now: float, inbox, supervisor) -> None:
+        """The node's read at a tick: the first tick starts the supervision (heartbeats due from it), then
+        the frames (device frames through `on_frame`, from the node's inputs), then `check`."""
+        if not self.started:
+            self.start(now)
+        inbox.drain(now)
+        self.check(now, supervisor)
 
     def on_frame(self, frame, now: float) -> bool:
         return self.supervision.on_frame(frame, now)
@@ -56,6 +70,14 @@ class CanopenGateway:
         same frame object every tick: it carries no data)."""
         return self._sync
 
-    def shutdown(self, bus) -> None:
+    def shutdown(self, bus, send=None) -> None:
         master = self.master or CanopenMaster(bus, self.cfg)
-        master.shutdown(neutral_frames(self.contract, self.cfg))
+        master.shutdown(neutral_frames(self.contract, self.cfg), send)
+
+
+def bring_up_devices(node) -> None:
+    """GatewayNode.bring_up: before the loop, the machine's devices configured and started (BringUpRefused:
+    one line with its fault code). A listen-only or dry-run gateway transmits nothing: it brings up
+    nothing and configures nothing; the devices stay as they are (pre-operational), and it only watches."""
+    if node.canopen is not None and node.transmit:
+        node.canopen.bring_up(node.bus, node.inbox)

@@ -289,13 +289,15 @@ class CanopenMaster:
                                      (NMT_STATES.get(state, f"0x{state:02X}") if state is not None else "nothing"))
 
     # ---------------------------------------------------------------- shutdown
-    def shutdown(self, neutral: list[can.Message] = ()) -> None:
+    def shutdown(self, neutral: list[can.Message] = (), send=None) -> None:
         """Set points neutral (the frames `neutral_frames` gives: the set-point RPDOs at 0, then a SYNC so
-        that synchronous ones take effect), then every node to pre-operational (its PDOs stop)."""
+        that synchronous ones take effect), then every node to pre-operational (its PDOs stop). `send`:
+        how a frame goes out (a node's own send, which counts and logs it); default the bus's."""
+        send = send or (lambda msg: self.bus.send(msg, timeout=0.01))
         for msg in neutral:
-            self.bus.send(msg, timeout=0.01)
+            send(msg)
         for spec in self.cfg.nodes:
-            self.network.send_message(0x000, bytes([NMT_PRE_OPERATIONAL, spec.node_id]))
+            send(can.Message(arbitration_id=0x000, data=bytes([NMT_PRE_OPERATIONAL, spec.node_id]), is_extended_id=False))
         log.info("CANopen shutdown: set points neutral, %d nodes to pre-operational", len(self.cfg.nodes))
 
 

@@ -2,8 +2,11 @@
 path, into plain lists), the ECU's mode, enable, E-stop and cycle requests, and, in lockstep, the
 plant's tick. Every frame goes through the contract's E2E checks and the supervisor first.
 
-    inputs = GatewayInputs(contract, profile, supervisor, interlock, dry_run=False)
+    inputs = GatewayInputs(contract, profile, supervisor, interlock, dry_run=False, canopen=None)
     inputs.route(inbox)              # once: the fast paths; every other frame: inputs.on_frame
+
+On a CANopen profile (`canopen`: gateway/canopen_loop.py) a device's heartbeat, EMCY or valve status word
+goes to the device supervision first, and no further.
 """
 
 from __future__ import annotations
@@ -19,8 +22,10 @@ from exhil_lib import roles
 
 
 class GatewayInputs:
-    def __init__(self, contract: BusContract, profile, supervisor, interlock, *, dry_run: bool = False):
+    def __init__(self, contract: BusContract, profile, supervisor, interlock, *, dry_run: bool = False,
+                 canopen=None):
         self.contract, self.supervisor, self.interlock, self.dry_run = contract, supervisor, interlock, dry_run
+        self.canopen = canopen
         self.calibration = [profile.calibration[j] for j in JOINTS]
         self._position_roles = roles.POSITION
         self._status_roles = roles.SENSOR_STATUS
@@ -98,6 +103,8 @@ class GatewayInputs:
     def on_frame(self, frame, msg, now: float) -> None:
         if frame is None:
             self.supervisor.on_foreign_frame(msg, now)
+            return
+        if self.canopen is not None and self.canopen.on_frame(frame, now):
             return
         seq = self._seq.get(frame.message)
         status = SequenceStatus.INITIAL

@@ -24,6 +24,7 @@ from dbc.codec import BusContract
 from exhil_lib.node_runtime import NodeRuntime
 from exhil_lib.machine import JOINTS
 from gateway import account
+from gateway.canopen_loop import CanopenGateway, bring_up_devices
 from gateway.core import ControlCore
 from gateway.drive import Drive
 from gateway.feedforward import ValveOutputStage, VelocityFeedforward
@@ -69,8 +70,10 @@ class GatewayNode(NodeRuntime):
         self.core = ControlCore(controller, feedforward or VelocityFeedforward(machine, "velocity"),
                                 ValveOutputStage(profile.valves))
         self.drive = Drive(self.supervisor, self.sequencer, self.interlock, self.core, self.strokes)
-        self.inputs = GatewayInputs(contract, profile, self.supervisor, self.interlock, dry_run=mode == "dry-run")
-        self.outputs = GatewayOutputs(contract, self.period, self)
+        self.canopen = co = CanopenGateway.for_profile(profile, contract)     # a CANopen machine: canopen_loop.py
+        self.inputs = GatewayInputs(contract, profile, self.supervisor, self.interlock, dry_run=mode == "dry-run",
+                                    canopen=co)
+        self.outputs = GatewayOutputs(contract, self.period, self, co.after_commands() if co else ())
         self._tick = 0
         self.overrun_log: list[tuple[int, int]] = []
         cap = max_ticks if max_ticks is not None else table.n + int(5.0 / self.period)
@@ -102,7 +105,10 @@ class GatewayNode(NodeRuntime):
     def step(self, t: float) -> None:
         t_begin = time.perf_counter()
         self._t = t
-        self.inbox.drain(t)                                            # read
+        if self.canopen is None:
+            self.inbox.drain(t)                                        # read
+        else:                                                          # ... and the devices' faults latch
+            self.canopen.read(t, self.inbox, self.supervisor)
         inputs, drive, outputs = self.inputs, self.drive, self.outputs
         self.positions[:] = inputs.pos
         self.position_time[:] = inputs.pos_time
@@ -145,10 +151,15 @@ class GatewayNode(NodeRuntime):
         """One neutral, enable-off valve frame (the valves also time out on their own)."""
         self._send_valves(None)
 
+    bring_up = bring_up_devices        # a CANopen machine's devices started (gateway/canopen_loop.py)
+
     def finish(self) -> None:
-        """On the way out: the last status, with any latched fault, then one neutral valve frame."""
+        """On the way out: the last status, with any latched fault, then one neutral valve frame (and a
+        CANopen machine's nodes to pre-operational)."""
         self.outputs.send_status(0.0)
         self.send_neutral()
+        if self.canopen is not None and self.transmit:
+            self.canopen.shutdown(self.bus, self.send)
 
     def on_send_error(self, msg: can.Message, exc: Exception) -> None:
         self.supervisor.bus_error(exc)          # the supervisor latches BUS_ERROR and says why

@@ -2,8 +2,9 @@
 one per valve elsewhere) and its status frame, the heartbeat the ECU and the plant follow. Each frame
 has one compiled encoder, its values in a list reused every tick (nothing is built on the tick's path).
 
-    outputs = GatewayOutputs(contract, period, node)      # frames go out through node.send
-    outputs.valves(command)         # (3,) normalised spool commands; None: neutral, valve enable off
+    outputs = GatewayOutputs(contract, period, node, after_valves=())   # frames go out through node.send
+    outputs.valves(command)         # (3,) normalised spool commands; None: neutral, valve enable off; then
+                                    # the after_valves frames (a CANopen machine's SYNC)
     outputs.status(state, fault, fault_joint, cycle_time, overruns, load, reset_seq)
     outputs.status_due(tick, fault_code)  # a status slot, or a fault latched or cleared since the last
     outputs.send_status(cycle_time)       # the node's status as it stands
@@ -20,8 +21,9 @@ STATUS_ROLES = roles.GATEWAY_STATUS_ROLES
 
 
 class GatewayOutputs:
-    def __init__(self, contract: BusContract, period: float, node):
+    def __init__(self, contract: BusContract, period: float, node, after_valves=()):
         self.node = node          # its send counts and logs each frame (and a replay takes them instead)
+        self.after_valves = list(after_valves)
         valve_roles = roles.VALVE_COMMAND
         enable_roles = [r for r in roles.VALVE_ENABLE if contract.has_role(r)]
         groups: dict[str, tuple] = {}
@@ -58,6 +60,8 @@ class GatewayOutputs:
                 for i in range(n, len(values)):
                     values[i] = 1
             self.node.send(encode(*values))
+        for msg in self.after_valves:
+            self.node.send(msg)
 
     def status(self, state: str, fault: int, fault_joint: int, cycle_time: float, overruns: int,
                load: float, reset_seq: int) -> None:

@@ -566,3 +566,98 @@ def test_the_device_runner_refuses_a_malformed_injection():
     assert inject_arg("arm_valve:wrong_identity:product=0x409") == ("arm_valve", "wrong_identity", {"product": 0x409})
     with pytest.raises(BadValue, match="NODE:ACTION"):
         inject_arg("nonsense")
+
+
+# ------------------------------------------------------------------------------------------- the closed loop
+def _run_canopen(profile_name="canopen", **kw):
+    from exhil.run import RunConfig, run
+    return run(RunConfig(scenario="s1", controller="fo-astsmc", profile=profile_name, **kw))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["canopen", "canopen-cyclic"])
+def test_the_closed_loop_runs_s1_over_the_canopen_devices_in_lockstep(name):
+    """exhil run --profile canopen: the gateway brings the emulated devices up (NMT, SDO, the valves'
+    device state machine) on the embedded bus, then S1 runs with FO-ASTSMC through the PDOs (and SYNC)."""
+    out = _run_canopen(name)
+    assert out["completed"], out.get("why")
+    assert out["bus"]["interface"] == "embedded" and out["processes"] == "single"
+    assert out["average"]["rmse_mm"] <= 2.0
+    assert all(j["maxe_mm"] <= 10.0 for j in out["joints"].values()), out["joints"]
+    loop = out["loop"]
+    assert loop["ticks"] > 22000
+
+
+def test_the_plant_reads_what_its_canopen_devices_read(profile, cfg):
+    """The plant's receive filter on a CANopen profile passes NMT, SYNC, the set-point RPDO and every
+    node's SDO requests besides its own frames, and nothing the gateway alone reads."""
+    from dataclasses import replace
+    from exhil.run import PLANT_READS, open_node_bus
+    prof = profile.with_bus(replace(profile.bus, interface="embedded", channel=_channel()))
+    bus = open_node_bus(prof, PLANT_READS)
+    peer = can.Bus(interface="embedded", channel=prof.bus.channel)
+    try:
+        ids = [0x000, 0x080, 0x210, 0x611, 0x623, 0x010, 0x180]
+        for i in ids + [0x191, 0x711, 0x591, 0x0A1]:
+            peer.send(can.Message(arbitration_id=i, data=b"\0\0", is_extended_id=False))
+        got = []
+        while (m := bus.recv(0)) is not None:
+            got.append(m.arbitration_id)
+        assert got == ids
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+
+
+@pytest.mark.slow
+def test_on_exit_the_set_points_go_neutral_then_the_nodes_pre_operational(tmp_path):
+    """The gateway's last frames of a run (its frame log): neutral set points and SYNC, then NMT
+    enter-pre-operational to every node; no set point but neutral after the first neutral one."""
+    log_path = tmp_path / "run.log"
+    out = _run_canopen(log=[str(log_path)])
+    assert out["completed"]
+    sent = []
+    for line in log_path.read_text().splitlines():
+        ts, channel, frame, direction = line.split()
+        if direction == "T":
+            cob, _, data = frame.partition("#")
+            sent.append((int(cob, 16), bytes.fromhex(data)))
+    nmt = [k for k, (cob, _) in enumerate(sent) if cob == 0x000]
+    cfg = canopen_config(load_profile("canopen"))
+    assert len(nmt) == len(cfg.nodes) and nmt == list(range(len(sent) - len(nmt), len(sent)))
+    assert sorted(data[1] for cob, data in sent[nmt[0]:]) == sorted(n.node_id for n in cfg.nodes)
+    assert all(data[0] == 0x80 for cob, data in sent[nmt[0]:])            # CiA 301: enter pre-operational
+    before = sent[:nmt[0]]
+    assert before[-2:] == [(0x210, bytes(6)), (0x080, b"")]                  # neutral set points, then SYNC
+    driving = [k for k, (cob, data) in enumerate(before) if cob == 0x210 and data != bytes(6)]
+    assert all(data == bytes(6) for cob, data in before[driving[-1] + 1:] if cob == 0x210)
+
+
+def test_a_listen_only_gateway_brings_up_nothing_and_configures_nothing(profile, cfg):
+    """exhil gateway --listen-only on a CANopen profile: its bring-up sends nothing (no NMT, no SDO),
+    and its finish neither; the devices stay pre-operational."""
+    from dataclasses import replace
+    from exhil.run import RunConfig, build_gateway
+    channel = _channel()
+    prof = profile.with_bus(replace(profile.bus, interface="embedded", channel=channel))
+    devices_bus = can.Bus(interface="embedded", channel=channel)
+    tap = can.Bus(interface="embedded", channel=channel)
+    gw_bus = can.Bus(interface="embedded", channel=channel)
+    devices = CanopenDevices(cfg)
+    devices.start_thread(devices_bus, lambda: (POSITIONS, [0.0, 0.0, 0.0]))
+    try:
+        for mode in ("listen-only", "dry-run"):
+            gateway = build_gateway(gw_bus, prof, RunConfig(profile="canopen", gateway_mode=mode))
+            assert gateway.canopen is not None
+            gateway.bring_up()
+            gateway.finish()
+        time.sleep(0.05)
+        sent = []
+        while (m := tap.recv(0)) is not None:
+            sent.append(m.arbitration_id)
+        assert not [i for i in sent if i in (0x000, 0x080, 0x210) or 0x600 <= i < 0x680]    # NMT, SYNC, RPDO, SDO
+        assert all(d.nmt_state == 0x7F for d in devices.devices.values())
+    finally:
+        devices.stop_thread()
+        for b in (devices_bus, tap, gw_bus):
+            b.shutdown()

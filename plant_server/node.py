@@ -28,6 +28,7 @@ from exhil_lib.machine import JOINTS
 from exhil_lib.node_runtime import NodeRuntime
 from exhil_lib.scenario import LoadSchedule
 from exhil_lib import roles
+from plant_server.canopen_side import CanopenPlantSide
 from plant_server.cycle_clock import CycleClock
 from plant_server.sensor_model import SensorModel
 
@@ -102,6 +103,8 @@ class PlantNode(NodeRuntime):
         if faults is not None:
             faults._resigner = contract.reseal
         self.calibration = [profile.calibration[j] for j in JOINTS]
+        # a CANopen machine: its emulated devices stand in for the sensor and valve nodes (canopen_side.py)
+        self.canopen = CanopenPlantSide.for_profile(profile)
         states = choice_table(contract, roles.VALVE_STATE[0]) if contract.has_role(roles.VALVE_STATE[0]) else {}
         self.valves = [ValveNode(j, profile.timing.valve_timeout, states) for j in JOINTS]
         self._valve_roles = roles.VALVE_COMMAND
@@ -164,7 +167,7 @@ class PlantNode(NodeRuntime):
         # the 1 kHz path (dbc/fastpath.py): compiled encoders for the sensors' frames and the tick, and
         # the valve command frames read on their own route; fault injection needs the general path
         self._sensor_encoders = [codec.encoder([pos_role, status_role]) for pos_role, status_role, codec
-                                 in self._sensor_roles]
+                                 in self._sensor_roles] if self.canopen is None else []
         self._tick_encoder = self._sim_codec.encoder(["sim.tick"]) if self._sim_codec is not None else None
         # each valve's status roles the contract carries, as (joint index, is the spool feedback)
         status = [(i, role, feedback) for i in range(3)
@@ -173,8 +176,10 @@ class PlantNode(NodeRuntime):
         self._valve_status_roles = [role for _, role, _ in status]
         self._valve_status_slots = [(i, feedback) for i, _, feedback in status]
         self._valve_status_values = [0.0] * len(status)
-        self._valve_status_encoder = contract.encoder(self._valve_status_roles)
-        if faults is None:
+        self._valve_status_encoder = contract.encoder(self._valve_status_roles) if self.canopen is None else None
+        if self.canopen is not None:
+            self._status_every = None                       # the valves send their own status
+        elif faults is None:
             for name, joints in self._valve_messages.items():
                 self.inbox.route(contract.codecs[name], self._valve_reader(name, joints))
 
@@ -207,6 +212,10 @@ class PlantNode(NodeRuntime):
         return read
 
     def _on_frame(self, frame, msg, now: float) -> None:
+        co = self.canopen
+        if co is not None and co.receive(msg):              # NMT, SYNC, set points, SDO: the devices'
+            self._new_command = self._new_command or co.answered
+            return
         if frame is None:
             return
         if self.faults is not None:
@@ -302,14 +311,17 @@ class PlantNode(NodeRuntime):
         self._commands_seen.clear()
         # a valve wired the other way round (profile [valves] sign) moves its spool the other way
         spools, sign = self._spool_buffer, self._valve_sign
-        for i, v in enumerate(self.valves):
-            spools[i] = v.spool_command(t) * sign[i]
-        if self.faults is not None:
-            spools = self.faults.on_spools(spools, t)
-            for msg in self.faults.release_delayed(t):
-                self.send(msg)
+        if self.canopen is not None:
+            self._canopen_devices(t, spools)
+        else:
+            for i, v in enumerate(self.valves):
+                spools[i] = v.spool_command(t) * sign[i]
+            if self.faults is not None:
+                spools = self.faults.on_spools(spools, t)
+                for msg in self.faults.release_delayed(t):
+                    self.send(msg)
+            self._send_positions(t)
         self.spools = spools
-        self._send_positions(t)
         if self._tick_encoder is not None:
             self.send(self._tick_encoder(self.ticks & 0xFFFF))
         cycle_time = self.cycle_clock.at(t)
@@ -332,6 +344,17 @@ class PlantNode(NodeRuntime):
         if self._status_every and self.ticks % self._status_every == 0:
             self._send_valve_status()
         self.ticks += 1
+
+    def _canopen_devices(self, t: float, spools) -> None:
+        """A CANopen machine's devices at t: the set points and SYNC of the gateway's last tick applied,
+        the sensors' TPDOs for the positions at t (and heartbeats, EMCY, status words) sent."""
+        co = self.canopen
+        co.new_tick()
+        frames = co.tick(t, self.sensors.readings(self.state.positions), self.state.spools)
+        for i, c in enumerate(co.spool_commands):
+            spools[i] = c * self._valve_sign[i]
+        for msg in frames:
+            self.send(msg)
 
     def _send_positions(self, t: float) -> None:
         faults = self.faults
@@ -380,7 +403,8 @@ class PlantNode(NodeRuntime):
 
     def status(self) -> dict:
         """The plant's state, as its telemetry status shows it."""
-        return {"ticks": self.ticks, "valves": [v.state for v in self.valves], "cycle_offset": self.cycle_offset,
+        valves = self.canopen.valve_states() if self.canopen is not None else [v.state for v in self.valves]
+        return {"ticks": self.ticks, "valves": valves, "cycle_offset": self.cycle_offset,
                 "frames_out": self.frames_out, "send_errors": self.send_errors}
 
     def config(self) -> dict:
