@@ -16,7 +16,10 @@ to the signals, and nothing else, in the same order as the embedded lockstep run
 - the plant's load schedule follows the gateway's cycle clock through the status frames, with the
   plant node's own code (plant_server/cycle_clock.py): each status frame, its cycle time quantised as
   the DBC carries it, heard at the plant's next tick.
-hil_tests check that it gives the same numbers as the lockstep run over the bus, to the last digit.
+On a CANopen machine with SYNC (profiles/canopen.toml) the sensors' TPDOs answer the gateway's SYNC of
+the tick before, which gives the same one-period delay, except at tick 0, which no position reaches.
+hil_tests check that it gives the same numbers as the lockstep run over the bus, to the last digit (the
+bench and the CANopen profiles: hil_tests/test_canopen.py).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dbc.canopen_map import canopen_config
 from dbc.codec import BusContract
 from exhil_lib.machine import JOINTS
 from exhil_lib.metrics import tracking_metrics
@@ -88,6 +92,10 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
     counter_check = [SequenceChecker(max_delta=timing.max_counter_delta, resync_after=timing.sensor_timeout)
                      if contract.codec_for_role(r).e2e.counter_signal else None for r in roles.POSITION]
     counters = [0, 0, 0]                              # each sensor frame's E2E counter, lost or not
+    # a CANopen machine with SYNC: its sensors send when the gateway's SYNC of the tick before has come,
+    # so no position reaches tick 0 (the first SYNC follows the gateway's tick 0)
+    canopen = canopen_config(profile)
+    no_frames_before = 1 if canopen is not None and canopen.sync else 0
     cycle_clock = CycleClock()
     status_every = max(1, int(round((contract.cycle_time(roles.GATEWAY_STATE) or 0.01) / T)))
     n = table.n
@@ -107,7 +115,7 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
         # plant tick k: the valves take the newest command, the sensors sample, the model integrates
         for i, position, lost in sensors.readings(state.positions):    # the frames the gateway reads now
             counter, counters[i] = counters[i], (counters[i] + 1) % 16
-            if lost or (counter_check[i] is not None and not supervisor.position_counter_ok(
+            if lost or k < no_frames_before or (counter_check[i] is not None and not supervisor.position_counter_ok(
                     i, counter_check[i].check(counter, t), counter, t)):
                 continue
             measured[i] = cal[i].to_position(q_pos[i](cal[i].to_signal(position)))

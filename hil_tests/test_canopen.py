@@ -584,8 +584,15 @@ def test_the_closed_loop_runs_s1_over_the_canopen_devices_in_lockstep(name):
     assert out["bus"]["interface"] == "embedded" and out["processes"] == "single"
     assert out["average"]["rmse_mm"] <= 2.0
     assert all(j["maxe_mm"] <= 10.0 for j in out["joints"].values()), out["joints"]
-    loop = out["loop"]
-    assert loop["ticks"] > 22000
+    assert out["loop"]["ticks"] > 22000
+    # the bus-free simulation (exhil/sim.py) gives the same numbers to the last digit: the same one-period
+    # delay through the SYNC-triggered TPDOs and the synchronous RPDO as through the bench's frames, the
+    # same quantisation (6005h:01 steps, 1/6311h:01 set points), and no position at tick 0 under SYNC
+    from exhil.run import RunConfig
+    from exhil.sim import simulate
+    sim = simulate(RunConfig(scenario="s1", controller="fo-astsmc", profile=name))
+    assert sim.fault is None
+    assert sim.metrics["joints"] == out["joints"] and sim.metrics["average"] == out["average"]
 
 
 def test_the_plant_reads_what_its_canopen_devices_read(profile, cfg):
