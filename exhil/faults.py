@@ -610,6 +610,8 @@ def main(args) -> int:
     profile = load_profile(args.profile)
     if getattr(args, "lifecycle", False):
         return _main_lifecycle(args)
+    if "canopen" in profile.extra:
+        return _main_canopen(args, profile)
     results = run_matrix(profile, args.bus, only=args.only)
     table = markdown(results)
     print()
@@ -647,3 +649,27 @@ def _main_lifecycle(args) -> int:
         Path(args.json).with_suffix(".md").write_text(table + "\n")
         print(f"wrote {args.json} and {Path(args.json).with_suffix('.md')}")
     return 0 if all(r["ok"] for r in results) else 1
+
+
+def _main_canopen(args, profile: Profile) -> int:
+    """A CANopen profile: the device cases of exhil/faults_canopen.py, in the embedded lockstep loop."""
+    from exhil import faults_canopen
+    if args.bus:
+        from exhil_lib.errors import BadValue
+        raise BadValue("the CANopen fault cases run in the embedded lockstep loop: no --bus")
+    cases = faults_canopen.canopen_cases()
+    if args.only and not any(any(o.lower() in c.name.lower() for o in args.only) for c in cases):
+        from exhil_lib.errors import BadValue
+        raise BadValue(f"no CANopen fault case matches {', '.join(map(repr, args.only))}; the cases: "
+                       + "; ".join(c.name for c in cases))
+    results = faults_canopen.run_matrix(profile, only=args.only)
+    table = faults_canopen.markdown(results)
+    print()
+    print(table)
+    if args.json:
+        out = {"profile": profile.name, "bus": "embedded (lockstep, one process)",
+               "faults": [r.as_dict() for r in results]}
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+        Path(args.json).with_suffix(".md").write_text(table + "\n")
+        print(f"wrote {args.json} and {Path(args.json).with_suffix('.md')}")
+    return 0 if all(r.ok for r in results) else 1

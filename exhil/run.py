@@ -267,10 +267,12 @@ def _embedded_channel(profile: Profile) -> Profile:
 
 
 def run_embedded_lockstep(cfg: RunConfig, profile: Profile, *, telemetry=None, plant_faults=None,
-                          on_tick=None, max_time: float | None = None):
-    """The three nodes in one process on python-can's virtual bus, in simulated time: deterministic."""
+                          on_tick=None, max_time: float | None = None, on_start=None):
+    """The three nodes in one process on python-can's virtual bus, in simulated time: deterministic.
+    on_start(plant, ecu, gateway): called once the nodes are built, before any bring-up or handshake."""
     return _run_embedded(cfg, profile, lambda period, n: LockstepClock(period, lambda timeout: True),
-                         telemetry=telemetry, plant_faults=plant_faults, on_tick=on_tick, max_time=max_time)
+                         telemetry=telemetry, plant_faults=plant_faults, on_tick=on_tick, max_time=max_time,
+                         on_start=on_start)
 
 
 def run_embedded_realtime(cfg: RunConfig, profile: Profile, *, telemetry=None, plant_faults=None,
@@ -281,7 +283,8 @@ def run_embedded_realtime(cfg: RunConfig, profile: Profile, *, telemetry=None, p
                          telemetry=telemetry, plant_faults=plant_faults, on_tick=on_tick, max_time=max_time)
 
 
-def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_faults, on_tick, max_time):
+def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_faults, on_tick, max_time,
+                  on_start=None):
     profile = _embedded_channel(profile)
     contract = BusContract.from_profile(profile)
     buses = [open_node_bus(profile, r, contract) for r in (PLANT_READS, ECU_READS, GATEWAY_READS)]
@@ -293,6 +296,8 @@ def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_fa
         clock = make(profile.timing.period, int(limit / profile.timing.period) + 10)
         for node in (plant, ecu, gateway):
             node.use_clock(clock)
+        if on_start is not None:
+            on_start(plant, ecu, gateway)
         bring_up_devices(plant, gateway)
         gateway.start()
         ecu.start()

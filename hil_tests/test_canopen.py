@@ -668,3 +668,41 @@ def test_a_listen_only_gateway_brings_up_nothing_and_configures_nothing(profile,
         devices.stop_thread()
         for b in (devices_bus, tap, gw_bus):
             b.shutdown()
+
+
+# ------------------------------------------------------------------------------------------- the fault matrix
+def test_the_fault_matrix_has_the_canopen_cases(profile):
+    """exhil faults --profile canopen: each device fault detected with its own code, the set points on the
+    bus neutral within 2 periods of the frame (or the silence) that shows it, and the emulated valves'
+    spools one period later; a fault at bring-up refuses to start the loop, on one line naming the node."""
+    from exhil import faults_canopen
+    results = faults_canopen.run_matrix(profile, progress=lambda *a: None)
+    by_code = {r.code: r for r in results}
+    assert set(by_code) == {"CANOPEN_HEARTBEAT_LOST", "CANOPEN_EMCY", "CANOPEN_NMT_STATE", "CANOPEN_VALVE_NOT_ACTIVE",
+                            "CANOPEN_SDO_ABORT", "CANOPEN_IDENTITY", "CANOPEN_NODE_MISSING"}
+    for r in results:
+        assert r.ok and r.detected and r.detected_as == r.code, r
+        assert not r.detail, r.detail
+        if r.at == "loop":
+            assert r.neutral_periods <= 2 and r.valves_neutral_periods <= r.neutral_periods + 1
+        else:
+            assert r.refused and "\n" not in r.reason and f"[{r.code}]" in r.reason
+    assert by_code["CANOPEN_EMCY"].reason.startswith("arm_valve (node 0x22): EMCY 2310h (current)")
+    assert "1800h:02" in by_code["CANOPEN_SDO_ABORT"].reason
+    hb = by_code["CANOPEN_HEARTBEAT_LOST"]
+    # the heartbeat is found lost one consumer time (30 ms) after the last one, not at the injection
+    assert hb.detectable_tick - int(faults_canopen.INJECT_AT / profile.timing.period) > 20
+
+
+def test_exhil_faults_on_the_canopen_profile_writes_its_matrix(tmp_path):
+    out = tmp_path / "faults.json"
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "faults", "--profile", "canopen", "--only", "EMCY",
+                        "--only", "identity", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    import json
+    rows = json.loads(out.read_text())["faults"]
+    assert [(r["code"], r["ok"]) for r in rows] == [("CANOPEN_EMCY", True), ("CANOPEN_IDENTITY", True)]
+    assert "| EMCY from a valve" in p.stdout and "loop refused to start" in p.stdout
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "faults", "--profile", "canopen", "--only", "nothing"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode != 0 and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
