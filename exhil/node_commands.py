@@ -18,15 +18,17 @@ from exhil_lib.errors import positive
 
 def cmd_gateway(args) -> int:
     from exhil_lib.busio import open_bus
-    from exhil.run import (GATEWAY_READS, build_gateway, close_gateway_log, make_clock, open_node_bus,
-                           resolve_profile, result_dict, write_json)
+    from exhil.run import (GATEWAY_READS, bring_up_over_bus, build_gateway, close_gateway_log, make_clock,
+                           open_node_bus, resolve_profile, result_dict, write_json)
     cfg = _run_config(args)
     profile = resolve_profile(cfg)
     listen_only = cfg.gateway_mode == "listen-only"
     bus = open_bus(profile.bus, listen_only=listen_only) if listen_only else open_node_bus(profile, GATEWAY_READS)
     if args.preflight:
+        from exhil.canopen_cli import preflight_lines
         from gateway.preflight import passed, preflight
-        checks = preflight(bus, profile)
+        # a CANopen profile: the per-node scan first (its devices send PDOs only once a master started them)
+        checks = preflight_lines(bus, profile, 1.0) or preflight(bus, profile)
         print("\n".join(str(c) for c in checks))
         if not passed(checks):
             print("pre-flight check failed: the gateway does not start")
@@ -37,6 +39,7 @@ def cmd_gateway(args) -> int:
     interrupted = False
     try:
         gw = build_gateway(bus, profile, cfg, telemetry=tel)
+        bring_up_over_bus(gw, args.stall_timeout)        # a CANopen machine's devices (not in listen-only, dry-run)
         clock = make_clock(gw, cfg.mode, capacity_s=gw.table.duration + 60, stall_timeout=args.stall_timeout)
         t0 = time.perf_counter()
         stop = _stop_flag()
@@ -124,7 +127,7 @@ def _node_process(profile, reads, args):
 
 
 def cmd_plant(args) -> int:
-    from exhil.run import PLANT_READS, build_plant, make_clock, resolve_profile
+    from exhil.run import PLANT_READS, build_plant, make_clock, resolve_profile, serve_devices_for_bring_up
     profile = resolve_profile(_run_config(args))
     plant = None
     try:
@@ -135,6 +138,7 @@ def cmd_plant(args) -> int:
             period = profile.timing.period
             clock = make_clock(plant, args.mode, stall_timeout=args.stall_timeout)
             print(f"plant on {profile.bus} ({args.mode}), scenario {args.scenario}", flush=True)
+            serve_devices_for_bring_up(plant, stop=lambda: stop[0])      # a CANopen machine's devices
             max_ticks = int(args.max_time / period) if args.max_time else None
             plant.run(clock, stop=lambda: stop[0] or (max_ticks is not None and plant.ticks >= max_ticks))
     finally:                                   # what the plant saw is written even when it failed

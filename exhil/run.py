@@ -25,7 +25,7 @@ import numpy as np
 
 from dbc.codec import BusContract
 from ecu_sim.node import EcuNode
-from dbc.canopen_map import canopen_config, device_reads
+from dbc.canopen_map import HEARTBEAT_BASE, canopen_config, device_reads
 from exhil_lib.busio import IN_PROCESS, open_bus
 from exhil_lib.errors import BadValue
 from exhil_lib.clock import LockstepClock, LockstepStalled, RealTimeClock
@@ -229,6 +229,35 @@ def bring_up_devices(plant: PlantNode, gateway: GatewayNode) -> None:
         devices.set_clock(0.0)
 
 
+def serve_devices_for_bring_up(plant: PlantNode, stop=None) -> None:
+    """A plant process of a CANopen machine, before its loop: its devices answer the gateway's bring-up
+    (NMT, SDO) on this thread in wall time, until the gateway announces itself (its first status frame
+    follows its bring-up); every other frame goes to the plant's inbox meanwhile. Then the devices go on
+    on the node's clock, without a jump in their own time."""
+    if plant.canopen is None:
+        return
+    devices, handle = plant.canopen.devices, plant.inbox._handle
+    devices.serve(plant.bus, lambda: (plant.state.positions, plant.state.spools),
+                  until=lambda: plant.gateway_seen or (stop is not None and stop()), other=lambda msg: handle(msg, 0.0))
+    devices.set_clock(0.0)
+
+
+def bring_up_over_bus(gateway: GatewayNode, timeout: float, alive=None) -> None:
+    """A gateway process of a CANopen machine: wait (up to `timeout`) until every node's heartbeat is on
+    the bus (a plant process still starting up is not yet a missing node), then bring them up. A node still
+    unheard is then the bring-up's to find, or to refuse (CANOPEN_NODE_MISSING, naming it)."""
+    co = gateway.canopen
+    if co is None or not gateway.transmit:
+        return
+    want = {HEARTBEAT_BASE + n.node_id for n in co.cfg.nodes}
+    end = time.monotonic() + timeout
+    while want and time.monotonic() < end and (alive is None or alive()):
+        msg = gateway.bus.recv(0.05)
+        if msg is not None:
+            want.discard(msg.arbitration_id)
+    gateway.bring_up()
+
+
 # ---------------------------------------------------------------------------- results
 def result_dict(cfg: RunConfig, profile: Profile, gateway: GatewayNode, clock, wall: float, *,
                 processes: str) -> dict:
@@ -377,6 +406,7 @@ def run_multiprocess(cfg: RunConfig, profile: Profile, *, log_dir: Path | None =
                            stall_timeout=cfg.stall_timeout, peers_alive=peers_alive)
         t_wall = time.perf_counter()
         try:
+            bring_up_over_bus(gateway, cfg.stall_timeout, alive=peers_alive)      # a CANopen machine's devices
             if cfg.mode == "realtime":
                 _wait_for_peers(gateway, timeout=cfg.stall_timeout, alive=peers_alive)
             if before_gateway is not None:

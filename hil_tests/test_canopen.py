@@ -706,3 +706,29 @@ def test_exhil_faults_on_the_canopen_profile_writes_its_matrix(tmp_path):
     p = subprocess.run([sys.executable, "-m", "exhil.cli", "faults", "--profile", "canopen", "--only", "nothing"],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode != 0 and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_the_closed_loop_over_udp_multicast_with_the_nodes_in_their_own_processes():
+    """exhil run --profile canopen --bus udp_multicast:...: the plant (serving its devices through the
+    gateway's bring-up, then in lockstep) and the ECU as child processes, the gateway here; the same
+    numbers as the embedded run, to the last digit."""
+    group = f"udp_multicast:239.74.172.{os.getpid() % 200 + 20}:{43800 + os.getpid() % 100}"
+    out = _run_canopen(bus=group)
+    assert out["completed"], out.get("why")
+    assert out["processes"] == "multi" and out["bus"]["interface"] == "udp_multicast"
+    embedded = _run_canopen()
+    assert out["joints"] == embedded["joints"]
+    assert out["average"]["rmse_mm"] <= 2.0 and all(j["maxe_mm"] <= 10.0 for j in out["joints"].values())
+
+
+def test_gateway_preflight_on_a_canopen_profile_scans_the_nodes():
+    """exhil gateway --preflight on a CANopen profile runs the per-node scan (preflight_lines): with no
+    device on its bus, each node is named as not seen, and the gateway does not start."""
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "gateway", "--profile", "canopen", "--preflight"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and "Traceback" not in p.stdout + p.stderr
+    for name, node_id in (("boom_sensor", 0x11), ("bucket_valve", 0x23)):
+        assert any(line.startswith("FAIL") and f"{name} 0x{node_id:02X}" in line and "not seen" in line
+                   for line in p.stdout.splitlines()), p.stdout
+    assert "the gateway does not start" in p.stdout

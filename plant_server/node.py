@@ -292,6 +292,11 @@ class PlantNode(NodeRuntime):
         if self._ecu_every and self.ticks % self._ecu_every == 0:
             self._ecu_frames_checked = self._ecu_frames
 
+    @property
+    def gateway_seen(self) -> bool:
+        """The gateway has announced itself (a valid status frame)."""
+        return self._gateway_seen
+
     def peers_ready(self) -> bool:
         return self._gateway_seen and self._ecu_seen and (self._start_seen or not self.await_start)
 
