@@ -5,8 +5,8 @@ frames count at their rates), through the gateway node's own parts (exhil/run.py
 - read: every frame the gateway receives, handed over as its inbox does (exhil_lib/busio.py): positions on
   their compiled fast paths (gateway/inputs.py: E2E counter where it has one, the Supervisor's checks),
   every other frame decoded by the contract; on the CANopen profile the heartbeats, EMCY and valve status
-  words go to the device supervision (gateway/canopen_loop.py `on_frame`), which the tick then polls once
-  (`check`): the hooks the node will call;
+  words go to the device supervision (gateway/canopen_loop.py `on_frame`, from the node's inputs), which
+  the tick then polls once (`check`), as the node does;
 - write: the node's valve frames (gateway/outputs.py) on an embedded bus with one receiver (bench: one
   frame for the three spools; CANopen: one shared set-point RPDO and a SYNC; canopen-cyclic: three
   RPDOs), and the gateway status every 10 ms.
@@ -34,7 +34,6 @@ from dbc.codec import BusContract
 from exhil.run import RunConfig, build_gateway
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import load_profile
-from gateway.canopen_loop import CanopenGateway
 
 WINDOW = 20          # ticks: the 10 ms and 20 ms frames come at their rates within it
 
@@ -81,18 +80,13 @@ class _Gateway:
         self.node = build_gateway(self.bus, self.profile, RunConfig(profile=profile_name))
         self.contract = self.node.contract
         cfg = canopen_config(self.profile)
-        self.canopen = None if cfg is None else CanopenGateway(cfg, self.contract)
+        # the node's own CANopen part (gateway/canopen_loop.py): its inputs hand it the device frames, its
+        # outputs send the SYNC after the set points
+        self.canopen = self.node.canopen
         self.traffic = _Traffic(self.contract, cfg)
-        inbox, inputs = self.node.inbox, self.node.inputs
         if self.canopen is not None:
-            canopen = self.canopen
-
-            def on_frame(frame, msg, now):             # the node's hook: device frames to the supervision
-                if frame is None or not canopen.on_frame(frame, now):
-                    inputs.on_frame(frame, msg, now)
-            inbox.on_frame = on_frame
-            canopen.start(0.0)
-        self.handle = inbox._handle                    # what drain() does with each frame it takes
+            self.canopen.start(0.0)
+        self.handle = self.node.inbox._handle          # what drain() does with each frame it takes
         self.command = [0.1, 0.1, 0.1]
         self.k = 0
         self.block: list[list[can.Message]] = []
@@ -108,10 +102,7 @@ class _Gateway:
             handle(msg, t)
         if self.canopen is not None:
             self.canopen.check(t, node.supervisor)
-        node.outputs.valves(self.command)
-        if self.canopen is not None:
-            for msg in self.canopen.after_commands():
-                node.send(msg)
+        node.outputs.valves(self.command)              # (and the SYNC, on a profile that has one)
         if self.k % 10 == 0:
             node.outputs.status("ACTIVE", 0, 0, 1.0, 0, 20.0, 0)
         self.k += 1
@@ -157,6 +148,24 @@ def full_tick_us() -> float:
     gateway, *_ = run_embedded_lockstep(cfg, resolve_profile(cfg))
     n = gateway.stats.n
     return float(np.median(gateway.stats.compute[:n])) * 1e6
+
+
+def whole_tick_against_bench(profile_name: str, repeat: int = 3, progress=print) -> dict:
+    """The gateway's whole median tick (read, supervise, control, write: GatewayNode.step) in S1 lockstep
+    runs on the embedded bus, on the bench profile and on `profile_name`, in alternation (the machine's
+    drift hits both alike); the ratio of the medians over the repetitions is the issue's figure (<= 1.10)."""
+    import numpy as np
+    from exhil.run import resolve_profile, run_embedded_lockstep
+    ticks: dict[str, list[float]] = {"bench": [], profile_name: []}
+    for r in range(repeat):
+        for name in (("bench", profile_name) if r % 2 == 0 else (profile_name, "bench")):
+            cfg = RunConfig(scenario="s1", controller="fo-astsmc", profile=name)
+            gateway, *_ = run_embedded_lockstep(cfg, resolve_profile(cfg))
+            n = gateway.stats.n
+            ticks[name].append(float(np.median(gateway.stats.compute[:n])) * 1e6)
+            progress(f"  {name:<15} whole gateway tick p50 {ticks[name][-1]:6.1f} us")
+    med = {name: statistics.median(v) for name, v in ticks.items()}
+    return {"tick_p50_us": ticks, "median_us": med, "ratio": med[profile_name] / med["bench"], "repeat": repeat}
 
 
 def main(argv=None) -> int:

@@ -63,10 +63,8 @@ def canopen_cases() -> list[CanopenCase]:
 
 @dataclass
 class CanopenCaseResult:
-    name: str
-    code: str
-    at: str
-    detected: bool
+    case: CanopenCase
+    detected: bool                           # the gateway's fault, or the refusal's, is the expected one
     detected_as: str
     reason: str = ""
     detectable_tick: int | None = None
@@ -75,6 +73,10 @@ class CanopenCaseResult:
     refused: bool = False                    # bring-up cases: the loop did not start
     detail: str = ""
 
+    name = property(lambda self: self.case.name)
+    code = property(lambda self: self.case.expect)
+    at = property(lambda self: self.case.at)
+
     @property
     def ok(self) -> bool:
         if self.at == "bring-up":
@@ -82,7 +84,9 @@ class CanopenCaseResult:
         return (self.detected and self.neutral_periods is not None and self.neutral_periods <= NEUTRAL_WITHIN)
 
     def as_dict(self) -> dict:
-        return dataclasses.asdict(self) | {"ok": self.ok}
+        d = dataclasses.asdict(self)
+        case = d.pop("case")
+        return {"name": self.name, "code": self.code, "at": self.at, "node": case["node"], **d, "ok": self.ok}
 
 
 class _Tap:
@@ -134,11 +138,11 @@ def run_case(case: CanopenCase, profile: Profile) -> CanopenCaseResult:
             return _judge_refusal(case, exc, taps[0], contract)
         taps[0].take(state["tick"] + 1)                   # the exit's frames
         if case.at == "bring-up":
-            return CanopenCaseResult(case.name, case.expect, case.at, False, "none (the loop started)",
+            return CanopenCaseResult(case, False, "none (the loop started)",
                                      detail="the bring-up was not refused")
         sup = gateway.supervisor
         detected_as = sup.fault.name if sup.fault is not Fault.NONE else "none"
-        r = CanopenCaseResult(case.name, case.expect, case.at, sup.fault.name == case.expect, detected_as,
+        r = CanopenCaseResult(case, sup.fault.name == case.expect, detected_as,
                               reason=sup.fault_reason or "")
         det = _detectable(case, taps[0].frames, cfg, spec, period, inject_tick)
         r.detectable_tick = det
@@ -188,7 +192,7 @@ def _judge_refusal(case: CanopenCase, exc: BringUpRefused, tap: _Tap, contract) 
     started = [m for _, m in tap.frames if m.arbitration_id == NMT_ID and m.data[:1] == b"\x01"]
     loop_frames = [m for _, m in tap.frames if m.arbitration_id in rpdo_ids or m.arbitration_id == SYNC_ID]
     msg = str(exc)
-    r = CanopenCaseResult(case.name, case.expect, case.at, exc.fault.name == case.expect, exc.fault.name,
+    r = CanopenCaseResult(case, exc.fault.name == case.expect, exc.fault.name,
                           reason=msg, refused=not started and not loop_frames)
     if case.node not in msg:
         r.detected = False

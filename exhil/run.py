@@ -448,7 +448,9 @@ def _wait_for_peers(gateway: GatewayNode, timeout: float, alive=None) -> None:
     drop what queued up. Frames are read straight off the bus here, not through the gateway's inbox:
     its supervisor must not compare the first position of the run with one from seconds earlier."""
     contract, bus = gateway.contract, gateway.bus
-    need = {contract.message_for_role(r) for r in (*roles.POSITION, roles.ECU_MODE)}
+    # a CANopen machine's sensors are known to be there (the bring-up) and send only on the gateway's SYNC
+    waited = (roles.ECU_MODE,) if gateway.canopen is not None else (*roles.POSITION, roles.ECU_MODE)
+    need = {contract.message_for_role(r) for r in waited}
     seen: set[str] = set()
     end = time.monotonic() + timeout
     while time.monotonic() < end and not need <= seen:
