@@ -206,8 +206,9 @@ def run_matrix(profile: Profile, only=None, progress=print) -> list[CanopenCaseR
     cases = canopen_cases()
     if only:
         cases = [c for c in cases if any(o.lower() in c.name.lower() for o in only)]
-    # judged at a real machine's timeouts, as the bench matrix is
+    # judged at a real machine's timeouts, as the bench matrix is; on the embedded bus (the listener joins it)
     profile = dataclasses.replace(profile, timing=dataclasses.replace(MACHINE_TIMING, period=profile.timing.period))
+    profile = profile.with_bus(dataclasses.replace(profile.bus, interface="embedded"))
     results = []
     for n, case in enumerate(cases):
         progress(f"[{n + 1}/{len(cases)}] {case.name} ({'before the bring-up' if case.at == 'bring-up' else 'lockstep'}) ...")

@@ -732,3 +732,14 @@ def test_gateway_preflight_on_a_canopen_profile_scans_the_nodes():
         assert any(line.startswith("FAIL") and f"{name} 0x{node_id:02X}" in line and "not seen" in line
                    for line in p.stdout.splitlines()), p.stdout
     assert "the gateway does not start" in p.stdout
+
+
+def test_the_canopen_frame_path_costs_the_gateway_at_most_10_percent_more_than_the_bench():
+    """exhil bench --profile canopen's frame path (python -m exhil.bench_canopen): the gateway's read,
+    device supervision and writes (set points and SYNC) per tick on each profile's own traffic, measured
+    in alternating blocks, through the node's own parts; no fault latched on either."""
+    from exhil.bench_canopen import measure
+    out = measure(200, ("bench", "canopen"))
+    assert out["faults"] == {"bench": "NONE", "canopen": "NONE"}
+    assert out["unknown_frames"] == {"bench": 0, "canopen": 0}
+    assert out["ratio"]["canopen"] <= 1.10, out

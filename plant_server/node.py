@@ -430,6 +430,8 @@ class PlantNode(NodeRuntime):
             "trace": self.trace,
             "frames_out": self.frames_out, "send_errors": self.send_errors, "caught_up_periods": self.caught_up,
             "lost_time_s": self.lost_time,
+            # a CANopen machine: its emulated devices (the bench valve nodes above are not in its loop)
+            "canopen": self.canopen.devices.describe() if self.canopen is not None else None,
         }
 
     @property
