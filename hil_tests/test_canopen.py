@@ -743,3 +743,22 @@ def test_the_canopen_frame_path_costs_the_gateway_at_most_10_percent_more_than_t
     assert out["faults"] == {"bench": "NONE", "canopen": "NONE"}
     assert out["unknown_frames"] == {"bench": 0, "canopen": 0}
     assert out["ratio"]["canopen"] <= 1.10, out
+
+
+@pytest.mark.vcan
+def test_the_closed_loop_over_socketcan_vcan0_with_the_nodes_in_their_own_processes(tmp_path):
+    """exhil run --profile canopen --bus socketcan:vcan0 on a real kernel (inside user-mode-linux where
+    this one has no SocketCAN): the bring-up and the loop through the kernel's bus; the numbers of the
+    bus-free simulation, to the last digit."""
+    from exhil.run import RunConfig
+    from exhil.sim import simulate
+    path = tmp_path / "out.json"
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "run", "--profile", "canopen", "--bus", "socketcan:vcan0",
+                        "--json", str(path)], capture_output=True, text=True, timeout=1500)
+    assert p.returncode == 0, p.stdout + p.stderr
+    import json
+    r = json.loads(path.read_text())
+    assert r["bus"] == {"interface": "socketcan", "channel": "vcan0"} and r["processes"] == "multi"
+    sim = simulate(RunConfig(scenario="s1", controller="fo-astsmc", profile="canopen"))
+    assert r["joints"] == sim.metrics["joints"]
+    assert r["average"]["rmse_mm"] <= 2.0 and all(j["maxe_mm"] <= 10.0 for j in r["joints"].values())
