@@ -762,3 +762,14 @@ def test_the_closed_loop_over_socketcan_vcan0_with_the_nodes_in_their_own_proces
     sim = simulate(RunConfig(scenario="s1", controller="fo-astsmc", profile="canopen"))
     assert r["joints"] == sim.metrics["joints"]
     assert r["average"]["rmse_mm"] <= 2.0 and all(j["maxe_mm"] <= 10.0 for j in r["joints"].values())
+
+
+def test_a_gateway_whose_devices_do_not_answer_refuses_to_start_on_one_line():
+    """exhil gateway --profile canopen with no device on its bus: the bring-up refuses with its fault
+    code and the first node it could not find, on one line, no traceback, and the loop never starts."""
+    group = f"udp_multicast:239.74.176.{os.getpid() % 200 + 20}:{46300 + os.getpid() % 100}"
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "gateway", "--profile", "canopen", "--bus", group,
+                        "--stall-timeout", "0.5"], capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0 and "Traceback" not in p.stdout + p.stderr
+    lines = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.strip()]
+    assert len(lines) == 1 and "[CANOPEN_NODE_MISSING]" in lines[0] and "boom_sensor (node 0x11)" in lines[0], lines
