@@ -164,6 +164,10 @@ def close_gateway_log(gateway: GatewayNode) -> None:
 def build_plant(bus, profile: Profile, scenario_name: str, *, faults=None, sim_clock: bool = False,
                 telemetry=None, await_start: bool = False) -> PlantNode:
     """faults: a PlantFaults, or fault spec strings (plant_server/faults.py)."""
+    if faults and canopen_config(profile) is not None:
+        raise BadValue(f"--fault injects into the bench's sensor and valve nodes, which the CANopen machine of "
+                       f"profile {profile.name} does not have: its device faults are `exhil faults --profile "
+                       f"{profile.name}`'s")
     machine = load_machine(profile.machine)
     if faults is not None and not hasattr(faults, "on_sensor_values"):
         from plant_server.faults import PlantFaults

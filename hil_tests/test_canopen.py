@@ -773,3 +773,13 @@ def test_a_gateway_whose_devices_do_not_answer_refuses_to_start_on_one_line():
     assert p.returncode != 0 and "Traceback" not in p.stdout + p.stderr
     lines = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.strip()]
     assert len(lines) == 1 and "[CANOPEN_NODE_MISSING]" in lines[0] and "boom_sensor (node 0x11)" in lines[0], lines
+
+
+def test_bench_fault_injection_on_a_canopen_profile_is_refused_on_one_line(profile):
+    """exhil plant --fault on a CANopen profile: the bench's sensor and valve nodes it injects into are not
+    in that plant's loop, so it refuses (one line, pointing at the CANopen fault cases) instead of ignoring it."""
+    from exhil.run import build_plant
+    from exhil_lib.errors import BadValue
+    with pytest.raises(BadValue) as e:
+        build_plant(None, profile, "s1", faults=["frozen:arm@1.0"])
+    assert "\n" not in str(e.value) and "exhil faults --profile canopen" in str(e.value)
