@@ -25,6 +25,7 @@ import numpy as np
 
 from dbc.codec import BusContract
 from ecu_sim.node import EcuNode
+from dbc.canopen_map import HEARTBEAT_BASE, canopen_config, device_reads
 from exhil_lib.busio import IN_PROCESS, open_bus
 from exhil_lib.errors import BadValue
 from exhil_lib.clock import LockstepClock, LockstepStalled, RealTimeClock
@@ -165,6 +166,10 @@ def close_gateway_log(gateway: GatewayNode) -> None:
 def build_plant(bus, profile: Profile, scenario_name: str, *, faults=None, sim_clock: bool = False,
                 telemetry=None, await_start: bool = False) -> PlantNode:
     """faults: a PlantFaults, or fault spec strings (plant_server/faults.py)."""
+    if faults and canopen_config(profile) is not None:
+        raise BadValue(f"--fault injects into the bench's sensor and valve nodes, which the CANopen machine of "
+                       f"profile {profile.name} does not have: its device faults are `exhil faults --profile "
+                       f"{profile.name}`'s")
     machine = load_machine(profile.machine)
     if faults is not None and not hasattr(faults, "on_sensor_values"):
         from plant_server.faults import PlantFaults
@@ -202,11 +207,61 @@ def make_clock(node, mode: str, *, capacity_s: float = 0.0, stall_timeout: float
 
 def open_node_bus(profile: Profile, roles, contract: BusContract | None = None):
     """A node's bus, filtered to the frames it reads; roles None: unfiltered (the gateway watches
-    the whole bus, so that a flood of unknown frames is seen, not silently dropped by a filter)."""
+    the whole bus, so that a flood of unknown frames is seen, not silently dropped by a filter). The
+    plant of a CANopen machine also reads what its devices do: NMT, SYNC, the set points, SDO requests."""
     if roles is None:
         return open_bus(profile.bus)
     contract = contract or BusContract.from_profile(profile)
-    return open_bus(profile.bus, can_filters=node_filters(contract, roles))
+    filters = node_filters(contract, roles)
+    cfg = canopen_config(profile) if roles is PLANT_READS else None
+    if cfg is not None:
+        known = {f["can_id"] for f in filters if not f["extended"]}
+        filters += [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in device_reads(cfg) if i not in known]
+    return open_bus(profile.bus, can_filters=filters)
+
+
+def bring_up_devices(plant: PlantNode, gateway: GatewayNode) -> None:
+    """One process, a CANopen machine: the gateway's bring-up (its NMT master over SDO, in wall time) with
+    the plant's devices answering on a thread meanwhile; then the devices go on on the run's clock."""
+    if gateway.canopen is None or plant.canopen is None or not gateway.transmit:
+        return
+    devices = plant.canopen.devices
+    devices.start_thread(plant.bus, lambda: (plant.state.positions, plant.state.spools))
+    try:
+        gateway.bring_up()
+    finally:
+        devices.stop_thread()
+        plant.inbox.discard_pending()
+        devices.set_clock(0.0)
+
+
+def serve_devices_for_bring_up(plant: PlantNode, stop=None) -> None:
+    """A plant process of a CANopen machine, before its loop: its devices answer the gateway's bring-up
+    (NMT, SDO) on this thread in wall time, until the gateway announces itself (its first status frame
+    follows its bring-up); every other frame goes to the plant's inbox meanwhile. Then the devices go on
+    on the node's clock, without a jump in their own time."""
+    if plant.canopen is None:
+        return
+    devices, handle = plant.canopen.devices, plant.inbox._handle
+    devices.serve(plant.bus, lambda: (plant.state.positions, plant.state.spools),
+                  until=lambda: plant.gateway_seen or (stop is not None and stop()), other=lambda msg: handle(msg, 0.0))
+    devices.set_clock(0.0)
+
+
+def bring_up_over_bus(gateway: GatewayNode, timeout: float, alive=None) -> None:
+    """A gateway process of a CANopen machine: wait (up to `timeout`) until every node's heartbeat is on
+    the bus (a plant process still starting up is not yet a missing node), then bring them up. A node still
+    unheard is then the bring-up's to find, or to refuse (CANOPEN_NODE_MISSING, naming it)."""
+    co = gateway.canopen
+    if co is None or not gateway.transmit:
+        return
+    want = {HEARTBEAT_BASE + n.node_id for n in co.cfg.nodes}
+    end = time.monotonic() + timeout
+    while want and time.monotonic() < end and (alive is None or alive()):
+        msg = gateway.bus.recv(0.05)
+        if msg is not None:
+            want.discard(msg.arbitration_id)
+    gateway.bring_up()
 
 
 # ---------------------------------------------------------------------------- results
@@ -247,10 +302,12 @@ def _embedded_channel(profile: Profile) -> Profile:
 
 
 def run_embedded_lockstep(cfg: RunConfig, profile: Profile, *, telemetry=None, plant_faults=None,
-                          on_tick=None, max_time: float | None = None):
-    """The three nodes in one process on python-can's virtual bus, in simulated time: deterministic."""
+                          on_tick=None, max_time: float | None = None, on_start=None):
+    """The three nodes in one process on python-can's virtual bus, in simulated time: deterministic.
+    on_start(plant, ecu, gateway): called once the nodes are built, before any bring-up or handshake."""
     return _run_embedded(cfg, profile, lambda period, n: LockstepClock(period, lambda timeout: True),
-                         telemetry=telemetry, plant_faults=plant_faults, on_tick=on_tick, max_time=max_time)
+                         telemetry=telemetry, plant_faults=plant_faults, on_tick=on_tick, max_time=max_time,
+                         on_start=on_start)
 
 
 def run_embedded_realtime(cfg: RunConfig, profile: Profile, *, telemetry=None, plant_faults=None,
@@ -261,7 +318,8 @@ def run_embedded_realtime(cfg: RunConfig, profile: Profile, *, telemetry=None, p
                          telemetry=telemetry, plant_faults=plant_faults, on_tick=on_tick, max_time=max_time)
 
 
-def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_faults, on_tick, max_time):
+def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_faults, on_tick, max_time,
+                  on_start=None):
     profile = _embedded_channel(profile)
     contract = BusContract.from_profile(profile)
     buses = [open_node_bus(profile, r, contract) for r in (PLANT_READS, ECU_READS, GATEWAY_READS)]
@@ -273,6 +331,9 @@ def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_fa
         clock = make(profile.timing.period, int(limit / profile.timing.period) + 10)
         for node in (plant, ecu, gateway):
             node.use_clock(clock)
+        if on_start is not None:
+            on_start(plant, ecu, gateway)
+        bring_up_devices(plant, gateway)
         gateway.start()
         ecu.start()
         # the start handshake, before time begins: the gateway hears the ECU (and takes its cycle
@@ -351,6 +412,7 @@ def run_multiprocess(cfg: RunConfig, profile: Profile, *, log_dir: Path | None =
                            stall_timeout=cfg.stall_timeout, peers_alive=peers_alive)
         t_wall = time.perf_counter()
         try:
+            bring_up_over_bus(gateway, cfg.stall_timeout, alive=peers_alive)      # a CANopen machine's devices
             if cfg.mode == "realtime":
                 _wait_for_peers(gateway, timeout=cfg.stall_timeout, alive=peers_alive)
             if before_gateway is not None:
@@ -392,7 +454,9 @@ def _wait_for_peers(gateway: GatewayNode, timeout: float, alive=None) -> None:
     drop what queued up. Frames are read straight off the bus here, not through the gateway's inbox:
     its supervisor must not compare the first position of the run with one from seconds earlier."""
     contract, bus = gateway.contract, gateway.bus
-    need = {contract.message_for_role(r) for r in (*roles.POSITION, roles.ECU_MODE)}
+    # a CANopen machine's sensors are known to be there (the bring-up) and send only on the gateway's SYNC
+    waited = (roles.ECU_MODE,) if gateway.canopen is not None else (*roles.POSITION, roles.ECU_MODE)
+    need = {contract.message_for_role(r) for r in waited}
     seen: set[str] = set()
     end = time.monotonic() + timeout
     while time.monotonic() < end and not need <= seen:

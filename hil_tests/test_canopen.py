@@ -566,3 +566,220 @@ def test_the_device_runner_refuses_a_malformed_injection():
     assert inject_arg("arm_valve:wrong_identity:product=0x409") == ("arm_valve", "wrong_identity", {"product": 0x409})
     with pytest.raises(BadValue, match="NODE:ACTION"):
         inject_arg("nonsense")
+
+
+# ------------------------------------------------------------------------------------------- the closed loop
+def _run_canopen(profile_name="canopen", **kw):
+    from exhil.run import RunConfig, run
+    return run(RunConfig(scenario="s1", controller="fo-astsmc", profile=profile_name, **kw))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["canopen", "canopen-cyclic"])
+def test_the_closed_loop_runs_s1_over_the_canopen_devices_in_lockstep(name):
+    """exhil run --profile canopen: the gateway brings the emulated devices up (NMT, SDO, the valves'
+    device state machine) on the embedded bus, then S1 runs with FO-ASTSMC through the PDOs (and SYNC)."""
+    out = _run_canopen(name)
+    assert out["completed"], out.get("why")
+    assert out["bus"]["interface"] == "embedded" and out["processes"] == "single"
+    assert out["average"]["rmse_mm"] <= 2.0
+    assert all(j["maxe_mm"] <= 10.0 for j in out["joints"].values()), out["joints"]
+    assert out["loop"]["ticks"] > 22000
+    # the bus-free simulation (exhil/sim.py) gives the same numbers to the last digit: the same one-period
+    # delay through the SYNC-triggered TPDOs and the synchronous RPDO as through the bench's frames, the
+    # same quantisation (6005h:01 steps, 1/6311h:01 set points), and no position at tick 0 under SYNC
+    from exhil.run import RunConfig
+    from exhil.sim import simulate
+    sim = simulate(RunConfig(scenario="s1", controller="fo-astsmc", profile=name))
+    assert sim.fault is None
+    assert sim.metrics["joints"] == out["joints"] and sim.metrics["average"] == out["average"]
+
+
+def test_the_plant_reads_what_its_canopen_devices_read(profile, cfg):
+    """The plant's receive filter on a CANopen profile passes NMT, SYNC, the set-point RPDO and every
+    node's SDO requests besides its own frames, and nothing the gateway alone reads."""
+    from dataclasses import replace
+    from exhil.run import PLANT_READS, open_node_bus
+    prof = profile.with_bus(replace(profile.bus, interface="embedded", channel=_channel()))
+    bus = open_node_bus(prof, PLANT_READS)
+    peer = can.Bus(interface="embedded", channel=prof.bus.channel)
+    try:
+        ids = [0x000, 0x080, 0x210, 0x611, 0x623, 0x010, 0x180]
+        for i in ids + [0x191, 0x711, 0x591, 0x0A1]:
+            peer.send(can.Message(arbitration_id=i, data=b"\0\0", is_extended_id=False))
+        got = []
+        while (m := bus.recv(0)) is not None:
+            got.append(m.arbitration_id)
+        assert got == ids
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+
+
+@pytest.mark.slow
+def test_on_exit_the_set_points_go_neutral_then_the_nodes_pre_operational(tmp_path):
+    """The gateway's last frames of a run (its frame log): neutral set points and SYNC, then NMT
+    enter-pre-operational to every node; no set point but neutral after the first neutral one."""
+    log_path = tmp_path / "run.log"
+    out = _run_canopen(log=[str(log_path)])
+    assert out["completed"]
+    sent = []
+    for line in log_path.read_text().splitlines():
+        ts, channel, frame, direction = line.split()
+        if direction == "T":
+            cob, _, data = frame.partition("#")
+            sent.append((int(cob, 16), bytes.fromhex(data)))
+    nmt = [k for k, (cob, _) in enumerate(sent) if cob == 0x000]
+    cfg = canopen_config(load_profile("canopen"))
+    assert len(nmt) == len(cfg.nodes) and nmt == list(range(len(sent) - len(nmt), len(sent)))
+    assert sorted(data[1] for cob, data in sent[nmt[0]:]) == sorted(n.node_id for n in cfg.nodes)
+    assert all(data[0] == 0x80 for cob, data in sent[nmt[0]:])            # CiA 301: enter pre-operational
+    before = sent[:nmt[0]]
+    assert before[-2:] == [(0x210, bytes(6)), (0x080, b"")]                  # neutral set points, then SYNC
+    driving = [k for k, (cob, data) in enumerate(before) if cob == 0x210 and data != bytes(6)]
+    assert all(data == bytes(6) for cob, data in before[driving[-1] + 1:] if cob == 0x210)
+
+
+def test_a_listen_only_gateway_brings_up_nothing_and_configures_nothing(profile, cfg):
+    """exhil gateway --listen-only on a CANopen profile: its bring-up sends nothing (no NMT, no SDO),
+    and its finish neither; the devices stay pre-operational."""
+    from dataclasses import replace
+    from exhil.run import RunConfig, build_gateway
+    channel = _channel()
+    prof = profile.with_bus(replace(profile.bus, interface="embedded", channel=channel))
+    devices_bus = can.Bus(interface="embedded", channel=channel)
+    tap = can.Bus(interface="embedded", channel=channel)
+    gw_bus = can.Bus(interface="embedded", channel=channel)
+    devices = CanopenDevices(cfg)
+    devices.start_thread(devices_bus, lambda: (POSITIONS, [0.0, 0.0, 0.0]))
+    try:
+        for mode in ("listen-only", "dry-run"):
+            gateway = build_gateway(gw_bus, prof, RunConfig(profile="canopen", gateway_mode=mode))
+            assert gateway.canopen is not None
+            gateway.bring_up()
+            gateway.finish()
+        time.sleep(0.05)
+        sent = []
+        while (m := tap.recv(0)) is not None:
+            sent.append(m.arbitration_id)
+        assert not [i for i in sent if i in (0x000, 0x080, 0x210) or 0x600 <= i < 0x680]    # NMT, SYNC, RPDO, SDO
+        assert all(d.nmt_state == 0x7F for d in devices.devices.values())
+    finally:
+        devices.stop_thread()
+        for b in (devices_bus, tap, gw_bus):
+            b.shutdown()
+
+
+# ------------------------------------------------------------------------------------------- the fault matrix
+def test_the_fault_matrix_has_the_canopen_cases(profile):
+    """exhil faults --profile canopen: each device fault detected with its own code, the set points on the
+    bus neutral within 2 periods of the frame (or the silence) that shows it, and the emulated valves'
+    spools one period later; a fault at bring-up refuses to start the loop, on one line naming the node."""
+    from exhil import faults_canopen
+    results = faults_canopen.run_matrix(profile, progress=lambda *a: None)
+    by_code = {r.code: r for r in results}
+    assert set(by_code) == {"CANOPEN_HEARTBEAT_LOST", "CANOPEN_EMCY", "CANOPEN_NMT_STATE", "CANOPEN_VALVE_NOT_ACTIVE",
+                            "CANOPEN_SDO_ABORT", "CANOPEN_IDENTITY", "CANOPEN_NODE_MISSING"}
+    for r in results:
+        assert r.ok and r.detected and r.detected_as == r.code, r
+        assert not r.detail, r.detail
+        if r.at == "loop":
+            assert r.neutral_periods <= 2 and r.valves_neutral_periods <= r.neutral_periods + 1
+        else:
+            assert r.refused and "\n" not in r.reason and f"[{r.code}]" in r.reason
+    assert by_code["CANOPEN_EMCY"].reason.startswith("arm_valve (node 0x22): EMCY 2310h (current)")
+    assert "1800h:02" in by_code["CANOPEN_SDO_ABORT"].reason
+    hb = by_code["CANOPEN_HEARTBEAT_LOST"]
+    # the heartbeat is found lost one consumer time (30 ms) after the last one, not at the injection
+    assert hb.detectable_tick - int(faults_canopen.INJECT_AT / profile.timing.period) > 20
+
+
+def test_exhil_faults_on_the_canopen_profile_writes_its_matrix(tmp_path):
+    out = tmp_path / "faults.json"
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "faults", "--profile", "canopen", "--only", "EMCY",
+                        "--only", "identity", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    import json
+    rows = json.loads(out.read_text())["faults"]
+    assert [(r["code"], r["ok"]) for r in rows] == [("CANOPEN_EMCY", True), ("CANOPEN_IDENTITY", True)]
+    assert "| EMCY from a valve" in p.stdout and "loop refused to start" in p.stdout
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "faults", "--profile", "canopen", "--only", "nothing"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode != 0 and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_the_closed_loop_over_udp_multicast_with_the_nodes_in_their_own_processes():
+    """exhil run --profile canopen --bus udp_multicast:...: the plant (serving its devices through the
+    gateway's bring-up, then in lockstep) and the ECU as child processes, the gateway here; the same
+    numbers as the embedded run, to the last digit."""
+    group = f"udp_multicast:239.74.172.{os.getpid() % 200 + 20}:{43800 + os.getpid() % 100}"
+    out = _run_canopen(bus=group)
+    assert out["completed"], out.get("why")
+    assert out["processes"] == "multi" and out["bus"]["interface"] == "udp_multicast"
+    embedded = _run_canopen()
+    assert out["joints"] == embedded["joints"]
+    assert out["average"]["rmse_mm"] <= 2.0 and all(j["maxe_mm"] <= 10.0 for j in out["joints"].values())
+
+
+def test_gateway_preflight_on_a_canopen_profile_scans_the_nodes():
+    """exhil gateway --preflight on a CANopen profile runs the per-node scan (preflight_lines): with no
+    device on its bus, each node is named as not seen, and the gateway does not start."""
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "gateway", "--profile", "canopen", "--preflight"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and "Traceback" not in p.stdout + p.stderr
+    for name, node_id in (("boom_sensor", 0x11), ("bucket_valve", 0x23)):
+        assert any(line.startswith("FAIL") and f"{name} 0x{node_id:02X}" in line and "not seen" in line
+                   for line in p.stdout.splitlines()), p.stdout
+    assert "the gateway does not start" in p.stdout
+
+
+def test_the_canopen_frame_path_costs_the_gateway_at_most_10_percent_more_than_the_bench():
+    """exhil bench --profile canopen's frame path (python -m exhil.bench_canopen): the gateway's read,
+    device supervision and writes (set points and SYNC) per tick on each profile's own traffic, measured
+    in alternating blocks, through the node's own parts; no fault latched on either."""
+    from exhil.bench_canopen import measure
+    out = measure(200, ("bench", "canopen"))
+    assert out["faults"] == {"bench": "NONE", "canopen": "NONE"}
+    assert out["unknown_frames"] == {"bench": 0, "canopen": 0}
+    assert out["ratio"]["canopen"] <= 1.10, out
+
+
+@pytest.mark.vcan
+def test_the_closed_loop_over_socketcan_vcan0_with_the_nodes_in_their_own_processes(tmp_path):
+    """exhil run --profile canopen --bus socketcan:vcan0 on a real kernel (inside user-mode-linux where
+    this one has no SocketCAN): the bring-up and the loop through the kernel's bus; the numbers of the
+    bus-free simulation, to the last digit."""
+    from exhil.run import RunConfig
+    from exhil.sim import simulate
+    path = tmp_path / "out.json"
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "run", "--profile", "canopen", "--bus", "socketcan:vcan0",
+                        "--json", str(path)], capture_output=True, text=True, timeout=1500)
+    assert p.returncode == 0, p.stdout + p.stderr
+    import json
+    r = json.loads(path.read_text())
+    assert r["bus"] == {"interface": "socketcan", "channel": "vcan0"} and r["processes"] == "multi"
+    sim = simulate(RunConfig(scenario="s1", controller="fo-astsmc", profile="canopen"))
+    assert r["joints"] == sim.metrics["joints"]
+    assert r["average"]["rmse_mm"] <= 2.0 and all(j["maxe_mm"] <= 10.0 for j in r["joints"].values())
+
+
+def test_a_gateway_whose_devices_do_not_answer_refuses_to_start_on_one_line():
+    """exhil gateway --profile canopen with no device on its bus: the bring-up refuses with its fault
+    code and the first node it could not find, on one line, no traceback, and the loop never starts."""
+    group = f"udp_multicast:239.74.176.{os.getpid() % 200 + 20}:{46300 + os.getpid() % 100}"
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "gateway", "--profile", "canopen", "--bus", group,
+                        "--stall-timeout", "0.5"], capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0 and "Traceback" not in p.stdout + p.stderr
+    lines = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.strip()]
+    assert len(lines) == 1 and "[CANOPEN_NODE_MISSING]" in lines[0] and "boom_sensor (node 0x11)" in lines[0], lines
+
+
+def test_bench_fault_injection_on_a_canopen_profile_is_refused_on_one_line(profile):
+    """exhil plant --fault on a CANopen profile: the bench's sensor and valve nodes it injects into are not
+    in that plant's loop, so it refuses (one line, pointing at the CANopen fault cases) instead of ignoring it."""
+    from exhil.run import build_plant
+    from exhil_lib.errors import BadValue
+    with pytest.raises(BadValue) as e:
+        build_plant(None, profile, "s1", faults=["frozen:arm@1.0"])
+    assert "\n" not in str(e.value) and "exhil faults --profile canopen" in str(e.value)
