@@ -218,16 +218,23 @@ def main(args) -> int:
 
     # on a CANopen profile: its gateway tick against the bench profile's (the issue's budget: +10 %)
     if "canopen" in profile.extra:
-        from exhil.bench_canopen import measure, whole_tick_against_bench
+        from exhil.bench_canopen import gateway_alone_against_bench, measure, whole_tick_against_bench
         print(f"the gateway's tick, {profile.name} against bench (S1, lockstep, alternating) ...", flush=True)
         co = whole_tick_against_bench(args.profile, repeat)
         frame_path = measure(300, ("bench", args.profile))
         co["frame_path_us"] = frame_path["frame_path_us"]
         co["frame_path_ratio"] = frame_path["ratio"][args.profile]
-        out["canopen_tick"] = co
         print(f"  median whole tick: bench {co['median_us']['bench']:.1f} us, {profile.name} "
-              f"{co['median_us'][args.profile]:.1f} us: x{co['ratio']:.3f} (budget x1.10); the frame path alone "
-              f"(read + device supervision + set points and SYNC): x{co['frame_path_ratio']:.2f}", flush=True)
+              f"{co['median_us'][args.profile]:.1f} us: x{co['ratio']:.3f} with the emulated devices in the "
+              f"same process; the frame path alone (read + device supervision + set points and SYNC): "
+              f"x{co['frame_path_ratio']:.2f}", flush=True)
+        print(f"the gateway's tick alone, {profile.name} against bench (S1 logged, replayed in pairs) ...", flush=True)
+        alone = gateway_alone_against_bench(args.profile, 3 * repeat)
+        co["gateway_alone"] = alone
+        out["canopen_tick"] = co
+        print(f"  the gateway alone: x{alone['ratio']:.3f} (budget x1.10; median of {alone['pairs']} pairs; "
+              f"medians {alone['median_us']['bench']:.1f} / {alone['median_us'][args.profile]:.1f} us, minima "
+              f"{alone['min_us']['bench']:.1f} / {alone['min_us'][args.profile]:.1f} us)", flush=True)
         # real time needs the devices' RPDO deadline (3 ms) to hold through this machine's stalls: not yet
         print("real time: not measured on a CANopen profile (the valves' 3 ms RPDO deadline trips on this "
               "machine's stalls; docs/hardware.md section 1b)", flush=True)

@@ -168,6 +168,41 @@ def whole_tick_against_bench(profile_name: str, repeat: int = 3, progress=print)
     return {"tick_p50_us": ticks, "median_us": med, "ratio": med[profile_name] / med["bench"], "repeat": repeat}
 
 
+def gateway_alone_against_bench(profile_name: str, pairs: int = 9, progress=print) -> dict:
+    """The gateway's tick with no peer in its process: S1 logged once on each profile (lockstep, embedded
+    bus), then replayed (exhil/replay.py: each tick's frames handed to a fresh gateway, then its step)
+    alternately, bench then `profile_name`, `pairs` times. In the one-process lockstep run the emulated
+    CANopen devices (pure Python, between the gateway's ticks) also slow the gateway's own code down,
+    the controller's update as much as the CANopen parts; here only the gateway runs. This VM switches
+    between a fast and a slow mode for seconds at a time, so the figure is the median of the pairs'
+    ratios (a pair runs within seconds), with the medians and minima beside it."""
+    import tempfile
+    from pathlib import Path
+
+    from exhil.replay import replay
+    from exhil.run import resolve_profile, run_embedded_lockstep
+    with tempfile.TemporaryDirectory() as tmp:
+        logs = {}
+        for name in ("bench", profile_name):
+            logs[name] = str(Path(tmp) / f"{name}.log")
+            cfg = RunConfig(scenario="s1", controller="fo-astsmc", profile=name, log=[logs[name]])
+            run_embedded_lockstep(cfg, resolve_profile(cfg))
+        ticks: dict[str, list[float]] = {"bench": [], profile_name: []}
+        ratios = []
+        for _ in range(pairs):
+            for name in ("bench", profile_name):
+                r = replay(logs[name])
+                if not r.identical:
+                    raise RuntimeError(f"the replay of {name} differs from its run: {r.mismatches[0]}")
+                ticks[name].append(r.tick_p50_us)
+            ratios.append(ticks[profile_name][-1] / ticks["bench"][-1])
+            progress(f"  bench {ticks['bench'][-1]:6.1f} us, {profile_name} {ticks[profile_name][-1]:6.1f} us: "
+                     f"x{ratios[-1]:.3f}")
+    return {"tick_p50_us": ticks, "median_us": {k: statistics.median(v) for k, v in ticks.items()},
+            "min_us": {k: min(v) for k, v in ticks.items()}, "pair_ratios": ratios,
+            "ratio": statistics.median(ratios), "pairs": pairs}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m exhil.bench_canopen", description=__doc__.split("\n\n")[0])
     ap.add_argument("--blocks", type=int, default=300, help="blocks of 20 ticks per profile")

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import statistics
+import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +29,7 @@ class ReplayResult:
     frames_compared: int
     mismatches: list[dict]
     first_mismatch_tick: int | None
+    tick_p50_us: float | None = None    # a tick's median cost here: handling its frames + GatewayNode.step
 
     @property
     def identical(self) -> bool:
@@ -79,9 +82,11 @@ def replay(path, *, limit_ticks: int | None = None) -> ReplayResult:
         # status and a neutral valve frame, sent on the way out, not by a tick)
         logged = meta.get("ticks")
         limit = min(x for x in (limit_ticks, logged) if x is not None) if (limit_ticks, logged) != (None, None) else None
+        tick_s, clock = [], time.perf_counter
         for rx, tx in _runs(frames):
             if limit is not None and ticks >= limit:
                 break
+            t_rx = clock()
             for msg in rx:
                 gw.inbox._handle(msg, node_time(msg))
             if not tx:
@@ -91,6 +96,7 @@ def replay(path, *, limit_ticks: int | None = None) -> ReplayResult:
                 if gw._tick in overruns:
                     gw.overruns = overruns[gw._tick]
                 gw.step(node_time(tx[0]))
+                tick_s.append(clock() - t_rx)                  # the gateway alone: no peer in this process
                 ticks += 1
             else:                                              # announcements before the first tick
                 for _ in tx:
@@ -110,7 +116,8 @@ def replay(path, *, limit_ticks: int | None = None) -> ReplayResult:
             if len(tx) != len(produced):
                 mismatches.append({"tick": ticks, "logged_frames": len(tx), "replayed_frames": len(produced)})
         first = mismatches[0]["tick"] if mismatches else None
-        return ReplayResult(ticks, compared, mismatches[:50], first)
+        return ReplayResult(ticks, compared, mismatches[:50], first,
+                            statistics.median(tick_s) * 1e6 if tick_s else None)
     finally:
         bus.shutdown()
 
