@@ -45,6 +45,9 @@ def emcy_text(code: int) -> str:
     return EMCY_CLASSES.get(code >> 12, "unknown class")
 
 
+_NO_FAULTS: list = []        # what poll returns on a tick without a fault, shared
+
+
 @dataclass(frozen=True)
 class DeviceFault:
     fault: Fault
@@ -151,6 +154,8 @@ class DeviceSupervision:
                     node.lost = True
                     self._fault(Fault.CANOPEN_HEARTBEAT_LOST, node,
                                 f"no heartbeat for {age * 1000:.1f} ms (consumer time {self.consumer_time * 1000:.0f} ms)", now)
+        if not self._pending:
+            return _NO_FAULTS             # a quiet tick allocates nothing (read it, never append to it)
         out, self._pending = self._pending, []
         return out
 
