@@ -79,6 +79,7 @@ def _state_machine(launcher, work: Path, log: list):
 
 
 @pytest.mark.slow
+@pytest.mark.beside_vcan         # hil_tests/run runs it while the vcan session runs
 def test_random_sequences_keep_every_invariant(launcher, tmp_path):
     lengths: list[int] = []
     explore = os.environ.get("EXHIL_LIFECYCLE_EXPLORE") == "1"
@@ -97,6 +98,7 @@ def test_random_sequences_keep_every_invariant(launcher, tmp_path):
 # valve frames late by a real-time loop that read the bus in a second thread; a RESET in AUTO mid-cycle),
 # kept as regressions: exhil.lifecycle.LIFECYCLE_CASES.
 @pytest.mark.slow
+@pytest.mark.beside_vcan
 @pytest.mark.parametrize("case", LIFECYCLE_CASES, ids=lambda c: c.name)
 def test_named_sequences(launcher, tmp_path, case):
     bench = Bench(launcher, tmp_path, _bus())
