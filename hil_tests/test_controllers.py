@@ -254,3 +254,53 @@ def test_closed_loop_on_a_toy_double_integrator_rejects_a_constant_disturbance()
     assert np.max(np.abs(es)) < 2e-3
     assert np.mean(us[-2000:], axis=0) == pytest.approx([dist / b] * 3, rel=0.1)
     assert np.mean(ctrl.integral) == pytest.approx(dist / b, rel=0.2)
+
+
+# ---------------------------------------------------------------- FO-ASTSMC compiled = the law in Python
+def _fo_astsmc_in_python(g: dict, errors: np.ndarray, e0: np.ndarray) -> np.ndarray:
+    """The law as plain Python floats (the loop the compiled step replaced), for equality to the bit."""
+    from gateway.controllers.fo_astsmc import DEFAULTS
+    p = per_joint(g, DEFAULTS)
+    diff = HosmDifferentiator(p["hosm_alpha0"], p["hosm_alpha1"], p["hosm_alpha2"], p["hosm_lipschitz"], T)
+    frac = FractionalDerivative(p["alpha"], int(p["memory"][0]), T)
+    diff.reset(e0)
+    frac.reset(e0, prefill=True)
+    f = lambda key: [float(v) for v in p[key]]  # noqa: E731
+    k, integral, out = f("k_min"), [0.0] * 3, []
+    for e in errors:
+        e = e.tolist()
+        diff.update(e)
+        d = frac.update(e).tolist()
+        u = [0.0] * 3
+        for i in range(3):
+            s = diff.z2[i] + f("lambda1")[i] * diff.z1[i] + f("lambda0")[i] * d[i]
+            a, h = abs(s), f("h")[i]
+            ki = k[i] + (T * f("gamma")[i] * a if a > h else T * f("gamma")[i] * h) \
+                - T * f("sigma")[i] * (k[i] - f("k_min")[i])
+            k[i] = min(max(ki, f("k_min")[i]), f("k_max")[i])
+            if a > h or not p["linear_boundary_layer"][i]:
+                root, sg = (math.sqrt(a) if s >= 0.0 else -math.sqrt(a)), (s > 0.0) - (s < 0.0)
+            else:
+                root, sg = s * (1.0 / math.sqrt(h)), s * (1.0 / h)
+            u[i] = k[i] * root + integral[i]
+            ui, lim = integral[i] + T * f("k_int")[i] * sg, f("integral_limit")[i]
+            integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
+        out.append(u)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("extra", [{}, {"linear_boundary_layer": 1, "h": 0.5}, {"k_int": 40.0, "integral_limit": 0.3}],
+                         ids=["paper", "linear boundary layer", "integral clamped"])
+def test_the_compiled_fo_astsmc_step_equals_the_law_in_python_to_the_bit(extra):
+    """The compiled step must give the very floats the Python loop gives: every lockstep figure rests
+    on it. Errors from a smooth motion with a burst of noise, so that every branch is taken."""
+    rng = np.random.default_rng(7)
+    t = np.arange(3000) * T
+    errors = np.stack([2e-3 * np.sin(2 * np.pi * (0.7 + j) * t) for j in range(3)], axis=1)
+    errors[1000:1200] += rng.normal(0.0, 5e-3, (200, 3))
+    g = gains(**extra)
+    ctrl = make_controller("fo-astsmc", g, T)
+    ctrl.reset(errors[0])
+    compiled = np.array([ctrl.update(e).copy() for e in errors])
+    reference = _fo_astsmc_in_python(g, errors, errors[0])
+    assert np.array_equal(compiled, reference)

@@ -31,6 +31,12 @@ exactly.
 The output is the feedback command only (normalised, not saturated here): the gateway adds the shared
 feedforward and saturates the sum to -1 .. 1. Pure math: no I/O, no clock.
 
+One update is one numba-compiled call (`_step`: the differentiator and the law for the three joints,
+~1.5 us against ~9 us in Python) after the fractional derivative's matrix-vector product, which stays
+numpy's (BLAS), so that its summation order and every figure are the same as the Python loop gave.
+The compiled code does the same IEEE operations in the same order (no fastmath, no fused multiply-add;
+pow, sqrt and copysign are libm's, as in Python): the results are equal bit for bit (tested).
+
 Gains (gains/fo-astsmc.toml; [common], overridden per joint by [boom], [arm], [bucket]):
 
     alpha            fractional order of the surface, 0 < alpha < 1 (-)
@@ -54,9 +60,14 @@ import math
 
 import numpy as np
 
-from gateway.controllers.base import Controller, per_joint, register
+from numba import njit
+
+from exhil_lib.jit_cache import forget_unloadable_caches
+from gateway.controllers.base import Controller, joint_array, per_joint, register
 from gateway.controllers.fractional import FractionalDerivative
 from gateway.controllers import hosm
+
+forget_unloadable_caches(__file__)     # a cache written before a class it names moved
 
 DEFAULTS = {
     "alpha": 0.9,
@@ -132,67 +143,108 @@ class FoAstsmc(Controller):
             raise ValueError("integral_limit must be in (0, 1]")
         self._diff = hosm.HosmDifferentiator.from_gains(g, period)
         self._frac = FractionalDerivative(g["alpha"], int(mem[0]), period)
-        # per-joint constants as Python floats for the scalar loop
+        # per-joint constants, one row each (P_* below), for the compiled step
         T = self.period
-        f = lambda key: [float(v) for v in g[key]]  # noqa: E731
-        self._lambda0 = f("lambda0")
-        self._lambda1 = f("lambda1")
-        self._k_min = f("k_min")
-        self._k_max = f("k_max")
-        self._gamma_T = [T * v for v in f("gamma")]
-        self._sigma_T = [T * v for v in f("sigma")]
-        self._h = f("h")
-        self._gamma_h_T = [T * a * b for a, b in zip(f("gamma"), f("h"))]
-        self._kint_T = [T * v for v in f("k_int")]
-        self._ilim = f("integral_limit")
-        self._linear = [bool(v) for v in g["linear_boundary_layer"]]
-        self._inv_sqrt_h = [1.0 / math.sqrt(v) for v in self._h]
-        self._inv_h = [1.0 / v for v in self._h]
-        # state
-        self.k = list(self._k_min)
-        self.integral = [0.0, 0.0, 0.0]
+        f = lambda key: np.asarray(g[key], dtype=float)  # noqa: E731
+        d = self._diff
+        h = f("h")
+        p = np.empty((N_PARAMS, 3))
+        p[P_LAMBDA0], p[P_LAMBDA1], p[P_K_MIN], p[P_K_MAX] = f("lambda0"), f("lambda1"), f("k_min"), f("k_max")
+        p[P_GAMMA_T], p[P_SIGMA_T], p[P_H] = [T * v for v in g["gamma"]], [T * v for v in g["sigma"]], h
+        p[P_GAMMA_H_T] = [T * a * b for a, b in zip(g["gamma"], g["h"])]
+        p[P_KINT_T], p[P_ILIM] = [T * v for v in g["k_int"]], f("integral_limit")
+        p[P_LINEAR] = [1.0 if v else 0.0 for v in g["linear_boundary_layer"]]
+        p[P_INV_SQRT_H], p[P_INV_H] = [1.0 / math.sqrt(v) for v in h], [1.0 / v for v in h]
+        p[P_K2], p[P_K1], p[P_K0T] = d._k2, d._k1, d._k0T
+        self._p = p
+        self._T = np.array([T, 0.5 * T * T])
+        # state: the differentiator's z0, z1, z2 (rows), the adaptive gain k, the integral u_int
+        self._z = np.zeros((3, 3))
+        self._k = p[P_K_MIN].copy()
+        self._integral = np.zeros(3)
         self._out = np.zeros(3)
-        self._s = [0.0, 0.0, 0.0]
-        self.diagnostics.clear(gain=self._k_min)
+        self._s = np.zeros(3)
+        self.diagnostics.clear(gain=self._k)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """numba loads the compiled step from its cache (or compiles it) at its first call: make that
+        call here, on copies, so that it is not the first tick's (a deadline missed in real time)."""
+        _step(np.zeros(3), np.zeros(3), self._z.copy(), self._p, self._T, self._k.copy(),
+              self._integral.copy(), np.zeros(3), np.zeros(3))
+
+    # the state as the law's users (and tests) see it: plain lists
+    k = property(lambda self: self._k.tolist(), lambda self, v: self._k.__setitem__(slice(None), v))
+    integral = property(lambda self: self._integral.tolist(),
+                        lambda self, v: self._integral.__setitem__(slice(None), v))
 
     def reset(self, error0) -> None:
-        e0 = self._restart(error0)
+        e0 = joint_array(error0)
+        self._diff.reset(e0)
+        self._z[0], self._z[1], self._z[2] = self._diff.z0, self._diff.z1, self._diff.z2
+        self._integral[:] = 0.0
+        self._out[:] = 0.0
         self._frac.reset(e0, prefill=True)
-        self.k = list(self._k_min)
-        self.diagnostics.clear(gain=self._k_min)
+        self._k[:] = self._p[P_K_MIN]
+        self.diagnostics.clear(gain=self._k)
 
     def update(self, error) -> np.ndarray:
-        e = self._differentiate(error)
-        diff = self._diff
-        frac = self._frac.update(e).tolist()
-        z1, z2 = diff.z1, diff.z2
-        k, integral, s_out = self.k, self.integral, self._s
-        out = self._out
-        sqrt = math.sqrt
-        for i in range(3):
-            s = z2[i] + self._lambda1[i] * z1[i] + self._lambda0[i] * frac[i]
-            a = abs(s)
-            h = self._h[i]
-            # adaptive gain, Eq. 19, explicit Euler then clip
-            ki = k[i] + (self._gamma_T[i] * a if a > h else self._gamma_h_T[i]) \
-                - self._sigma_T[i] * (k[i] - self._k_min[i])
-            if ki < self._k_min[i]:
-                ki = self._k_min[i]
-            elif ki > self._k_max[i]:
-                ki = self._k_max[i]
-            k[i] = ki
-            # super-twisting terms
-            if a > h or not self._linear[i]:
-                root = sqrt(a) if s >= 0.0 else -sqrt(a)
-                sg = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
-            else:
-                root = s * self._inv_sqrt_h[i]
-                sg = s * self._inv_h[i]
-            ui = integral[i]
-            out[i] = ki * root + ui
-            ui += self._kint_T[i] * sg
-            lim = self._ilim[i]
-            integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
-            s_out[i] = s
-        self.diagnostics.show(z1, z2, s_out, k)
-        return out
+        e = error if error.__class__ is np.ndarray else np.asarray(error, dtype=float)
+        frac = self._frac.update(e)
+        z = self._z
+        _step(e, frac, z, self._p, self._T, self._k, self._integral, self._out, self._s)
+        self.diagnostics.show(z[1], z[2], self._s, self._k)
+        return self._out
+
+
+# rows of the per-joint constants
+(P_LAMBDA0, P_LAMBDA1, P_K_MIN, P_K_MAX, P_GAMMA_T, P_SIGMA_T, P_H, P_GAMMA_H_T, P_KINT_T, P_ILIM, P_LINEAR,
+ P_INV_SQRT_H, P_INV_H, P_K2, P_K1, P_K0T) = range(16)
+N_PARAMS = 16
+
+
+@njit(cache=True, nogil=True)
+def _step(e, frac, z, p, tt, k, integral, out, s_out):
+    """One period for the three joints, in place: the HOSM differentiator advanced on e (as
+    HosmDifferentiator.update), then the law (the module docstring) with D^alpha e = frac."""
+    T, hT2 = tt[0], tt[1]
+    for i in range(3):
+        # the differentiator (gateway/controllers/hosm.py)
+        a, b, c = z[0, i], z[1, i], z[2, i]
+        d0 = a - e[i]
+        v0 = b - p[P_K2, i] * math.copysign(abs(d0) ** (2.0 / 3.0), d0)
+        d1 = b - v0
+        v1 = c - p[P_K1, i] * math.copysign(math.sqrt(abs(d1)), d1)
+        d2 = c - v1
+        z[0, i] = a + T * v0 + hT2 * c
+        z1 = b + T * v1
+        z[1, i] = z1
+        if d2 > 0.0:
+            z[2, i] = c - p[P_K0T, i]
+        elif d2 < 0.0:
+            z[2, i] = c + p[P_K0T, i]
+        z2 = z[2, i]
+        # the sliding variable, Eq. 15
+        s = z2 + p[P_LAMBDA1, i] * z1 + p[P_LAMBDA0, i] * frac[i]
+        a = abs(s)
+        h = p[P_H, i]
+        # adaptive gain, Eq. 19, explicit Euler then clip
+        ki = k[i] + (p[P_GAMMA_T, i] * a if a > h else p[P_GAMMA_H_T, i]) - p[P_SIGMA_T, i] * (k[i] - p[P_K_MIN, i])
+        if ki < p[P_K_MIN, i]:
+            ki = p[P_K_MIN, i]
+        elif ki > p[P_K_MAX, i]:
+            ki = p[P_K_MAX, i]
+        k[i] = ki
+        # super-twisting terms
+        if a > h or p[P_LINEAR, i] == 0.0:
+            root = math.sqrt(a) if s >= 0.0 else -math.sqrt(a)
+            sg = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
+        else:
+            root = s * p[P_INV_SQRT_H, i]
+            sg = s * p[P_INV_H, i]
+        ui = integral[i]
+        out[i] = ki * root + ui
+        ui += p[P_KINT_T, i] * sg
+        lim = p[P_ILIM, i]
+        integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
+        s_out[i] = s
