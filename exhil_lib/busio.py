@@ -134,6 +134,9 @@ def socketcan_available(channel: str = "vcan0") -> bool:
         s.close()
 
 
+FINAL_SPIN = 10e-6      # s before a deadline where read_until stops polling the bus and watches the clock
+
+
 class Inbox:
     """Reads frames from a bus, decodes them through the contract and hands them to a node.
 
@@ -230,6 +233,11 @@ class Inbox:
             if msg is None:
                 if self.receive_errors != errors:          # a bus that has gone down must not spin
                     time.sleep(min(max(deadline - clock(), 0.0), 0.001))
+                elif wait <= 0.0 and deadline - clock() < FINAL_SPIN:
+                    # the last few us on the clock alone: a poll (a syscall, ~3 us here) would end late
+                    while clock() < deadline:
+                        pass
+                    return n
                 continue
             self._handle(msg, now())
             n += 1

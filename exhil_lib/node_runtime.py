@@ -65,6 +65,7 @@ class NodeRuntime:
     # woken by every frame, and the sender pays for each wake-up inside its send (udp_multicast: ~20 us
     # a sleeping receiver here), so only the node that gains from it waits there.
     reads_between_ticks = False
+    read_before_tick = False          # set by `run`: the loop has read the bus up to each deadline
 
     def __init__(self, bus: can.BusABC, contract, timing):
         self.bus = bus
@@ -156,6 +157,9 @@ class NodeRuntime:
             wall, now, inbox = clock.wall, clock.now, self.inbox
             poll = self.wake_early
             idle = lambda deadline: inbox.read_until(deadline, wall, now, poll)  # noqa: E731
+            # what arrived before the deadline is handled: a read at the tick would find nothing but
+            # cost a syscall (a frame a few us late is read after the tick, as one that came later)
+            self.read_before_tick = True
         try:
             with frozen_heap():
                 clock.start()
@@ -166,4 +170,5 @@ class NodeRuntime:
                     if not self.after_step(t):
                         break
         finally:
+            self.read_before_tick = False
             self.finish()

@@ -3,7 +3,7 @@
     canopen = CanopenGateway.for_profile(profile, contract)      # None for a profile without [canopen]
     report = canopen.bring_up(bus)          # before the loop (not in listen-only); BringUpRefused on a refusal
     canopen.start(t0)                       # at the first tick: heartbeats due from now, state changes are faults
-    canopen.read(now, inbox, supervisor)    # the node's read each tick: start (first), inbox.drain, check
+    canopen.tick(now, supervisor)           # each tick, after the node's read: start (first), check
     ... each received frame: if canopen.on_frame(frame, now): it was a device frame (heartbeat/EMCY/status) ...
     ... each tick, before supervisor.evaluate():  canopen.check(now, supervisor)
     ... each tick, after the set-point frames:    for msg in canopen.after_commands(): send(msg)   (SYNC)
@@ -48,12 +48,11 @@ class CanopenGateway:
         self.supervision.start(now)
         self.started = True
 
-    def read(self, now: float, inbox, supervisor) -> None:
-        """The node's read at a tick: the first tick starts the supervision (heartbeats due from it), then
-        the frames (device frames through `on_frame`, from the node's inputs), then `check`."""
+    def tick(self, now: float, supervisor) -> None:
+        """Each tick, once the node has read the bus (device frames reach `on_frame` from the node's
+        inputs): the first tick starts the supervision (heartbeats due from it), then `check`."""
         if not self.started:
             self.start(now)
-        inbox.drain(now)
         self.check(now, supervisor)
 
     def on_frame(self, frame, now: float) -> bool:

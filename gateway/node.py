@@ -105,10 +105,10 @@ class GatewayNode(NodeRuntime):
     def step(self, t: float) -> None:
         t_begin = time.perf_counter()
         self._t = t
-        if self.canopen is None:
-            self.inbox.drain(t)                                        # read
-        else:                                                          # ... and the devices' faults latch
-            self.canopen.read(t, self.inbox, self.supervisor)
+        if not self.read_before_tick:     # read (in real time the wait for this deadline has read it all)
+            self.inbox.drain(t)
+        if self.canopen is not None:      # ... and the devices' faults latch
+            self.canopen.tick(t, self.supervisor)
         inputs, drive, outputs = self.inputs, self.drive, self.outputs
         self.positions[:] = inputs.pos
         self.position_time[:] = inputs.pos_time

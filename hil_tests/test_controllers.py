@@ -266,14 +266,14 @@ def _fo_astsmc_in_python(g: dict, errors: np.ndarray, e0: np.ndarray) -> np.ndar
     diff.reset(e0)
     frac.reset(e0, prefill=True)
     f = lambda key: [float(v) for v in p[key]]  # noqa: E731
-    k, integral, out = f("k_min"), [0.0] * 3, []
+    k, integral, out, diag = f("k_min"), [0.0] * 3, [], []
     for e in errors:
         e = e.tolist()
         diff.update(e)
         d = frac.update(e).tolist()
-        u = [0.0] * 3
+        u, slide = [0.0] * 3, [0.0] * 3
         for i in range(3):
-            s = diff.z2[i] + f("lambda1")[i] * diff.z1[i] + f("lambda0")[i] * d[i]
+            s = slide[i] = diff.z2[i] + f("lambda1")[i] * diff.z1[i] + f("lambda0")[i] * d[i]
             a, h = abs(s), f("h")[i]
             ki = k[i] + (T * f("gamma")[i] * a if a > h else T * f("gamma")[i] * h) \
                 - T * f("sigma")[i] * (k[i] - f("k_min")[i])
@@ -286,7 +286,8 @@ def _fo_astsmc_in_python(g: dict, errors: np.ndarray, e0: np.ndarray) -> np.ndar
             ui, lim = integral[i] + T * f("k_int")[i] * sg, f("integral_limit")[i]
             integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
         out.append(u)
-    return np.array(out)
+        diag.append([list(diff.z1), list(diff.z2), slide, list(k)])
+    return np.array(out), np.array(diag)
 
 
 @pytest.mark.parametrize("extra", [{}, {"linear_boundary_layer": 1, "h": 0.5}, {"k_int": 40.0, "integral_limit": 0.3}],
@@ -301,6 +302,11 @@ def test_the_compiled_fo_astsmc_step_equals_the_law_in_python_to_the_bit(extra):
     g = gains(**extra)
     ctrl = make_controller("fo-astsmc", g, T)
     ctrl.reset(errors[0])
-    compiled = np.array([ctrl.update(e).copy() for e in errors])
-    reference = _fo_astsmc_in_python(g, errors, errors[0])
-    assert np.array_equal(compiled, reference)
+    d = ctrl.diagnostics
+    compiled, shown = [], []
+    for e in errors:
+        compiled.append(ctrl.update(e).copy())
+        shown.append([d.error_rate.copy(), d.error_accel.copy(), d.sliding.copy(), d.gain.copy()])
+    reference, diagnostics = _fo_astsmc_in_python(g, errors, errors[0])
+    assert np.array_equal(np.array(compiled), reference)
+    assert np.array_equal(np.array(shown), diagnostics)

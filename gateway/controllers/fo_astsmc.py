@@ -63,7 +63,7 @@ import numpy as np
 from numba import njit
 
 from exhil_lib.jit_cache import forget_unloadable_caches
-from gateway.controllers.base import Controller, joint_array, per_joint, register
+from gateway.controllers.base import Controller, ControllerDiagnostics, joint_array, per_joint, register
 from gateway.controllers.fractional import FractionalDerivative
 from gateway.controllers import hosm
 
@@ -163,7 +163,9 @@ class FoAstsmc(Controller):
         self._k = p[P_K_MIN].copy()
         self._integral = np.zeros(3)
         self._out = np.zeros(3)
-        self._s = np.zeros(3)
+        # the diagnostics' four arrays are the rows of one, which the compiled step writes
+        self._diag = np.full((4, 3), np.nan)
+        self.diagnostics = ControllerDiagnostics(*self._diag)
         self.diagnostics.clear(gain=self._k)
         self._warm_up()
 
@@ -171,7 +173,7 @@ class FoAstsmc(Controller):
         """numba loads the compiled step from its cache (or compiles it) at its first call: make that
         call here, on copies, so that it is not the first tick's (a deadline missed in real time)."""
         _step(np.zeros(3), np.zeros(3), self._z.copy(), self._p, self._T, self._k.copy(),
-              self._integral.copy(), np.zeros(3), np.zeros(3))
+              self._integral.copy(), np.zeros(3), self._diag.copy())
 
     # the state as the law's users (and tests) see it: plain lists
     k = property(lambda self: self._k.tolist(), lambda self, v: self._k.__setitem__(slice(None), v))
@@ -191,9 +193,7 @@ class FoAstsmc(Controller):
     def update(self, error) -> np.ndarray:
         e = error if error.__class__ is np.ndarray else np.asarray(error, dtype=float)
         frac = self._frac.update(e)
-        z = self._z
-        _step(e, frac, z, self._p, self._T, self._k, self._integral, self._out, self._s)
-        self.diagnostics.show(z[1], z[2], self._s, self._k)
+        _step(e, frac, self._z, self._p, self._T, self._k, self._integral, self._out, self._diag)
         return self._out
 
 
@@ -204,9 +204,10 @@ N_PARAMS = 16
 
 
 @njit(cache=True, nogil=True)
-def _step(e, frac, z, p, tt, k, integral, out, s_out):
+def _step(e, frac, z, p, tt, k, integral, out, diag):
     """One period for the three joints, in place: the HOSM differentiator advanced on e (as
-    HosmDifferentiator.update), then the law (the module docstring) with D^alpha e = frac."""
+    HosmDifferentiator.update), then the law (the module docstring) with D^alpha e = frac; diag's rows
+    the diagnostics (e', e'', s, k)."""
     T, hT2 = tt[0], tt[1]
     for i in range(3):
         # the differentiator (gateway/controllers/hosm.py)
@@ -247,4 +248,4 @@ def _step(e, frac, z, p, tt, k, integral, out, s_out):
         ui += p[P_KINT_T, i] * sg
         lim = p[P_ILIM, i]
         integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
-        s_out[i] = s
+        diag[0, i], diag[1, i], diag[2, i], diag[3, i] = z1, z2, s, ki
