@@ -17,6 +17,9 @@
      command frame to that frame; and bus_latency_us, what the bus itself takes for a frame there (a
      frame from one socket of that listener to another);
    - realtime_tracking: the cycle's RMSE and MAXE, when it completed.
+   Before them, once: code_at_deadline_us, what a fixed piece of Python costs in a hot loop and at 1 ms
+   deadlines waited for as the gateway waits (select() on a socket, polling the last 0.2 ms): on a shared
+   VM the same code runs 1.5-2.3x slower right after a wait, and a tick is code right after a wait.
    The JSON's top-level keys are the median repetition's (by the ratio of gateway to floor p99 jitter);
    `repetitions` lists every one.
 
@@ -45,6 +48,42 @@ from exhil_lib import roles
 # the listener's probe frame: an ID no contract maps (the nodes ignore it; the gateway counts it unknown)
 PROBE_ID = 0x7FD
 PROBES = 500
+
+
+def _fixed_work() -> float:
+    s = 0.0
+    for i in range(60):
+        s += (i * 0.5) ** 0.5
+    return s
+
+
+def code_at_deadline(period: float = 0.001, deadlines: int = 2000, poll: float = 0.0002) -> dict:
+    """A fixed piece of Python, timed in a hot loop and at each of `deadlines` deadlines waited for as the
+    gateway waits for its own (blocked in select() on a socket, then polling the last `poll` s)."""
+    import select
+    import socket
+    pc, mono = time.perf_counter, time.monotonic
+    hot = np.empty(10 * deadlines)
+    for k in range(len(hot)):
+        t = pc()
+        _fixed_work()
+        hot[k] = pc() - t
+    at = np.empty(deadlines)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        t0 = mono() + 0.01
+        for k in range(deadlines):
+            deadline = t0 + k * period
+            wait = deadline - mono() - poll
+            if wait > 0.0:
+                select.select([sock], [], [], wait)
+            while mono() < deadline:
+                select.select([sock], [], [], 0.0)
+            t = pc()
+            _fixed_work()
+            at[k] = pc() - t
+    h, a = float(np.median(hot)) * 1e6, float(np.median(at)) * 1e6
+    return {"hot_p50": h, "at_deadline_p50": a, "ratio": a / h}
 
 
 def bench_controller(cfg, profile, errors: np.ndarray) -> dict:
@@ -243,7 +282,11 @@ def main(args) -> int:
             print(f"wrote {args.json}")
         return 0
 
-    # 3. real time, repeated
+    # 3. real time, repeated; first what this machine does to code that runs right after a wait
+    cad = out["machine"]["code_at_deadline_us"] = code_at_deadline()
+    print(f"this machine: a fixed piece of Python takes {cad['hot_p50']:.1f} us in a hot loop, "
+          f"{cad['at_deadline_p50']:.1f} us right after waiting for a 1 ms deadline (x{cad['ratio']:.2f})",
+          flush=True)
     if args.bus:
         bus = args.bus
     elif socketcan_available("vcan0"):
