@@ -31,8 +31,8 @@ exactly.
 The output is the feedback command only (normalised, not saturated here): the gateway adds the shared
 feedforward and saturates the sum to -1 .. 1. Pure math: no I/O, no clock.
 
-One update is one numba-compiled call (`_step`: the differentiator and the law for the three joints,
-~1.5 us against ~9 us in Python) after the fractional derivative's matrix-vector product, which stays
+One update is one numba-compiled call (`_step`: the differentiator and the law for the three joints;
+the whole update p50 3.5 us here, 8.2 us as a Python loop) after the fractional derivative's matrix-vector product, which stays
 numpy's (BLAS), so that its summation order and every figure are the same as the Python loop gave.
 The compiled code does the same IEEE operations in the same order (no fastmath, no fused multiply-add;
 pow, sqrt and copysign are libm's, as in Python): the results are equal bit for bit (tested).
@@ -191,11 +191,15 @@ class FoAstsmc(Controller):
         self.diagnostics.clear(gain=self._k)
 
     def update(self, error) -> np.ndarray:
-        e = error if error.__class__ is np.ndarray else np.asarray(error, dtype=float)
+        e = error
+        if e.__class__ is not np.ndarray or e.dtype is not _FLOAT64 or not e.flags.c_contiguous:
+            e = np.ascontiguousarray(error, dtype=float)       # what the step was compiled for
         frac = self._frac.update(e)
         _step(e, frac, self._z, self._p, self._T, self._k, self._integral, self._out, self._diag)
         return self._out
 
+
+_FLOAT64 = np.dtype(np.float64)
 
 # rows of the per-joint constants
 (P_LAMBDA0, P_LAMBDA1, P_K_MIN, P_K_MAX, P_GAMMA_T, P_SIGMA_T, P_H, P_GAMMA_H_T, P_KINT_T, P_ILIM, P_LINEAR,
