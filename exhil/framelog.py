@@ -57,6 +57,7 @@ class FrameLog:
         self.first_t: float | None = None
         self.lost = 0                # frames that found the ring full (real time only)
         self.waits = 0               # times the loop waited for the writer (lockstep only)
+        self.errors: list[str] = []  # files the writer could not finish (known once closed)
         self._shm, mem = shm.create(shm.RINGS_AT + Ring.size_for(FRAME_FIELDS, capacity))
         self.ring = Ring(FRAME_FIELDS, capacity, mem, shm.RINGS_AT)
         del mem
@@ -134,12 +135,15 @@ class FrameLog:
         self._helper.stop()
         self.count = int(reply.get("frames", 0))
         self.first_t = reply.get("first_t")
+        self.errors = list(reply.get("errors", []))
+        for e in self.errors:
+            log.warning("frame log: %s", e)
         self._release()
         if self.lost:
             log.warning("frame log: %d frames found the ring full and are not in the log", self.lost)
         self.meta.update(meta)
         self.meta.update({"base": self.base, "first_t": self.first_t, "frames": self.count, "lost": self.lost,
-                          "waits": self.waits, "format": "exhil framelog 1"})
+                          "waits": self.waits, "errors": self.errors, "format": "exhil framelog 1"})
         for p in self.paths:
             Path(str(p) + ".json").write_text(json.dumps(self.meta, indent=2, default=_plain) + "\n")
 

@@ -29,6 +29,8 @@ class Writer:
         self.ring = Ring.attach(mem, msg["ring"])
         del mem
         self.writers = []
+        self.paths = list(msg["paths"])
+        self.errors: list[str] = []
         for p in msg["paths"]:
             try:
                 self.writers.append(can.Logger(p))
@@ -57,9 +59,22 @@ class Writer:
                                   is_fd=bool(fl & FD), bitrate_switch=bool(fl & BRS),
                                   error_state_indicator=bool(fl & ESI), dlc=dlc,
                                   data=d.ljust(size, b"\0")[:size], is_rx=bool(fl & RX), channel=channel)
-                for w in writers:
-                    w.on_message_received(msg)
+                for w in tuple(writers):          # (a file that fails leaves the list)
+                    try:
+                        w.on_message_received(msg)
+                    except Exception as exc:  # noqa: BLE001 - one file that cannot take a frame: the others go on
+                        self._fail(w, exc)
             self.frames += len(rec)
+
+    def _fail(self, writer, exc: Exception) -> None:
+        """A file that cannot take a frame is closed and named in the reply; the others go on."""
+        i = self.writers.index(writer)
+        self.errors.append(f"{self.paths[i]}: {type(exc).__name__}: {exc}; the file ends before that frame")
+        del self.writers[i], self.paths[i]
+        try:
+            writer.stop()
+        except Exception:  # noqa: BLE001 - it failed already; what it wrote so far is what it has
+            pass
 
     def stop(self) -> None:
         for w in self.writers:
@@ -90,7 +105,7 @@ def main() -> int:
                     writer.drain()
                     writer.stop()
                 link.reply({"ok": True, "frames": writer.frames if writer else 0,
-                            "first_t": writer.first_t if writer else None})
+                            "first_t": writer.first_t if writer else None, "errors": writer.errors if writer else []})
                 return 0
         if writer is not None:
             writer.drain()

@@ -142,7 +142,10 @@ def cycle_table(scenario: dict, machine, period: float) -> CycleTable:
 _TABLES: dict = {}
 
 
-def build_gateway(bus, profile: Profile, cfg: RunConfig, *, telemetry=None, transmit: bool = True) -> GatewayNode:
+def build_gateway(bus, profile: Profile, cfg: RunConfig, *, telemetry=None, transmit: bool = True,
+                  log_channel: str | None = None) -> GatewayNode:
+    """log_channel: the channel the frame log names (default the bus's; an embedded run's is the
+    profile's, not the private one the run made of it)."""
     machine, _, controller, table, ff = build_control(profile, cfg)
     contract = BusContract.from_profile(profile)
     gateway = GatewayNode(bus, contract, profile, machine, controller, table, feedforward=ff,
@@ -154,7 +157,8 @@ def build_gateway(bus, profile: Profile, cfg: RunConfig, *, telemetry=None, tran
                 "scenario": cfg.scenario, "controller": cfg.controller, "gains": resolve_gains(cfg, profile),
                 "feedforward": cfg.feedforward, "mode": cfg.mode, "bus": str(profile.bus)}
         # lockstep: a full ring waits for the writer (nothing lost); real time: never waits
-        gateway.attach_log(FrameLog(cfg.log, channel=profile.bus.channel, meta=meta, lossless=cfg.mode == "lockstep"))
+        gateway.attach_log(FrameLog(cfg.log, channel=log_channel or profile.bus.channel, meta=meta,
+                                    lossless=cfg.mode == "lockstep"))
     return gateway
 
 
@@ -320,13 +324,14 @@ def run_embedded_realtime(cfg: RunConfig, profile: Profile, *, telemetry=None, p
 
 def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_faults, on_tick, max_time,
                   on_start=None):
+    user_channel = profile.bus.channel
     profile = _embedded_channel(profile)
     contract = BusContract.from_profile(profile)
     buses = [open_node_bus(profile, r, contract) for r in (PLANT_READS, ECU_READS, GATEWAY_READS)]
     try:
         plant = build_plant(buses[0], profile, cfg.scenario, faults=plant_faults, telemetry=telemetry)
         ecu = build_ecu(buses[1], profile, telemetry=telemetry)
-        gateway = build_gateway(buses[2], profile, cfg, telemetry=telemetry)
+        gateway = build_gateway(buses[2], profile, cfg, telemetry=telemetry, log_channel=user_channel)
         limit = max_time if max_time is not None else START_DELAY + gateway.table.duration + 2.0
         clock = make(profile.timing.period, int(limit / profile.timing.period) + 10)
         for node in (plant, ecu, gateway):

@@ -149,3 +149,37 @@ def test_replay_of_a_logged_run_reproduces_the_commands_bit_for_bit(tmp_path):
     # and the candump file is one that can-utils' format readers take
     first = (tmp_path / "run.log").read_text().splitlines()[0]
     assert first.startswith("(") and "#" in first and first.endswith((" R", " T"))
+
+
+def test_a_log_of_an_embedded_run_names_its_channel_whatever_the_runs_private_one_ends_with(tmp_path, monkeypatch):
+    """An embedded run puts its nodes on a private channel, the profile's plus a random suffix. BLF
+    numbers a channel from its name's trailing digits (up to 65 535): a suffix ending in 5 or more
+    digits (1 run in 10) killed the log's writer, and the replay found 0 ticks. The log names the
+    profile's channel, so every run's BLF log replays."""
+    import itertools
+    import uuid
+    import exhil.run as run_module
+    from exhil.replay import replay
+    counter = itertools.count()
+    monkeypatch.setattr(run_module.uuid, "uuid4", lambda: uuid.UUID(int=(0xA1234567 << 96) + next(counter)))
+    logs = [str(tmp_path / "run.blf"), str(tmp_path / "run.log")]
+    cfg = RunConfig(scenario="s2", log=logs)
+    gateway, *_ = run_embedded_lockstep(cfg, resolve_profile(cfg), max_time=1.0)
+    assert "a1234567" in str(gateway.bus.channel_info)      # the private channel ends in digits
+    assert gateway.frame_log.errors == []
+    for path in logs:
+        r = replay(path)
+        assert r.ticks == gateway.stats.ticks and r.identical
+
+
+def test_a_log_file_that_cannot_take_a_frame_is_named_and_the_others_are_complete(tmp_path):
+    """The frame-log writer never dies for one file: the file that cannot take a frame (here a BLF
+    channel number out of its range) ends there and is named; the other files get every frame."""
+    from exhil.framelog import FrameLog
+    log = FrameLog([tmp_path / "a.blf", tmp_path / "a.log"], channel="bus-1234567")
+    for k in range(100):
+        log.tx(can.Message(arbitration_id=0x100 + k, data=bytes([k]) * 8, is_extended_id=False), k * 0.001)
+    log.close()
+    assert len(log.errors) == 1 and "a.blf" in log.errors[0]
+    assert log.count == 100
+    assert len((tmp_path / "a.log").read_text().splitlines()) == 100
