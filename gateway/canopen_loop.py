@@ -2,10 +2,9 @@
 
     canopen = CanopenGateway.for_profile(profile, contract)      # None for a profile without [canopen]
     report = canopen.bring_up(bus)          # before the loop (not in listen-only); BringUpRefused on a refusal
-    canopen.start(t0)                       # at the first tick: heartbeats due from now, state changes are faults
-    canopen.tick(now, supervisor)           # each tick, after the node's read: start (first), check
     ... each received frame: if canopen.on_frame(frame, now): it was a device frame (heartbeat/EMCY/status) ...
-    ... each tick, before supervisor.evaluate():  canopen.check(now, supervisor)
+    canopen.tick(now, supervisor)           # each tick, after the read, before supervisor.evaluate(): the first
+                                            # starts the supervision (heartbeats due from now), each checks it
     ... each tick, after the set-point frames:    for msg in canopen.after_commands(): send(msg)   (SYNC)
     canopen.shutdown(bus, send)             # after the loop: neutral set points + SYNC, then pre-operational
 

@@ -63,7 +63,7 @@ import numpy as np
 from numba import njit
 
 from exhil_lib.jit_cache import forget_unloadable_caches
-from gateway.controllers.base import Controller, ControllerDiagnostics, joint_array, per_joint, register
+from gateway.controllers.base import Controller, ControllerDiagnostics, per_joint, register
 from gateway.controllers.fractional import FractionalDerivative
 from gateway.controllers import hosm
 
@@ -181,11 +181,8 @@ class FoAstsmc(Controller):
                         lambda self, v: self._integral.__setitem__(slice(None), v))
 
     def reset(self, error0) -> None:
-        e0 = joint_array(error0)
-        self._diff.reset(e0)
+        e0 = self._restart(error0)          # the differentiator, the integral and the output (base.py)
         self._z[0], self._z[1], self._z[2] = self._diff.z0, self._diff.z1, self._diff.z2
-        self._integral[:] = 0.0
-        self._out[:] = 0.0
         self._frac.reset(e0, prefill=True)
         self._k[:] = self._p[P_K_MIN]
         self.diagnostics.clear(gain=self._k)
