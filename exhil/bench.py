@@ -12,6 +12,10 @@
    - floor_jitter_us, floor_overruns: the machine's own floor in the same repetition, as cyclictest
      measures it: an empty loop sleeping to the same absolute deadlines with the same sleep, in the same
      process and thread, while the plant and the ECU run, half before and half after the gateway's run;
+   - floor_tick_us: the least a tick can take on this machine and bus, measured just before the gateway's
+     run: a loop that waits for each deadline as the gateway does (Inbox.read_until on a socket of the
+     same bus, on the same grid) and then sends one frame built beforehand. gateway_tick_us less this is
+     the gateway's own work; this is the bus's send right after a wait;
    - latency_us: sensor to valve, as a second listener on the bus sees it (a process of its own, so
      that it takes nothing from the loop): from the arrival of the last position frame before each valve
      command frame to that frame; and bus_latency_us, what the bus itself takes for a frame there (a
@@ -48,6 +52,7 @@ from exhil_lib import roles
 # the listener's probe frame: an ID no contract maps (the nodes ignore it; the gateway counts it unknown)
 PROBE_ID = 0x7FD
 PROBES = 500
+FLOOR_TICK_S = 3.0      # s of the least tick (floor_ticks), in each repetition just before the gateway's run
 
 
 def _fixed_work() -> float:
@@ -84,6 +89,38 @@ def code_at_deadline(period: float = 0.001, deadlines: int = 2000, poll: float =
             at[k] = pc() - t
     h, a = float(np.median(hot)) * 1e6, float(np.median(at)) * 1e6
     return {"hot_p50": h, "at_deadline_p50": a, "ratio": a / h}
+
+
+def floor_ticks(profile, duration: float) -> dict:
+    """The least tick (floor_tick_us in the module doc): deadline to one frame built beforehand sent, at
+    each deadline of `duration` s waited for as the gateway waits. Its own socket on the bus, closed
+    after (so that it is no receiver during the gateway's run); the frame is the listener's probe."""
+    import can
+    from dbc.codec import BusContract
+    from exhil_lib.busio import Inbox, open_bus
+    from exhil_lib.clock import RealTimeClock
+    from exhil_lib.node_runtime import frozen_heap
+    period = profile.timing.period
+    n = int(duration / period)
+    bus = open_bus(profile.bus)
+    try:
+        inbox = Inbox(bus, BusContract.from_profile(profile), lambda frame, msg, now: None)
+        frame = can.Message(arbitration_id=PROBE_ID, data=bytes(8), is_extended_id=False)
+        clock = RealTimeClock(period, capacity=n + 2, phase=0.0 if profile.timing.plant_lead > 0 else None)
+        wall, now, poll = clock.wall, clock.now, profile.timing.wake_early
+        idle = lambda deadline: inbox.read_until(deadline, wall, now, poll)  # noqa: E731
+        ticks = np.empty(n)
+        pc, send = time.perf_counter, bus.send
+        with frozen_heap():
+            clock.start()
+            for k in range(n):
+                clock.wait(idle)
+                deadline = clock.deadline_perf()
+                send(frame, 0.001)
+                ticks[k] = pc() - deadline
+        return {**percentiles_us(ticks[100:]), "overruns": clock.overruns}
+    finally:
+        bus.shutdown()
 
 
 def bench_controller(cfg, profile, errors: np.ndarray) -> dict:
@@ -196,12 +233,14 @@ def realtime_repetition(rt_cfg, rt_profile, duration: float, work: Path) -> dict
     floors: list[np.ndarray] = []
     floor_overruns = [0]
     listener: list[Listener] = []
+    floor_tick: list[dict] = []
 
     def before():
         listener.append(Listener(str(rt_profile.bus), work))
         periods, overruns = floor_periods(period, half)
         floors.append(periods)
         floor_overruns[0] += overruns
+        floor_tick.append(floor_ticks(rt_profile, FLOOR_TICK_S))
 
     def after():
         periods, overruns = floor_periods(period, half)
@@ -215,6 +254,7 @@ def realtime_repetition(rt_cfg, rt_profile, duration: float, work: Path) -> dict
            "skipped_deadlines": loop["skipped_deadlines"], "gateway_tick_us": loop["tick_us"],
            "gateway_compute_us": loop["compute_us"],
            "floor_jitter_us": jitter_stats_us(np.concatenate(floors), period), "floor_overruns": floor_overruns[0],
+           "floor_tick_us": floor_tick[0],
            "realtime_faults": loop.get("faults", {}).get("counts", {})}
     rep.update(listener[0].result())
     rep["realtime_tracking"] = gateway.metrics()["average"] if gateway.why_no_result() is None \
@@ -314,6 +354,7 @@ def main(args) -> int:
     ratios = [r["jitter_p99_ratio"] if r["jitter_p99_ratio"] is not None else float("inf") for r in reps]
     median_rep = reps[int(np.argsort(ratios)[len(ratios) // 2])]
     for key in ("jitter_us", "floor_jitter_us", "overruns", "floor_overruns", "skipped_deadlines", "gateway_tick_us",
+                "floor_tick_us",
                 "gateway_compute_us", "latency_us", "bus_latency_us", "realtime_tracking", "realtime_faults",
                 "jitter_p99_ratio"):
         out[key] = median_rep[key]
@@ -328,9 +369,12 @@ def main(args) -> int:
 
 def _print_repetition(rep: dict) -> None:
     gj, fj, tick, lat = rep["jitter_us"], rep["floor_jitter_us"], rep["gateway_tick_us"], rep["latency_us"]
+    ft = rep["floor_tick_us"]
     print(f"  gateway: tick (deadline to valve frame) p50 {tick['p50']:.0f} us, p99 {tick['p99']:.0f} us; jitter "
           f"p50 {gj['p50']:.0f} us, p99 {gj['p99']:.0f} us, p99.9 {gj['p999']:.0f} us; overruns {rep['overruns']}",
           flush=True)
+    print(f"  least tick (a frame built beforehand, sent at the deadline): p50 {ft['p50']:.0f} us, p99 "
+          f"{ft['p99']:.0f} us", flush=True)
     print(f"  floor:   jitter p50 {fj['p50']:.0f} us, p99 {fj['p99']:.0f} us, p99.9 {fj['p999']:.0f} us; "
           f"overruns {rep['floor_overruns']}", flush=True)
     print(f"  sensor to valve on the bus: p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us (the bus itself: "
