@@ -1,11 +1,12 @@
 """The excavator on the bus: the plant model behind its sensor nodes and valve nodes.
 
 One tick (`step(t)`):
+  sensors each position sensor sends its frame (quantised by the DBC's scale) for the state at t; first,
+          since nothing read at t changes that state (a CANopen machine's sensors answer the SYNC: after)
   read    drain the bus: valve commands (checked by each valve node), the gateway's status (cycle time,
           which the load schedule of a scenario follows)
   valves  each valve node holds its last good command, and goes to neutral on its own when commands
           stop for `valve_timeout`, fail the E2E check, or come with the valve enable off (as CAN valves do)
-  sensors each position sensor sends its frame (quantised by the DBC's scale) for the state at t
   plant   integrate the model over one period with those spool commands and the scenario's loads
   status  each valve's status frame at its DBC cycle time
 
@@ -311,21 +312,26 @@ class PlantNode(NodeRuntime):
         return -lead if lead > 0 else None      # before the gateway's deadlines (NodeRuntime)
 
     def step(self, t: float) -> None:
+        # the sensors first: they send the state at t, which no frame read now changes (the valves act
+        # on the next step), and a machine's sensor nodes do not wait for its valve nodes. In real time
+        # the positions so leave before the plant reads the period's frames (docs/performance.md)
+        if self.canopen is None:
+            if self.faults is not None:
+                for msg in self.faults.release_delayed(t):
+                    self.send(msg)
+            self._send_positions(t)
         self.inbox.drain(t)
         self._new_command = False
         self._commands_seen.clear()
         # a valve wired the other way round (profile [valves] sign) moves its spool the other way
         spools, sign = self._spool_buffer, self._valve_sign
-        if self.canopen is not None:
+        if self.canopen is not None:      # the devices answer the gateway's SYNC, read just now
             self._canopen_devices(t, spools)
         else:
             for i, v in enumerate(self.valves):
                 spools[i] = v.spool_command(t) * sign[i]
             if self.faults is not None:
                 spools = self.faults.on_spools(spools, t)
-                for msg in self.faults.release_delayed(t):
-                    self.send(msg)
-            self._send_positions(t)
         self.spools = spools
         if self._tick_encoder is not None:
             self.send(self._tick_encoder(self.ticks & 0xFFFF))
