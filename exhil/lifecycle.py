@@ -410,6 +410,8 @@ class Invariants:
         self.wanted = self.valve_ids | set(self.ids.values())
         self.modes = {v: k for k, v in choice_table(contract, "ecu.mode").items()}
         self.requests = {v: k for k, v in choice_table(contract, "bench.request").items()}
+        self.results = {v: k for k, v in choice_table(contract, "ecu.request_result").items()} \
+            if contract.has_role("ecu.request_result") else {}
         self.fault_names = {v: k for k, v in choice_table(contract, "gateway.fault").items()}
         self.violations: list[str] = []
         self.step = 0
@@ -422,7 +424,8 @@ class Invariants:
         self.after_disallow = None                  # valve frames since the ECU stopped enabling (None: enabled)
         self.estop_request = None                   # [step, ECU status frames since] of an E-stop asked, not yet shown
         self.after_estop = None                     # valve frames since the ECU first said ESTOP
-        self.reset_request = None                   # [step, ECU status frames since] of a RESET after an E-stop
+        self.reset_request = None                   # [step, ECU status frames since, its counter] of a RESET
+                                                    # after an E-stop
         self.clean_join = None                      # the gateway that joined a clean bus, while it stays clean
         self.statuses: dict[int, set[int]] = {}     # gateway incarnation -> fault codes it put on the bus
         self._events: dict[int, Event] = {}
@@ -457,7 +460,7 @@ class Invariants:
                     elif fid == self.ids["gateway"]:
                         self._gateway(f.values)
                     else:
-                        self._request(f.values)
+                        self._request(f.values, f.counter)
 
     def _marker(self, marker: int) -> None:
         self.step = marker
@@ -485,14 +488,14 @@ class Invariants:
         if e.kind == "request" and e.detail.endswith(":estop"):
             self.clean_join = None
 
-    def _request(self, v: dict) -> None:
+    def _request(self, v: dict, counter: int | None) -> None:
         name = self.requests.get(int(v["bench.request"]))
         if not self.up["ecu"]:
             return                                   # nobody to honour it (killed or paused)
         if name == "ESTOP" and self.estop_request is None and not (self.ecu and self.ecu["estop"]):
             self.estop_request = [self.step, 0]
         elif name == "RESET" and self.ecu and self.ecu["estop"]:
-            self.reset_request = [self.step, 0]
+            self.reset_request = [self.step, 0, counter or 0]
 
     def _ecu(self, v: dict) -> None:
         new = {"mode": self.modes.get(int(v["ecu.mode"])), "enable": bool(v.get("ecu.enable", 0)),
@@ -527,11 +530,22 @@ class Invariants:
             self.reset_request[1] += 1
             if not new["estop"]:
                 self.reset_request = None
+            elif self._answered_as_repetition(v, "RESET", self.reset_request[2]):
+                # the ECU took that frame for a repetition of the request before it (the same counter within
+                # 100 ms: two terminals, each a new client) and said so; the client sends it again with
+                # the next counter (ecu_sim/client.py), and that frame is the request to honour
+                self.reset_request = None
             elif self.reset_request[1] > 3:
                 self.violations.append(f"step {self.reset_request[0]}: a RESET after an E-stop that the ECU did "
                                        f"not honour (3 status frames later it still reports ESTOP)")
                 self.reset_request = None
         self.ecu = new
+
+    def _answered_as_repetition(self, v: dict, request: str, counter: int) -> bool:
+        """The ECU's status echoes `request` with `counter`, ignored as a repetition."""
+        return (self.results.get(int(v.get("ecu.request_result", 0))) == "REPEATED_IGNORED"
+                and self.requests.get(int(v.get("ecu.request_code", -1))) == request
+                and int(v.get("ecu.request_counter", -1)) == counter)
 
     def _gateway(self, v: dict) -> None:
         code = int(v.get("gateway.fault", 0))

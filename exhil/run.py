@@ -259,13 +259,22 @@ def bring_up_over_bus(gateway: GatewayNode, timeout: float, alive=None) -> None:
     co = gateway.canopen
     if co is None or not gateway.transmit:
         return
-    want = {HEARTBEAT_BASE + n.node_id for n in co.cfg.nodes}
-    end = time.monotonic() + timeout
-    while want and time.monotonic() < end and (alive is None or alive()):
-        msg = gateway.bus.recv(0.05)
-        if msg is not None:
-            want.discard(msg.arbitration_id)
+    heartbeats = {HEARTBEAT_BASE + n.node_id for n in co.cfg.nodes}
+    _heard_on_bus(gateway.bus, heartbeats, lambda msg: msg.arbitration_id, timeout, alive)
     gateway.bring_up()
+
+
+def _heard_on_bus(bus, want: set, key, timeout: float, alive=None) -> set:
+    """Read frames straight off `bus` until `key(frame)` has given every item of `want` (None: a frame
+    that counts for nothing), `timeout` s have passed or `alive()` says a peer is gone; returns what
+    was not heard."""
+    missing = set(want)
+    end = time.monotonic() + timeout
+    while missing and time.monotonic() < end and (alive is None or alive()):
+        msg = bus.recv(0.05)
+        if msg is not None:
+            missing.discard(key(msg))
+    return missing
 
 
 # ---------------------------------------------------------------------------- results
@@ -461,19 +470,13 @@ def _wait_for_peers(gateway: GatewayNode, timeout: float, alive=None) -> None:
     contract, bus = gateway.contract, gateway.bus
     # a CANopen machine's sensors are known to be there (the bring-up) and send only on the gateway's SYNC
     waited = (roles.ECU_MODE,) if gateway.canopen is not None else (*roles.POSITION, roles.ECU_MODE)
-    need = {contract.message_for_role(r) for r in waited}
-    seen: set[str] = set()
-    end = time.monotonic() + timeout
-    while time.monotonic() < end and not need <= seen:
-        if alive is not None and not alive():
-            break
-        msg = bus.recv(0.05)
-        f = contract.decode(msg) if msg is not None else None
-        if f is not None and f.valid:
-            seen.add(f.message)
-    if not need <= seen:
+    def message(msg):
+        frame = contract.decode(msg)
+        return frame.message if frame is not None and frame.valid else None
+    missing = _heard_on_bus(bus, {contract.message_for_role(r) for r in waited}, message, timeout, alive)
+    if missing:
         raise PeerFailed("no position frames or ECU heartbeat on the bus: are the plant and the ECU running? "
-                         f"missing: {sorted(need - seen)}")
+                         f"missing: {sorted(missing)}")
     while bus.recv(0.0) is not None:            # the backlog
         pass
 

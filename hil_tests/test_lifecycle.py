@@ -21,7 +21,12 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule, run_state_machine_as_test
 
-from exhil.lifecycle import ACTIONS, LIFECYCLE_CASES, NODES, Bench, Launcher, run_steps, start_all
+import can
+
+from dbc.codec import BusContract, choice_table
+from exhil.lifecycle import (ACTIONS, LIFECYCLE_CASES, MARKER_ID, NODES, Bench, Event, Invariants, Launcher,
+                             run_steps, start_all)
+from exhil_lib.profile import load_profile
 
 SEQUENCES = int(os.environ.get("LIFECYCLE_SEQUENCES", "200"))
 STEPS = 20
@@ -108,3 +113,49 @@ def test_named_sequences(launcher, tmp_path, case):
     assert not problems, "\n".join(problems)
     refused = [(a, r.message) for _, a, r in bench.answers if not r.accepted]
     assert refused == [], refused
+
+
+# ---------------------------------------------------------------------------- the judge itself
+ECU_ROLES = ["ecu.mode", "ecu.enable", "ecu.estop", "ecu.gateway_alive", "ecu.reset_seq", "ecu.cycle_seq",
+             "ecu.cycle_request", "ecu.request_code", "ecu.request_counter", "ecu.request_result"]
+
+
+def _judged(script) -> list[str]:
+    """Feed Invariants a recording made of `script`: ("status", mode, echoed request, its counter, result)
+    for an ECU status frame, ("request", name) for a frame of the terminal's client (its counter from 0)."""
+    contract = BusContract.from_profile(load_profile("bench"))
+    terminal = BusContract.from_profile(load_profile("bench"))      # a client of its own: its own counter
+    modes, requests = choice_table(contract, "ecu.mode"), choice_table(contract, "bench.request")
+    results = choice_table(contract, "ecu.request_result")
+    ecu, client = contract.encoder(ECU_ROLES), terminal.encoder(["bench.request", "bench.argument"])
+    inv = Invariants(contract)
+    frames = [can.Message(arbitration_id=MARKER_ID, data=(1).to_bytes(4, "little"), is_extended_id=False)]
+    for kind, *a in script:
+        if kind == "status":
+            mode, echoed, counter, result = a
+            frames += ecu([modes[mode], 0, int(mode == "ESTOP"), 1, 0, 0, 0, requests[echoed], counter, results[result]])
+        else:
+            frames += client([requests[a[0]], 0])
+    for k, msg in enumerate(frames):
+        msg.timestamp = 0.01 * k
+    inv.feed([(m.timestamp, m) for m in frames], [Event(1, "start", "ecu", incarnation=1)])
+    return inv.violations
+
+
+def test_a_reset_the_ecu_answers_as_a_repetition_is_judged_by_the_clients_next_frame():
+    """The client's first RESET after its E-stop (both counter 0, within 100 ms) is a repetition to the ECU,
+    which says so on the bus; the client sends it again with counter 1. However long that takes (4 status
+    frames here: a loaded host), the RESET to honour is the second. Seen in CI beside the vcan session."""
+    estop = ("status", "ESTOP", "ESTOP", 0, "DONE")
+    ignored = ("status", "ESTOP", "RESET", 0, "REPEATED_IGNORED")
+    assert _judged([estop, ("request", "RESET"), ignored, ignored, ignored, ignored, ("request", "RESET"),
+                    ("status", "OFF", "RESET", 1, "DONE")]) == []
+
+
+def test_a_reset_the_ecu_neither_honours_nor_answers_is_a_violation():
+    estop = ("status", "ESTOP", "ESTOP", 0, "DONE")
+    assert _judged([estop, ("request", "RESET"), estop, estop, estop, estop]) == [
+        "step 1: a RESET after an E-stop that the ECU did not honour (3 status frames later it still reports ESTOP)"]
+    # answered as a repetition, but of another frame (counter 3, not this one's 0): still not honoured
+    other = ("status", "ESTOP", "RESET", 3, "REPEATED_IGNORED")
+    assert len(_judged([estop, ("request", "RESET"), other, other, other, other])) == 1
