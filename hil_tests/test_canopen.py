@@ -709,7 +709,6 @@ def test_exhil_faults_on_the_canopen_profile_writes_its_matrix(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.beside_vcan         # lockstep: the same numbers however loaded the host (hil_tests/run)
 def test_the_closed_loop_over_udp_multicast_with_the_nodes_in_their_own_processes():
     """exhil run --profile canopen --bus udp_multicast:...: the plant (serving its devices through the
     gateway's bring-up, then in lockstep) and the ECU as child processes, the gateway here; the same

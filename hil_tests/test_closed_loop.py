@@ -127,7 +127,6 @@ def _run_cli(args, timeout):
     return out
 
 
-@pytest.mark.beside_vcan         # lockstep: the same numbers however loaded the host (hil_tests/run)
 def test_separate_processes_over_udp_multicast_in_lockstep(tmp_path):
     """Plant and ECU as their own processes on a bus that crosses processes: same numbers."""
     path = tmp_path / "out.json"

@@ -362,7 +362,6 @@ def _run_cli(args, timeout):
 
 
 @pytest.mark.slow
-@pytest.mark.beside_vcan         # lockstep: the same numbers however loaded the host (hil_tests/run)
 def test_foreign_profile_in_separate_processes_over_udp_multicast(tmp_path):
     """Plant and MCU as their own processes: the same numbers as the embedded run (which equals the
     bus-free simulation, test above)."""
