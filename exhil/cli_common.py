@@ -118,7 +118,17 @@ def _stop_flag():
     def handler(signum, frame):
         flag[0] = True
         raise KeyboardInterrupt
+
+    # A SIGTERM that lands in a finalizer (llvmlite's, while a node starts) has its KeyboardInterrupt
+    # swallowed by Python, which prints it as "Exception ignored" with a traceback. The flag still ends
+    # the node at its next check: nothing to print.
+    default_hook = sys.unraisablehook
+
+    def unraisable(info):
+        if not (flag[0] and info.exc_type is KeyboardInterrupt):
+            default_hook(info)
     signal.signal(signal.SIGTERM, handler)
+    sys.unraisablehook = unraisable
     return flag
 
 

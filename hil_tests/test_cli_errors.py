@@ -142,3 +142,29 @@ def test_busload_says_when_a_layout_cannot_run_at_the_bitrate():
     assert r.returncode == 1 and "cannot run at 500000 bit/s" in last and "150." in last
     ok = _exhil(["busload", "--profile", "foreign-j1939", "--bitrate", "1000000"])
     assert ok.returncode == 0 and "cannot run" not in ok.stdout and ok.stdout.strip().endswith("%")
+
+
+def test_a_sigterm_that_lands_in_a_finalizer_stops_the_node_without_a_traceback():
+    """A node stopped while it starts: the SIGTERM may land in a finalizer (llvmlite's, once in CI), where
+    Python swallows the KeyboardInterrupt (and printed it, with a traceback). The stop flag is set, and
+    nothing is printed; an error that is not the stop still is."""
+    code = ("import os, signal\n"
+            "from exhil.cli_common import _stop_flag\n"
+            "flag = _stop_flag()\n"
+            "class Finalized:\n"
+            "    def __del__(self):\n"
+            "        os.kill(os.getpid(), signal.SIGTERM)   # handled in here, at the next bytecode\n"
+            "        for _ in range(10000):\n"
+            "            pass\n"
+            "f = Finalized()\n"
+            "del f\n"
+            "print('stop flag', flag[0])\n"
+            "class Broken:\n"
+            "    def __del__(self):\n"
+            "        raise ValueError('a bug in a finalizer')\n"
+            "b = Broken()\n"
+            "del b\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "stop flag True"
+    assert "KeyboardInterrupt" not in r.stderr
+    assert "ValueError: a bug in a finalizer" in r.stderr
