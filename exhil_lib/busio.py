@@ -9,6 +9,7 @@ a vendor adapter). The few backend differences that matter are handled here:
 from __future__ import annotations
 
 import errno
+import os
 import socket
 import time
 from typing import Callable
@@ -51,6 +52,33 @@ def grow_receive_buffer(bus: can.BusABC, size: int = SOCKETCAN_RCVBUF) -> int:
         return 0
 
 
+# Linux hands a multicast datagram to every socket bound to its port that joined *any* group
+# (IP_MULTICAST_ALL, on by default), and python-can binds every udp_multicast socket to one port
+# (43113): two benches on two groups of one host would hear each other's frames. Off, a socket
+# receives only the groups it joined itself: a group is a bench.
+_IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
+_IPV6_MULTICAST_ALL = getattr(socket, "IPV6_MULTICAST_ALL", 29)
+
+
+def receive_own_group_only(bus: can.BusABC) -> bool:
+    """Make a udp_multicast bus receive only the group it joined (Linux; True if set). Through the
+    bus's public `fileno()`: the option is set on a duplicate of its socket, which shares it."""
+    try:
+        sock = socket.socket(fileno=os.dup(bus.fileno()))
+    except (OSError, NotImplementedError, AttributeError):
+        return False
+    try:
+        if sock.family == socket.AF_INET6:
+            sock.setsockopt(socket.IPPROTO_IPV6, _IPV6_MULTICAST_ALL, 0)
+        else:
+            sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
+        return True
+    except OSError:                       # not Linux, or a kernel without the option
+        return False
+    finally:
+        sock.close()
+
+
 def open_bus(spec: BusSpec, *, can_filters: list[dict] | None = None, receive_own_messages: bool = False,
              listen_only: bool = False) -> can.BusABC:
     kwargs = dict(spec.options)
@@ -76,6 +104,8 @@ def open_bus(spec: BusSpec, *, can_filters: list[dict] | None = None, receive_ow
     try:
         bus = can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
         bus.exhil_accept = accept          # (id, extended) the node reads; None: everything
+        if spec.interface == "udp_multicast":
+            receive_own_group_only(bus)
         grow_receive_buffer(bus)           # every backend with a socket (socketcan, udp_multicast)
         return bus
     except OSError as exc:
