@@ -2,7 +2,7 @@
 
     canopen = CanopenGateway.for_profile(profile, contract)      # None for a profile without [canopen]
     report = canopen.bring_up(bus)          # before the loop (not in listen-only); BringUpRefused on a refusal
-    ... each received frame: if canopen.on_frame(frame, now): it was a device frame (heartbeat/EMCY/status) ...
+    ... each received frame: if canopen.on_frame(frame, now, msg.data): a device frame (heartbeat/EMCY/status) ...
     canopen.tick(now, supervisor)           # each tick, after the read, before supervisor.evaluate(): the first
                                             # starts the supervision (heartbeats due from now), each checks it
     ... each tick, after the set-point frames:    for msg in canopen.after_commands(): send(msg)   (SYNC)
@@ -54,8 +54,8 @@ class CanopenGateway:
             self.start(now)
         self.check(now, supervisor)
 
-    def on_frame(self, frame, now: float) -> bool:
-        return self.supervision.on_frame(frame, now)
+    def on_frame(self, frame, now: float, data=None) -> bool:
+        return self.supervision.on_frame(frame, now, data)
 
     def check(self, now: float, supervisor) -> list:
         faults = self.supervision.poll(now)

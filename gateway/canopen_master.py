@@ -10,8 +10,9 @@ Bring-up, node by node as the profile lists them:
    pre-operational); no boot-up within `boot_timeout`: CANOPEN_NODE_MISSING;
 2. identity: 1000h and 1018h:01-04 over SDO, against the EDS (1000h default, [DeviceInfo] vendor,
    product, revision); a difference: CANOPEN_IDENTITY;
-3. configure over SDO: each PDO of the profile the CiA 301 way (disable it, clear its mapping, write the
-   entries and their count, transmission type, inhibit time, event timer, enable it), the producer
+3. configure over SDO: each PDO of the profile the CiA 301 way (disable it with the COB-ID it has, give
+   it the profile's COB-ID, clear its mapping, write the entries and their count, transmission type,
+   inhibit time, event timer, enable it), the producer
    heartbeat time 1017h, the EMCY inhibit time 1015h; an SDO abort: CANOPEN_SDO_ABORT, naming the object;
 4. valves: set point 0, device mode 1 (set point from the bus), then the CiA 408 device state machine
    step by step (a fault reset first if the valve is in a fault state): DISABLED, HOLD, ACTIVE, each
@@ -227,7 +228,13 @@ class CanopenMaster:
             comm = (0x1800 if p.direction == "tpdo" else 0x1400) + p.number - 1
             mapping = (0x1A00 if p.direction == "tpdo" else 0x1600) + p.number - 1
             cob = p.cob_id(spec.node_id)
-            self._write(spec, comm, 1, cob | PDO_INVALID, f"disabling {p.key}")
+            # CiA 301: a COB-ID does not change while its PDO exists: invalidate it with the COB-ID it has,
+            # then give it the new one (still invalid), and validate it only once it is configured
+            now = self._read(spec, comm, 1)
+            if not now & PDO_INVALID:
+                self._write(spec, comm, 1, now | PDO_INVALID, f"disabling {p.key}")
+            if (now | PDO_INVALID) != (cob | PDO_INVALID):
+                self._write(spec, comm, 1, cob | PDO_INVALID, f"setting the {p.key} COB-ID")
             self._write(spec, mapping, 0, 0, f"clearing the {p.key} mapping")
             for k, (index, sub) in enumerate(p.mapping, start=1):
                 obj = od[index] if hasattr(od[index], "data_type") else od[index][sub]

@@ -5,7 +5,8 @@ decides, each with its own fault code (gateway/supervisor.py `Fault`) and a mess
 - CANOPEN_HEARTBEAT_LOST: a node's heartbeat older than the consumer time (profile
   [canopen] heartbeat_consumer_time), counted from `start()` for a node not heard since;
 - CANOPEN_EMCY: an EMCY with a non-zero error code (its code and CiA 301 class in the message; code 0000h,
-  "error reset", is no fault);
+  "error reset", is no fault); and an EMCY frame of another length than CiA 301's 8 bytes, whatever it
+  says (counted per node): a device that breaks the EMCY format cannot be trusted to report its errors;
 - CANOPEN_NMT_STATE: a heartbeat with any NMT state but OPERATIONAL (pre-operational, stopped, or a
   boot-up: the device restarted);
 - CANOPEN_VALVE_NOT_ACTIVE: a CiA 408 valve's status word whose state bits (RMHD) are not ACTIVE.
@@ -58,7 +59,7 @@ class DeviceFault:
 
 class _Node:
     __slots__ = ("name", "node_id", "joint", "kind", "status_role", "last_heartbeat", "state", "lost", "status_word",
-                 "emcy")
+                 "emcy", "malformed_emcy")
 
     def __init__(self, spec):
         self.name, self.node_id, self.kind = spec.name, spec.node_id, spec.device
@@ -69,6 +70,7 @@ class _Node:
         self.lost = False
         self.status_word: int | None = None
         self.emcy: tuple[int, int] | None = None       # (code, error register) of the last EMCY
+        self.malformed_emcy = 0                        # EMCY frames not 8 bytes long
 
     @property
     def label(self) -> str:
@@ -102,13 +104,16 @@ class DeviceSupervision:
             n.last_heartbeat = max(n.last_heartbeat, now)
 
     # ------------------------------------------------------------------ per frame
-    def on_frame(self, frame, now: float) -> bool:
-        """A decoded frame; True if it is one of the devices' (heartbeat, EMCY, valve status)."""
+    def on_frame(self, frame, now: float, data=None) -> bool:
+        """A decoded frame (`data`: its payload, if at hand); True if it is one of the devices' (heartbeat,
+        EMCY, valve status)."""
         hit = self._messages.get(frame.message)
         if hit is None:
             return False
         node, what = hit
         if not frame.valid:
+            if what == "emcy" and not frame.length_ok:
+                self._malformed_emcy(node, data, now)
             return True
         v = frame.values
         if what == "heartbeat":
@@ -127,6 +132,18 @@ class DeviceSupervision:
                 self._fault(Fault.CANOPEN_VALVE_NOT_ACTIVE, node,
                             f"status word 0x{sw:04X}: {dsm_state_name(sw)}, not ACTIVE: it no longer follows its set point", now)
         return True
+
+    def _malformed_emcy(self, node: _Node, data, now: float) -> None:
+        node.malformed_emcy += 1
+        if data is None:
+            what = "not 8 bytes"
+        else:
+            what = f"{len(data)} bytes"
+            if len(data) >= 2:
+                code = int.from_bytes(bytes(data[:2]), "little")
+                what += f", error code {code:04X}h ({emcy_text(code)})"
+        self._fault(Fault.CANOPEN_EMCY, node, f"malformed EMCY ({what}; CiA 301: 8 bytes), "
+                                              f"{node.malformed_emcy} so far", now)
 
     def _heartbeat(self, node: _Node, state: int, now: float) -> None:
         previous = node.state
@@ -161,6 +178,7 @@ class DeviceSupervision:
 
     def summary(self) -> dict:
         return {n.name: {"nmt_state": NMT_STATES.get(n.state) if n.state is not None else None,
-                         "status_word": n.status_word, "last_emcy": n.emcy, "heartbeat_lost": n.lost}
+                         "status_word": n.status_word, "last_emcy": n.emcy, "malformed_emcy": n.malformed_emcy,
+                         "heartbeat_lost": n.lost}
                 for n in self.nodes.values()} | {
             "faults": [{"t": t, "fault": f.fault.name, "node": f.node, "reason": f.reason} for t, f in self.faults]}

@@ -104,7 +104,7 @@ class GatewayInputs:
         if frame is None:
             self.supervisor.on_foreign_frame(msg, now)
             return
-        if self.canopen is not None and self.canopen.on_frame(frame, now):
+        if self.canopen is not None and self.canopen.on_frame(frame, now, msg.data):
             return
         seq = self._seq.get(frame.message)
         status = SequenceStatus.INITIAL

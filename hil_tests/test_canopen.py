@@ -98,6 +98,8 @@ def test_each_eds_parses_and_states_its_profile_and_identity(cfg):
         assert (int(ident[1].default), int(ident[2].default), int(ident[3].default)) == spec.identity
         for index in (0x1000, 0x1001, 0x1003, 0x1017, 0x1018, 0x1200, 0x1800, 0x1A00):
             assert index in od, f"{spec.eds.name} lacks {index:04X}h"
+        for index in (0x1400, 0x1600, 0x1800, 0x1A00):               # CiA 301 defines them as RECORDs
+            assert index not in od or type(od[index]).__name__ == "ODRecord", (spec.eds.name, hex(index))
     valve, sensor = cfg.node("boom_valve").od, cfg.node("boom_sensor").od
     for index in (0x6040, 0x6041, 0x6042, 0x6300, 0x6301, 0x6311, 0x1400, 0x1600):
         assert index in valve
@@ -298,6 +300,24 @@ def test_bringup_configures_and_starts_every_device(served, gateway_bus, cfg):
     assert report.seconds < 5.0
 
 
+def test_bringup_changes_a_cob_id_the_way_a_strict_device_accepts(served, gateway_bus, cfg):
+    """The shared set-point RPDO (210h) replaces each valve's pre-defined one (220h + n, valid after the
+    reset): the old COB-ID invalidated first, then the new one, invalid, then validated. The emulated devices
+    refuse a COB-ID change while the PDO exists (hil_tests/test_canopen_cia301.py)."""
+    tap = can.Bus(interface="virtual", channel=served.channel)
+    try:
+        CanopenMaster(gateway_bus, cfg).bring_up()
+        writes = []
+        while (m := tap.recv(0)) is not None:
+            d = m.data
+            if m.arbitration_id == 0x600 + 0x22 and d[0] & 0xE0 == 0x20 and d[1:4] == b"\x00\x14\x01":   # 1400h:01
+                writes.append(int.from_bytes(d[4:8], "little"))
+    finally:
+        tap.shutdown()
+    assert writes == [0x80000222, 0x80000210, 0x00000210]
+    assert served.devices["arm_valve"].od.read(0x1400, 1) == 0x210
+
+
 def _refusal(gateway_bus, cfg):
     with pytest.raises(BringUpRefused) as e:
         CanopenMaster(gateway_bus, cfg).bring_up()
@@ -355,11 +375,12 @@ def test_preflight_scan_listens_only_and_names_what_is_wrong(served, gateway_bus
 class MiniLoop:
     """The devices in lockstep (no threads) and a gateway tick made of the real parts the node loop will
     use: the node's inbox and inputs (positions on their fast paths, every other frame decoded by the
-    contract), the Supervisor, the CANopen device supervision (fed each device frame before the inputs see
-    it, polled before the verdict) and the SYNC, over a virtual bus. The controller is a constant command."""
+    contract and handed to the inputs, which give each device frame to the CANopen device supervision),
+    the Supervisor, the device supervision polled before the verdict, and the SYNC, over a virtual bus.
+    The controller is a constant command."""
 
     def __init__(self, profile, cfg, command=(0.4, -0.3, 0.2)):
-        channel = _channel()
+        self.channel = channel = _channel()
         self.plant_bus = can.Bus(interface="virtual", channel=channel)
         self.gw_bus = can.Bus(interface="virtual", channel=channel)
         self.contract = BusContract.from_profile(profile)
@@ -367,18 +388,13 @@ class MiniLoop:
         self.cfg = cfg
         self.canopen = CanopenGateway(cfg, self.contract)
         self.supervisor = Supervisor(profile.timing, [1.0, 1.0, 1.0], Limits.from_profile(profile))
-        self.inputs = GatewayInputs(self.contract, profile, self.supervisor, interlock=None)
-        self.inbox = Inbox(self.gw_bus, self.contract, self._on_frame)
+        self.inputs = GatewayInputs(self.contract, profile, self.supervisor, interlock=None, canopen=self.canopen)
+        self.inbox = Inbox(self.gw_bus, self.contract, self.inputs.on_frame)
         self.inputs.route(self.inbox)
         self.command = command
         self.period = profile.timing.period
         self.k = 0
         self.sent: list[tuple[int, dict]] = []          # (tick, set points on the bus)
-
-    def _on_frame(self, frame, msg, now):
-        if frame is not None and self.canopen.on_frame(frame, now):
-            return                                       # a device's heartbeat, EMCY or status word
-        self.inputs.on_frame(frame, msg, now)
 
     def bring_up(self):
         self.devices.start_thread(self.plant_bus, lambda: (POSITIONS, self.devices.spool_commands))
@@ -470,6 +486,26 @@ def test_each_device_fault_puts_the_set_points_to_neutral_in_its_tick(loop, node
         assert detected_at - injected_at <= 2
     loop.run(3)
     assert loop.devices.spool_commands == [0.0, 0.0, 0.0]
+
+
+def test_a_malformed_emcy_is_counted_and_latches_a_fault_in_its_tick(loop, cfg):
+    """A 3-byte EMCY (CiA 301: 8), as a device that is not ours might send it: the gateway does not skip it."""
+    loop.run(20)
+    other = can.Bus(interface="virtual", channel=loop.channel)
+    try:
+        other.send(can.Message(arbitration_id=0x80 + 0x22, data=b"\x10\x23\x02", is_extended_id=False))
+        sent_at = loop.k
+        for _ in range(5):
+            _, verdict = loop.tick()
+            if verdict.fault is not Fault.NONE:
+                break
+    finally:
+        other.shutdown()
+    assert verdict.fault is Fault.CANOPEN_EMCY, loop.supervisor.history_summary()
+    reason = loop.supervisor.fault_reason
+    assert "arm_valve (node 0x22)" in reason and "malformed EMCY (3 bytes, error code 2310h" in reason
+    assert loop.canopen.supervision.summary()["arm_valve"]["malformed_emcy"] == 1
+    assert loop.k - 1 == sent_at and all(v == 0.0 for v in loop.sent[-1][1].values())   # neutral in that tick
 
 
 def test_a_valve_without_set_points_goes_to_its_fault_state_on_its_deadline(loop):

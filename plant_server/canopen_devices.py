@@ -8,8 +8,10 @@ sends its heartbeat through python-can periodic tasks (threads: no lockstep), ha
 and does not apply a received RPDO or a remapping to its own object dictionary. This module adds only
 what the devices need beyond durand: building durand's object dictionary from the EDS (so the EDS is
 the one description of each device), the CiA 301 objects durand lacks (1003h pre-defined error field,
-the TPDO event timer 1800h:05, the RPDO deadline 1400h:05, reset-communication defaults), the CiA 408
-device state machine and the CiA 406 sensor value, and fault injection.
+the TPDO event timer 1800h:05, the RPDO deadline 1400h:05, reset-communication defaults), the CiA 301
+checks of SDO writes to the PDO parameters and the fixes of two durand deviations (section "durand,
+adapted": subclasses of its PDO classes, nothing patched), the CiA 408 device state machine and the
+CiA 406 sensor value, and fault injection.
 
 Two ways to drive it, the same objects either way:
 - lockstep, no threads: the plant hands every received frame to `receive(msg)` and once a tick calls
@@ -32,7 +34,7 @@ from contextlib import contextmanager
 
 import can
 import durand
-import durand.services.pdo.base as _durand_pdo_base
+import durand.services.pdo.rpdo as _durand_rpdo
 import durand.services.pdo.tpdo as _durand_tpdo
 from durand.datatypes import DatatypeEnum as DT
 from durand.node import Node, NodeCapabilities
@@ -57,37 +59,165 @@ ERROR_REGISTER_COMMUNICATION = 1 << 4       # CiA 301 1001h bit 4
 _EPS = 1e-9
 
 
-# ---------------------------------------------------------------------------------- durand plumbing
-def _fixed_on_sync(self):
-    """durand 0.5's SyncHandler never resets its counter: a TPDO of transmission type n > 1 would go out
-    on every SYNC from the n-th on, instead of on every n-th (CiA 301 7.5.2.2)."""
-    if self._divider:
-        self._counter += 1
-        if self._counter >= self._divider:
+# ---------------------------------------------------------------------------------- durand, adapted
+# durand 0.5 is the responder stack; where it deviates from CiA 301, the devices' PDOs are these subclasses
+# of its TPDO and RPDO (EmulatedDevice builds its node's PDOs from them; nothing of durand is patched):
+# - SYNC divider: a TPDO of transmission type n > 1 goes out on every n-th SYNC (durand: every SYNC from
+#   the n-th on);
+# - the COB-ID a master configured stands across NMT start (durand: reset to the pre-defined connection set);
+# - an SDO write to a PDO parameter is checked as CiA 301 asks of a device (durand: stored as written):
+#   a reserved or unsupported transmission type, a COB-ID change while the PDO exists (bit 31 = 0), a
+#   mapping changed while the PDO exists or (an entry) while its sub-index 0 is not 0, an object that does
+#   not exist or cannot be mapped, a mapping over 64 bits: each is refused with an SDO abort.
+PDO_INVALID = 1 << 31                   # COB-ID bit 31: the PDO does not exist
+_COB_FRAME_29_BIT = 1 << 29
+_COB_FIXED_WHILE_VALID = 0x3FFFFFFF     # bits 0-29 (CAN-ID and frame format) stay while the PDO exists
+ABORT_NO_OBJECT = 0x06020000            # object does not exist in the object dictionary
+ABORT_NOT_MAPPABLE = 0x06040041         # object cannot be mapped to the PDO
+ABORT_PDO_LENGTH = 0x06040042           # number and length of the mapped objects would exceed the PDO length
+ABORT_INVALID_VALUE = 0x06090030        # invalid value for parameter (download only)
+MAX_PDO_BITS = 64                       # a classical CAN frame's 8 bytes
+# 0-240 synchronous, 254/255 event-driven; 241-251 are reserved, 252/253 (RTR only) are not offered (no RTR)
+_PDO_TRANSMISSION_TYPES = frozenset(range(241)) | {254, 255}
+
+
+class _SyncDivider(_durand_tpdo.SyncHandler):
+    """durand 0.5's SyncHandler never resets its counter: a TPDO of transmission type n > 1 would go out on
+    every SYNC from the n-th on, instead of on every n-th (CiA 301 7.5.2.2)."""
+
+    def _on_sync(self):
+        if self._divider:
+            self._counter += 1
+            if self._counter >= self._divider:
+                self._counter = 0
+                self._tpdo.transmit()
+        else:
+            if self._counter:
+                self._tpdo.transmit()
             self._counter = 0
-            self._tpdo.transmit()
-    else:
-        if self._counter:
-            self._tpdo.transmit()
-        self._counter = 0
 
 
-_durand_tpdo.SyncHandler._on_sync = _fixed_on_sync
+class _Cia301Pdo:
+    """What both kinds of PDO of an emulated device add to durand's (a mixin before TPDO / RPDO)."""
+
+    COMM_INDEX = 0
+    MAPPABLE_ACCESS: frozenset = frozenset()     # the EDS access an object needs to be mapped
+    DUMMIES = False                              # CiA 301 dummy entries (0001h-0007h), where [DummyUsage] allows
+
+    def _conform(self, eds) -> None:
+        """Install the checks of SDO writes to this PDO's parameters (`eds`: canopen's reading of the EDS)."""
+        self._eds = eds
+        od = self._node.object_dictionary
+        self._comm = self.COMM_INDEX + self._index
+        self._mapping = self.MAPPING_ARRAY_INDEX + self._index
+        od.validate_callbacks[(self._comm, 1)].add(self._check_cob_id)
+        od.validate_callbacks[(self._comm, 2)].add(self._check_transmission_type)
+        od.validate_callbacks[(self._mapping, 0)].add(self._check_mapping_count)
+        for sub in range(1, od[self._mapping].length + 1):
+            od.validate_callbacks[(self._mapping, sub)].add(lambda value, sub=sub: self._check_mapping_entry(sub, value))
+
+    def _update_nmt_state(self, state):
+        """durand 0.5 sets PDOs 1-4 back to the pre-defined connection set's COB-ID on every NMT start, losing
+        one a master configured (CiA 301: the configured 1400h/1800h:01 stands; e.g. an RPDO several valves
+        share). Node ids do not change here (no LSS), so there is nothing to recompute."""
+        if state == StateEnum.OPERATIONAL:
+            self._activate_mapping()
+        else:
+            self._deactivate_mapping()
+
+    @property
+    def exists(self) -> bool:
+        """CiA 301: the PDO exists (is valid) while its COB-ID's bit 31 is 0."""
+        return not self._node.object_dictionary.read(self._comm, 1) & PDO_INVALID
+
+    def _refuse(self, code: int, sub: int, index: int | None = None):
+        raise SDODomainAbort(code, (self._comm if index is None else index, sub))
+
+    def _check_cob_id(self, value: int) -> None:
+        old = self._node.object_dictionary.read(self._comm, 1)
+        if not old & PDO_INVALID and (value ^ old) & _COB_FIXED_WHILE_VALID:
+            self._refuse(ABORT_INVALID_VALUE, 1)      # invalidate first (bit 31 = 1), then change it
+        if value & _COB_FRAME_29_BIT or value & 0x1FFFF800:
+            self._refuse(ABORT_INVALID_VALUE, 1)      # 11-bit CAN-IDs only (no 29-bit frames here)
+
+    def _check_transmission_type(self, value: int) -> None:
+        if value not in _PDO_TRANSMISSION_TYPES:
+            self._refuse(ABORT_INVALID_VALUE, 2)
+
+    def _check_mapping_count(self, n: int) -> None:
+        od = self._node.object_dictionary
+        if self.exists:
+            self._refuse(ABORT_INVALID_VALUE, 0, self._mapping)
+        if n > od[self._mapping].length:
+            self._refuse(ABORT_PDO_LENGTH, 0, self._mapping)
+        bits = sum(self._entry_bits(od.read(self._mapping, sub), sub) for sub in range(1, n + 1))
+        if bits > MAX_PDO_BITS:
+            self._refuse(ABORT_PDO_LENGTH, 0, self._mapping)
+
+    def _check_mapping_entry(self, sub: int, value: int) -> None:
+        if self.exists or self._node.object_dictionary.read(self._mapping, 0):
+            self._refuse(ABORT_INVALID_VALUE, sub, self._mapping)     # CiA 301: invalidate, sub 0 = 0, then entries
+        if value:
+            self._entry_bits(value, sub)
+
+    def _entry_bits(self, value: int, sub: int) -> int:
+        """The length of a mapping entry's object, in bits, if this PDO may map it; else the SDO abort."""
+        index, obj_sub, bits = value >> 16, (value >> 8) & 0xFF, value & 0xFF
+        eds = self._eds
+        if 0x0001 <= index <= 0x0007:                  # a dummy entry: an RPDO's gap, if the EDS allows it
+            if obj_sub or not self.DUMMIES or index not in eds:
+                self._refuse(ABORT_NOT_MAPPABLE, sub, self._mapping)
+        else:
+            obj = eds[index] if index in eds else None
+            if obj is not None and not hasattr(obj, "data_type"):
+                obj = obj[obj_sub] if obj_sub in obj else None
+            elif obj is not None and obj_sub:
+                obj = None
+            if obj is None:
+                self._refuse(ABORT_NO_OBJECT, sub, self._mapping)
+            if not obj.pdo_mappable or _ACCESS[obj.access_type] not in self.MAPPABLE_ACCESS:
+                self._refuse(ABORT_NOT_MAPPABLE, sub, self._mapping)
+        size = self._node.object_dictionary.lookup(index, obj_sub).size
+        if size is None or bits != 8 * size:          # whole objects only (the EDS's Granularity is 8)
+            self._refuse(ABORT_NOT_MAPPABLE, sub, self._mapping)
+        return bits
 
 
-def _keep_cob_id_on_start(self, state):
-    """durand 0.5 sets PDOs 1-4 back to the pre-defined connection set's COB-ID on every NMT start, losing
-    one a master configured (CiA 301: the configured 1400h/1800h:01 stands; e.g. an RPDO several valves
-    share). Node ids do not change here (no LSS), so there is nothing to recompute."""
-    if state == StateEnum.OPERATIONAL:
-        self._activate_mapping()
-    else:
-        self._deactivate_mapping()
+class _Tpdo(_Cia301Pdo, _durand_tpdo.TPDO):
+    COMM_INDEX = 0x1800
+    MAPPABLE_ACCESS = frozenset({"ro", "rw", "const"})      # readable
+
+    def __init__(self, node: Node, index: int, eds):
+        _durand_tpdo.TPDO.__init__(self, node, index)
+        self._conform(eds)
+        node.object_dictionary.validate_callbacks[(self._comm, 3)].add(self._check_inhibit_time)
+
+    def _check_inhibit_time(self, value: int) -> None:
+        if self.exists and value != self._node.object_dictionary.read(self._comm, 3):
+            self._refuse(ABORT_INVALID_VALUE, 3)      # CiA 301: not while the PDO exists
+
+    def _set_transmission_type(self, value: int):
+        # durand's, with the fixed SYNC divider
+        if self._sync_handler:
+            self._sync_handler.cancel()
+            self._sync_handler = None
+        if value <= 240:
+            self._sync_handler = _SyncDivider(self, value)
+        self._transmission_type = value
+        self._node.object_dictionary.write(0x1800 + self._index, 2, value)
 
 
-_durand_pdo_base.PDOBase._update_nmt_state = _keep_cob_id_on_start
+class _Rpdo(_Cia301Pdo, _durand_rpdo.RPDO):
+    COMM_INDEX = 0x1400
+    MAPPABLE_ACCESS = frozenset({"rw", "wo"})               # writable
+    DUMMIES = True
+
+    def __init__(self, node: Node, index: int, eds):
+        _durand_rpdo.RPDO.__init__(self, node, index)
+        self._conform(eds)
 
 
+# ---------------------------------------------------------------------------------- durand plumbing
 class _TickScheduler:
     """durand's timers on the time the device set is given (no thread, no wall clock): an entry is due at
     its absolute time, runs when the set is ticked past it, and reschedules relative to its due time."""
@@ -176,6 +306,11 @@ class _Link(durand.network.NetworkABC):
     def send(self, cob_id: int, msg: bytes):
         if self.silent or cob_id in self.muted:
             return
+        if len(msg) > 8:                     # never a classical frame over 8 bytes (the mapping checks prevent it)
+            self.devices.oversized += 1
+            log.error("node 0x%02X: a %d-byte frame for 0x%03X not sent (a classical CAN frame has 8 at most)",
+                      self.node_id, len(msg), cob_id)
+            return
         self.devices._outbox.append(CanFrame.build(cob_id, bytearray(msg), cob_id > 0x7FF))
 
 
@@ -200,9 +335,11 @@ class EmulatedDevice:
         self.node_id = spec.node_id
         self.eds = spec.od                   # canopen's reading of the EDS
         self.link = _Link(devices, spec.node_id)
-        caps = NodeCapabilities(sdo_servers=1, rpdos=int(self.eds.device_information.nr_of_RXPDO or 0),
-                                tpdos=int(self.eds.device_information.nr_of_TXPDO or 0))
-        self.node = Node(self.link, spec.node_id, capabilities=caps)
+        # durand's node without its PDOs, then the adapted ones (see "durand, adapted")
+        self.node = Node(self.link, spec.node_id, capabilities=NodeCapabilities(sdo_servers=1, rpdos=0, tpdos=0))
+        info = self.eds.device_information
+        self.node.tpdo = [_Tpdo(self.node, k, self.eds) for k in range(int(info.nr_of_TXPDO or 0))]
+        self.node.rpdo = [_Rpdo(self.node, k, self.eds) for k in range(int(info.nr_of_RXPDO or 0))]
         self.od = self.node.object_dictionary
         self._internal = False
         self._aborts: dict[tuple[int, int], int] = {}
@@ -301,9 +438,9 @@ class EmulatedDevice:
                 continue
             subs = [obj] if hasattr(obj, "data_type") else [s for s in obj.values()]
             for s in subs:
-                if s.default is None or (not hasattr(obj, "data_type") and s.subindex == 0
-                                         and type(obj).__name__ != "ODArray"):
-                    continue
+                if s.default is None or (type(obj).__name__ == "ODRecord" and s.subindex == 0
+                                         and _ACCESS[s.access_type] in ("ro", "const")):
+                    continue                    # a record's highest sub-index: durand's, from its structure
                 yield obj.index, (0 if hasattr(obj, "data_type") else s.subindex), s.default
 
     def _comm_objects(self):
@@ -329,8 +466,9 @@ class EmulatedDevice:
             comm = {(i, s): v for i, s, v in pdo_values if i < 0x1600 or 0x1800 <= i < 0x1A00}
             maps = {(i, s): v for i, s, v in pdo_values if (i, s) not in comm}
             for (i, s), v in comm.items():
-                if s == 1:
-                    od.write(i, 1, int(v) | 0x80000000, downloaded=True)
+                if s == 1:                      # CiA 301: invalidate with the COB-ID it has, then change it
+                    od.write(i, 1, od.read(i, 1) | PDO_INVALID, downloaded=True)
+                    od.write(i, 1, int(v) | PDO_INVALID, downloaded=True)
             for (i, s), v in comm.items():
                 if s != 1:
                     od.write(i, s, int(v), downloaded=True)
@@ -488,6 +626,13 @@ class EmulatedSensor(EmulatedDevice):
         super().__init__(devices, spec)
         self.od.update_callbacks[(0x6200, 0)].add(self._cyclic_timer)
 
+    def reset_application(self) -> None:
+        # 6004h is the measurement, not a parameter: after a reset node it reads the position again at once
+        # (the EDS default 0 would stand until the cylinder moved)
+        if self.raw is not None:
+            with self.internal():
+                self.od.write(0x6004, 0, self.raw)
+
     def _cyclic_timer(self, ms: int) -> None:
         if not self._internal and len(self.node.tpdo):
             with self.internal():
@@ -544,6 +689,9 @@ class EmulatedValve(EmulatedDevice):
     def reset_application(self) -> None:
         self.state, self._last_cw, self._rpdo_last = "INIT", 0, None
         self._write_status()
+        if self._raw_feedback is not None:     # 6301h:01 is the spool's measurement, as the sensor's 6004h
+            with self.internal():
+                self.od.write(0x6301, 1, self._raw_feedback)
 
     def _on_control_word(self, cw: int) -> None:
         rising_reset = bool(cw & 0b1000) and not self._last_cw & 0b1000
@@ -638,6 +786,7 @@ class CanopenDevices:
         self._stop = threading.Event()
         self.frames_in = 0
         self.frames_out = 0
+        self.oversized = 0                      # frames over 8 bytes a device would have sent (none: see _Link.send)
         with self._context():
             self.devices: dict[str, EmulatedDevice] = {}
             for spec in cfg.nodes:
