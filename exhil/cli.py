@@ -35,7 +35,12 @@ def cmd_run(args) -> int:
     if args.sample:                          # a campaign's sample: its scenario, machine and controller
         from exhil.campaign.cli import sample_run_config
         cfg = sample_run_config(args.sample, cfg)
-    check_config(cfg)
+    profile = check_config(cfg)
+    from exhil.run import choose_processes
+    if profile.plant is not None and choose_processes(cfg, profile) == "single":
+        print(f"exhil run: the plant's FMU {profile.plant.name} runs in this one process with the gateway and "
+              f"the ECU: a crash in its library ends the whole run (it cannot protect them); with --bus "
+              f"udp_multicast:239.74.163.2 the plant runs in a process of its own", file=sys.stderr, flush=True)
     print(f"exhil run: scenario {cfg.scenario}, controller {cfg.controller}, {cfg.mode}, "
           f"bus {cfg.bus or 'profile default'}", flush=True)
     from exhil_lib.rt import apply_realtime
@@ -53,9 +58,13 @@ def cmd_run(args) -> int:
     if args.json:                        # a run with no result says why in its JSON too
         write_json(result, args.json)
     if not result["completed"]:
-        print(f"exhil run: no result: {result['why']}", file=sys.stderr)
+        # the plant's model failed or its process ended: that first, then what the gateway did of it
+        cause = (f"plant model failed: {result['plant_failure']}" if result.get("plant_failure")
+                 else result.get("node_exited"))
+        print(f"exhil run: no result: {cause}; the gateway: {result['why']} (valves neutral)" if cause
+              else f"exhil run: no result: {result['why']}", file=sys.stderr)
         timing = ("SENSOR_TIMEOUT", "OVERRUN_STREAK", "ECU_HEARTBEAT_LOST", "E2E_SEQUENCE")
-        if cfg.mode == "realtime" and result["fault"]["code"] in timing:
+        if cfg.mode == "realtime" and result["fault"]["code"] in timing and not cause:
             # the supervisor did its job; on a shared or loaded machine the simulated nodes stall too
             print("exhil run: in real time the timeouts are a real machine's (3 ms for a sensor). A loaded or "
                   "shared computer stalls the simulated nodes for several ms now and then: see `exhil bench` "

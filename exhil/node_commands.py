@@ -144,6 +144,11 @@ def cmd_plant(args) -> int:
     finally:                                   # what the plant saw is written even when it failed
         if args.report and plant is not None:
             Path(args.report).write_text(json.dumps(plant.report()))
+        if plant is not None:
+            plant.plant.close()
+    if plant.model_failure is not None:        # its last line: what the run's parent reports
+        print(f"exhil plant: plant model failed: {plant.model_failure}", file=sys.stderr, flush=True)
+        return 3
     return 0
 
 

@@ -41,8 +41,8 @@ from gateway.node import GatewayNode
 from gateway.sequencer import CycleTable
 from gateway.supervisor import Limits
 from exhil_lib import roles
-from plant_server.model import ExcavatorPlant
 from plant_server.node import PlantNode
+from plant_server.plant_model import PlantModelFailed, is_fmu_profile, make_plant_model
 
 log = logging.getLogger("exhil.run")
 
@@ -82,6 +82,7 @@ def check_config(cfg: RunConfig) -> Profile:
     load_scenario(cfg.scenario)
     if profile.bus.interface not in IN_PROCESS:
         open_bus(profile.bus).shutdown()
+    check_plant(profile, cfg.scenario, own_process=choose_processes(cfg, profile) == "multi")
     return profile
 
 
@@ -182,14 +183,43 @@ def build_plant(bus, profile: Profile, scenario_name: str, *, faults=None, sim_c
     cycle = build_cycle(scenario, machine)
     start = cycle.cylinder_reference(0.0).position
     contract = BusContract.from_profile(profile)
-    plant_machine = with_plant_overrides(machine, scenario.get("plant"))   # the real machine may differ
-    model = ExcavatorPlant(plant_machine)
+    # the real machine may differ from the gateway's: the scenario's [plant] table, or the profile's FMU
+    model = make_plant_model(profile, machine, scenario.get("plant"))
     # the first step loads the compiled kernels (about 10 ms): here, not in the first ticks of a real-time
     # run, where it would stall the sensors past their timeout. PlantNode resets the model to `start`.
     model.reset(start)
-    model.step(profile.timing.period, np.zeros(3), np.zeros(3))
+    first_step(model, profile.timing.period)
     return PlantNode(bus, contract, profile, machine, scenario, model, start, faults=faults,
                      sim_clock=sim_clock, telemetry=telemetry, await_start=await_start)
+
+
+def first_step(model, period: float) -> None:
+    """One period from the reset pose, valves centred: a model that cannot take it (an FMU whose first
+    DoStep fails) is the user's to fix, said before the run (exit 2)."""
+    try:
+        model.step(period, np.zeros(3), np.zeros(3))
+    except PlantModelFailed as exc:
+        model.close()
+        raise BadValue(f"{exc} (its first step, before the run)") from None
+
+
+def check_plant(profile: Profile, scenario_name: str, *, own_process: bool) -> None:
+    """The profile's FMU plant built, initialised at the scenario's start and stepped once, before a run:
+    each mistake in one line. own_process: in a child process, which a crashing FMU takes down alone."""
+    if not is_fmu_profile(profile):
+        return
+    if own_process:
+        from exhil.fmu import probe_in_child
+        probe_in_child(profile, scenario_name)
+        return
+    machine = load_machine(profile.machine)
+    scenario = load_scenario(scenario_name)
+    model = make_plant_model(profile, machine, scenario.get("plant"))
+    try:
+        model.reset(build_cycle(scenario, machine).cylinder_reference(0.0).position)
+        first_step(model, profile.timing.period)
+    finally:
+        model.close()
 
 
 def build_ecu(bus, profile: Profile, *, autostart: bool = True, paced_by_plant: bool = False,
@@ -442,11 +472,27 @@ def run_multiprocess(cfg: RunConfig, profile: Profile, *, log_dir: Path | None =
         close_gateway_log(gateway)
         if after_gateway is not None:
             after_gateway()
-        return gateway, clock, wall, {"log_dir": str(log_dir)}
+        # a node process that ended during the run (a plant whose FMU crashed it), and a plant model
+        # that failed (its log says what and when): the run's account names them
+        return gateway, clock, wall, {"log_dir": str(log_dir), "exited": _children_failed(children, log_dir),
+                                      "plant_failure": _logged_plant_failure(log_dir / "plant.log")}
     finally:
         bus.shutdown()
         for p in children.values():
             _terminate(p)
+
+
+def _logged_plant_failure(path: Path) -> str | None:
+    """What a plant process logged when its model failed (plant_server/node.py), else None."""
+    marker = "plant model failed: "
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if marker in line:
+            return line.split(marker, 1)[1].removesuffix("; the sensors stop").strip()
+    return None
 
 
 class PeerFailed(RuntimeError):
@@ -519,6 +565,12 @@ def run(cfg: RunConfig, *, telemetry=None) -> dict:
     plant = nodes.get("plant")                   # embedded runs only: the plant is in this process
     if plant is not None:                        # how much of its time came late
         out["plant"] = {"ticks": plant.ticks, "caught_up_periods": plant.caught_up, "lost_time_s": plant.lost_time}
+        plant.plant.close()
+    failure = plant.model_failure if plant is not None else nodes.get("plant_failure")
+    if failure is not None:
+        out["plant_failure"] = failure
+    if nodes.get("exited"):
+        out["node_exited"] = nodes["exited"]
     return out
 
 

@@ -45,7 +45,7 @@ from gateway.sequencer import Sequencer
 from gateway.supervisor import Limits, Supervisor
 from exhil_lib import roles
 from plant_server.cycle_clock import CycleClock
-from plant_server.model import ExcavatorPlant
+from plant_server.plant_model import PlantModelFailed, make_plant_model
 from plant_server.sensor_model import SensorModel
 
 
@@ -61,12 +61,21 @@ class SimResult:
     saturated: np.ndarray     # (n, 3) bool: |command| at its limit
     sensor_frames: dict = field(default_factory=dict)   # frames late / lost (plant_server/sensor_model.py)
     fault: dict | None = None  # the fault the supervisor latched: {"fault", "joint", "reason", "t"}; None: none
+    plant_failure: str | None = None   # the plant model failed (an FMU's DoStep): what and when
 
 
 def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
     profile = profile or resolve_profile(cfg)
     machine, scenario, controller, table, ff = build_control(profile, cfg)
     contract = BusContract.from_profile(profile)
+    plant = make_plant_model(profile, machine, scenario.get("plant", {}))   # the plant node's, by the profile
+    try:
+        return _simulate(profile, contract, machine, scenario, controller, table, ff, plant)
+    finally:
+        plant.close()
+
+
+def _simulate(profile, contract, machine, scenario, controller, table, ff, plant) -> SimResult:
     cal = [profile.calibration[j] for j in JOINTS]
     limit = np.array([profile.valves[j].limit for j in JOINTS])
     q_pos = [contract.quantiser(r) for r in roles.POSITION]
@@ -74,11 +83,7 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
     q_cycle_time = contract.quantiser(roles.GATEWAY_CYCLE_TIME)
     timing = profile.timing
     T = timing.period
-
-    from exhil_lib.machine import with_plant_overrides
-    plant_cfg = scenario.get("plant", {})
-    plant = ExcavatorPlant(with_plant_overrides(machine, plant_cfg))
-    sensors = SensorModel(plant.machine.sensors, T)          # the plant node's sensor model
+    sensors = SensorModel(plant.sensors, T)                  # the plant node's sensor model
     state = plant.reset(table.position[0])
     # the gateway's parts, as GatewayNode wires them
     strokes = np.array([machine.cylinders[j].stroke for j in JOINTS])
@@ -107,6 +112,7 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
     measured_time = np.full(3, -np.inf)
     neutral = np.zeros(3)
     last_tick = math.ceil(START_DELAY / T) + n + int(round(10.0 / T))
+    failure = None                                    # the plant model's, once it failed
     k = -1
     while sequencer.phase != "done":
         k += 1
@@ -114,7 +120,7 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
             raise RuntimeError("no whole dig cycle: a sensor's first frame came too late (or never)")
         t = k * T
         # plant tick k: the valves take the newest command, the sensors sample, the model integrates
-        for i, position, lost in sensors.readings(state.positions):    # the frames the gateway reads now
+        for i, position, lost in (sensors.readings(state.positions) if failure is None else ()):  # read now
             counter, counters[i] = counters[i], (counters[i] + 1) % 16
             if lost or k < no_frames_before or (counter_check[i] is not None and not supervisor.position_counter_ok(
                     i, counter_check[i].check(counter, t), counter, t)):
@@ -125,7 +131,11 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
         true_pos = state.positions
         cycle_time = cycle_clock.at(t)
         loads = external_forces(scenario, cycle_time) if cycle_time is not None else np.zeros(3)
-        state = plant.step(T, applied, loads)
+        if failure is None:
+            try:
+                state = plant.step(T, applied, loads)
+            except PlantModelFailed as exc:     # as the plant node: the sensors stop, the gateway times them out
+                failure = str(exc)
         # gateway tick k: supervise, update (the ECU enables the valves throughout)
         verdict = supervisor.evaluate(t, measured, measured_time, ecu_age=0.0, ecu_enabled=True, estop=False,
                                       last_command=drive.command)
@@ -153,4 +163,4 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
         rec = {key: v[:rows] for key, v in rec.items()}
     metrics = tracking_metrics(rec["ref"], rec["pos"]) if len(rec["ref"]) else None
     return SimResult(metrics, np.arange(len(rec["ref"])) * T, rec["ref"], rec["pos"], rec["cmd"], rec["true"],
-                     rec["load"], np.abs(rec["cmd"]) >= limit - 1e-9, sensors.summary(), fault)
+                     rec["load"], np.abs(rec["cmd"]) >= limit - 1e-9, sensors.summary(), fault, failure)

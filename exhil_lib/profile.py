@@ -12,6 +12,7 @@ from pathlib import Path
 
 from exhil_lib.machine import JOINTS
 from exhil_lib.errors import BadValue, NotFound
+from exhil_lib.plant_spec import FmuPlantSpec, parse_plant, resolve_fmu_path
 from exhil_lib.resources import data_dir, find_resource, read_toml
 
 
@@ -115,6 +116,8 @@ class Profile:
     extra: dict = field(default_factory=dict)
     gains: str | None = None      # the gain folder tuned on this profile's machine (gains/<folder>/)
     supervision: dict = field(default_factory=dict)   # [supervision]: the supervisor's limits (gateway)
+    plant: FmuPlantSpec | None = None   # [plant]: what emulates the machine on the bench (None: the built-in
+                                        # model of `machine`; exhil_lib/plant_spec.py)
 
     def with_bus(self, bus: BusSpec | str | None) -> "Profile":
         if bus is None:
@@ -128,6 +131,8 @@ def _read_profile(path: Path, seen: tuple = ()) -> dict:
     if path in seen:
         raise BadValue(f"profile extends itself: {' -> '.join(str(p) for p in seen + (path,))}")
     d = read_toml(path)
+    if "plant" in d:                     # its FMU relative to this layer's file
+        d["plant"] = resolve_fmu_path(d["plant"], path.parent)
     base = d.pop("extends", None)
     if not base:
         return d
@@ -163,7 +168,8 @@ def load_profile(name_or_path: str | Path | None = None) -> Profile:
                    options={k: v for k, v in bus.items() if k not in known_bus})
     cal = {j: Calibration(**d.get("calibration", {}).get(j, {})) for j in JOINTS}
     valves = {j: ValveOutput(**d.get("valves", {}).get(j, {})) for j in JOINTS}
-    known = {"name", "description", "machine", "gains", "supervision", "bus", "dbc", "timing", "e2e", "signals", "calibration", "valves"}
+    known = {"name", "description", "machine", "gains", "supervision", "bus", "dbc", "timing", "e2e", "signals",
+             "calibration", "valves", "plant"}
     return Profile(
         name=d.get("name", path.stem), description=d.get("description", ""),
         machine=d.get("machine", "mini_excavator"), bus=spec, dbc_path=dbc_file,
@@ -171,4 +177,5 @@ def load_profile(name_or_path: str | Path | None = None) -> Profile:
         calibration=cal, valves=valves, source=path,
         extra={k: v for k, v in d.items() if k not in known}, gains=d.get("gains"),
         supervision=dict(d.get("supervision", {})),
+        plant=parse_plant(d.get("plant"), path.name),
     )

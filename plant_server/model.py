@@ -19,6 +19,7 @@ from exhil_lib.errors import BadValue
 from exhil_lib.linkage import Linkage
 from exhil_lib.machine import JOINTS, Machine
 from plant_server import hydraulics as hy
+from plant_server.plant_model import PlantModel, PlantState  # noqa: F401 - PlantState: where callers find it
 
 #: largest integration substep, s (docs/plant.md, "Integration": stable far beyond this, the size is
 #: set by accuracy; 20 substeps per 1 ms control period)
@@ -43,24 +44,6 @@ def _vector3(v, name: str) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} must be finite, got {a}")
     return a
-
-
-class PlantState(NamedTuple):
-    """One sample of the plant; the arrays are fresh copies, safe to keep."""
-
-    time: float                  # s since reset
-    positions: np.ndarray        # (3,) cylinder positions y, m (0 = retracted)
-    velocities: np.ndarray       # (3,) cylinder velocities, m/s (+ extends)
-    joint_angles: np.ndarray     # (3,) rad
-    cap_pressures: np.ndarray    # (3,) Pa
-    rod_pressures: np.ndarray    # (3,) Pa
-    spools: np.ndarray           # (3,) actual spool positions, normalised -1..1
-    supply_pressure: float       # Pa
-    pump_flow: float             # m^3/s drawn by the three valves from the supply node
-    relief_flow: float           # m^3/s over the relief valve
-    pump_speed: float = math.nan     # rad/s of the pump shaft (the engine's droop moves it)
-    payload: float = 0.0             # kg in the bucket (fixed payload + soil dug)
-    digging_force: float = 0.0       # N, tangential digging resistance at the bucket tip
 
 
 def _expm(a: np.ndarray) -> np.ndarray:
@@ -301,11 +284,13 @@ def _pack_nonidealities(machine: Machine, oil: OilState, cyl: np.ndarray, par: n
     par[hy.P_DRIVE] = 1.0 if (v.hysteresis > 0.0 or v.current_time_constant > 0.0) else 0.0
 
 
-class ExcavatorPlant:
-    """The nonlinear plant; one `step` per control period, substepped inside one compiled call."""
+class ExcavatorPlant(PlantModel):
+    """The nonlinear plant; one `step` per control period, substepped inside one compiled call (the
+    built-in implementation of plant_server.plant_model.PlantModel)."""
 
     def __init__(self, machine: Machine, max_substep: float = MAX_SUBSTEP):
         self.machine = machine
+        self.description = f"the built-in model of {machine.name}"
         self.linkage = Linkage(machine.linkage_geometry)
         self.strokes = np.array(machine.strokes, dtype=float)
         self.max_substep = float(max_substep)
@@ -357,6 +342,10 @@ class ExcavatorPlant:
         self._dt = dt
         self._t_base = self._time  # time = t_base + steps * dt, no drift from summing dt
         self._steps = 0
+
+    @property
+    def sensors(self):
+        return self.machine.sensors
 
     @property
     def substeps(self) -> int:

@@ -31,6 +31,7 @@ from exhil_lib.scenario import LoadSchedule
 from exhil_lib import roles
 from plant_server.canopen_side import CanopenPlantSide
 from plant_server.cycle_clock import CycleClock
+from plant_server.plant_model import PlantModelFailed
 from plant_server.sensor_model import SensorModel
 
 log = logging.getLogger("exhil.plant")
@@ -148,7 +149,11 @@ class PlantNode(NodeRuntime):
         self.trace: list[tuple] = []
         # the position sensors as the plant's machine has them (noise, conditioner, own clocks, frame
         # timing; seeded: lockstep runs stay deterministic), the same model as exhil/sim.py's
-        self.sensors = SensorModel(plant.machine.sensors, self.period)
+        self.sensors = SensorModel(plant.sensors, self.period)
+        # the model could not advance (an FMU's DoStep failed): its one-line account; from then on the
+        # sensors are silent and the model stands still, so that the gateway times them out and puts the
+        # valves to neutral, as on a machine whose sensors died
+        self.model_failure: str | None = None
         self.free_running = False
         self._ecu_message = contract.message_for_role("ecu.mode") if contract.has_role("ecu.mode") else None
         # lockstep across processes: the ECU follows the sim.tick frames at its own pace; every ECU
@@ -315,7 +320,7 @@ class PlantNode(NodeRuntime):
         # the sensors first: they send the state at t, which no frame read now changes (the valves act
         # on the next step), and a machine's sensor nodes do not wait for its valve nodes. In real time
         # the positions so leave before the plant reads the period's frames (docs/performance.md)
-        if self.canopen is None:
+        if self.canopen is None and self.model_failure is None:
             if self.faults is not None:
                 for msg in self.faults.release_delayed(t):
                     self.send(msg)
@@ -326,7 +331,8 @@ class PlantNode(NodeRuntime):
         # a valve wired the other way round (profile [valves] sign) moves its spool the other way
         spools, sign = self._spool_buffer, self._valve_sign
         if self.canopen is not None:      # the devices answer the gateway's SYNC, read just now
-            self._canopen_devices(t, spools)
+            if self.model_failure is None:
+                self._canopen_devices(t, spools)
         else:
             for i, v in enumerate(self.valves):
                 spools[i] = v.spool_command(t) * sign[i]
@@ -350,8 +356,13 @@ class PlantNode(NodeRuntime):
         extra = min(self.behind, CATCH_UP_PER_TICK)
         self.behind -= extra
         self.caught_up += extra
-        for _ in range(1 + extra):
-            self.state = self.plant.step(self.period, spools, self.loads)
+        if self.model_failure is None:
+            try:
+                for _ in range(1 + extra):
+                    self.state = self.plant.step(self.period, spools, self.loads)
+            except PlantModelFailed as exc:
+                self.model_failure = str(exc)
+                log.error("plant model failed: %s; the sensors stop", exc)
         if self._status_every and self.ticks % self._status_every == 0:
             self._send_valve_status()
         self.ticks += 1
@@ -407,10 +418,17 @@ class PlantNode(NodeRuntime):
 
     trace_every = 10         # ticks between two samples of the position trace of `report()` (run only)
 
+    failed_run_on = 1.0      # s of the node's time it goes on, sensors silent, after its model failed
+
     def after_step(self, t: float) -> bool:
         if self.trace_every and self.ticks % self.trace_every == 0 and len(self.trace) < 200000:
             self.trace.append((t, *self.state.positions.tolist(), *self.spools.tolist()))
+        if self.model_failure is not None:      # long enough for the gateway to see the sensors gone
+            self._failed_at = t if self._failed_at is None else self._failed_at
+            return t - self._failed_at < self.failed_run_on
         return True
+
+    _failed_at: float | None = None
 
     def status(self) -> dict:
         """The plant's state, as its telemetry status shows it."""
