@@ -264,6 +264,26 @@ def realtime_repetition(rt_cfg, rt_profile, duration: float, work: Path) -> dict
     return rep
 
 
+def plant_step_costs(profile, steps: int = 3000) -> dict:
+    """One period of the plant model on the same valve commands (exhil/fmu/cost.py): the built-in model
+    of the profile's machine, and, for a profile whose [plant] is an FMU, the FMU's step, its own
+    fmi2DoStep and what the adapter adds."""
+    import dataclasses
+    from exhil.fmu.cost import replay_commands, step_costs
+    from exhil.run import build_cycle
+    from exhil_lib.machine import load_machine
+    from exhil_lib.scenario import load_scenario
+    from plant_server.plant_model import make_plant_model
+    machine = load_machine(profile.machine)
+    start = build_cycle(load_scenario("s1"), machine).cylinder_reference(0.0).position
+    cmd, loads = replay_commands(steps)
+    builtin = dataclasses.replace(profile, plant=None)
+    out = {"builtin": step_costs(lambda: make_plant_model(builtin, machine), cmd, loads, profile.timing.period, start)}
+    if profile.plant is not None:
+        out["fmu"] = step_costs(lambda: make_plant_model(profile, machine), cmd, loads, profile.timing.period, start)
+    return out
+
+
 def main(args) -> int:
     from exhil_lib.rt import minimal_timer_slack
     from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
@@ -294,6 +314,18 @@ def main(args) -> int:
     out["compute_us"] = bench_controller(cfg, profile, errors)
     print(f"controller update (3 joints): p50 {out['compute_us']['p50']:.1f} us, "
           f"p99 {out['compute_us']['p99']:.1f} us", flush=True)
+
+    # 3. the plant model's step: an FMU profile's against the built-in model of its machine
+    out["plant_step_us"] = plant_step_costs(profile)
+    for name, c in out["plant_step_us"].items():
+        if name == "fmu":
+            print(f"plant step, FMU {profile.plant.name}: p50 {c['step_us']['p50']:.1f} us, p99 {c['step_us']['p99']:.1f} "
+                  f"us; its fmi2DoStep alone p50 {c['dostep_us']['p50']:.1f} us: the adapter adds "
+                  f"{c['overhead_us']:.1f} us ({c['set_get_us']['p50']:.1f} of them the FMU's fmi2SetReal and "
+                  f"fmi2GetReal, {c['adapter_python_us']:.1f} its own Python)", flush=True)
+        else:
+            print(f"plant step, built-in model of {profile.machine}: p50 {c['step_us']['p50']:.1f} us, "
+                  f"p99 {c['step_us']['p99']:.1f} us", flush=True)
 
     # on a CANopen profile: its gateway tick against the bench profile's (the issue's budget: +10 %)
     if "canopen" in profile.extra:

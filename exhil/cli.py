@@ -14,6 +14,7 @@
     exhil preflight  the checks before AUTO: every sensor present, plausible, fresh; valves answering; ECU
     exhil jog        bring-up: one cylinder, a small bounded command, a dead man's handle
     exhil canopen    a CANopen machine: scan its nodes, bring them up, generate its DBC, emulate its devices
+    exhil fmu        an FMU as the plant: info, check a profile's mapping, export the built-in plant
     exhil uml        run a command inside user-mode Linux with vcan0 (kernels without SocketCAN)
 """
 
@@ -319,6 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_commands(sub)
     from exhil.campaign.cli import add_parser as add_campaign_parser
     add_campaign_parser(sub)
+    from exhil.fmu.cli import add_parser as add_fmu_parser
+    add_fmu_parser(sub)
 
     u = sub.add_parser("uml", help="run a command in user-mode Linux with vcan0 (see docs/vcan-on-any-kernel.md)",
                        add_help=False)

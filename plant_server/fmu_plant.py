@@ -374,6 +374,30 @@ class FmuPlant(PlantModel):
         self.state = st
         return st
 
+    def dostep_alone(self, dt: float, spool_commands, external_forces) -> tuple[int, int]:
+        """The benchmark's baselines (exhil/fmu/cost.py): the FMU's own fmi2DoStep, ctypes call included,
+        and its fmi2SetReal + fmi2GetReal calls (what the FMU itself takes to be told and asked: a Python
+        FMU's getters, say), each timed alone; ns. The rest of `step` is the adapter's own work."""
+        import time
+        u = self._u6
+        u[0], u[1], u[2] = spool_commands
+        u[3], u[4], u[5] = external_forces
+        for k, src, f in self._in_src:
+            self._in_val[k] = u[src] * f
+        c = self.fmu.component
+        clock = time.perf_counter_ns
+        t0 = clock()
+        self._c_set(c, self._in_vr, self._n_in, self._in_val)
+        t1 = clock()
+        code = self._c_step(c, self._time, dt, 1)
+        t2 = clock()
+        self._c_get(c, self._out_vr, self._n_out, self._out_val)
+        t3 = clock()
+        if code > 1:
+            raise self._step_failed("fmi2DoStep", code, self._time)
+        self._time += dt
+        return t2 - t1, (t1 - t0) + (t3 - t2)
+
     def _step_failed(self, call: str, code: int, t: float) -> PlantModelFailed:
         last = f" ({self.messages[-1]})" if self.messages else ""
         return PlantModelFailed(f"FMU {self.name}: {call} at t = {t:.6f} s (simulated) returned "
