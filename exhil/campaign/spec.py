@@ -39,7 +39,9 @@ valve_flow_scale.<joint>, cylinders.<joint>.<field>, sensor_noise, noise_seed. `
 any parameter of the machine description, by its path in the machine file (exhil_lib.machine.parameter_paths:
 valves.overlap, valves.hysteresis, cylinders.boom.bristle_stiffness, fluid.temperature, payload.mass,
 sensors.frame_loss, ...) or in exhil_lib.machine.Machine (exhil/machine_paths.py: bulk_modulus), applied to
-the plant only, through [plant.machine] (exhil_lib.machine.set_parameter). A machine parameter added to the
+the plant only, through [plant.machine] (exhil_lib.machine.set_parameter). `fmu.<name>` is a parameter of
+the profile's FMU plant (its [plant] table, docs/fmu.md), by the FMU's own name, set through [plant.fmu]
+(relative draws multiply its [plant.parameters] value, else its start value). A machine parameter added to the
 description later is reachable with no code; its path is checked against the description when the
 campaign is loaded. A parameter with no value in the machine (fluid.temperature on the paper's machine:
 no temperature scaling) takes absolute draws only.
@@ -71,7 +73,7 @@ from exhil_lib.resources import find_resource, read_toml
 
 # the [plant] keys this version's plant and bus-free simulation read (a `plant.` path outside them is
 # refused: most likely a typing mistake; machine parameters are `machine.<path>`)
-PLANT_KEYS = ("valve_flow_scale", "cylinders", "sensor_noise", "noise_seed", "machine")
+PLANT_KEYS = ("valve_flow_scale", "cylinders", "sensor_noise", "noise_seed", "machine", "fmu")
 CAMPAIGN_KEYS = {"name", "description", "seed", "draws", "scenarios", "controllers", "feedforward", "horizon",
                  "profile", "gains", "parameter", "notes"}
 FEEDFORWARDS = ("velocity", "none")
@@ -268,11 +270,17 @@ def plant_table(values: dict) -> dict:
     """{path: value} -> the [plant] table it sets: plant.x.y -> [plant] x.y, machine.p -> [plant.machine] p."""
     from exhil.machine_paths import nest
 
-    flat = {}
+    flat, fmu = {}, {}
     for path, v in values.items():
         root, _, rest = path.partition(".")
-        flat[rest if root == "plant" else f"machine.{rest}"] = v
-    return nest(flat)
+        if root == "fmu":                 # an FMU's parameter names may hold dots: kept whole
+            fmu[rest] = v
+        else:
+            flat[rest if root == "plant" else f"machine.{rest}"] = v
+    out = nest(flat)
+    if fmu:
+        out["fmu"] = fmu
+    return out
 
 
 def load_campaign(name_or_path: str | Path) -> Campaign:
@@ -324,7 +332,8 @@ def parse_campaign(d: dict, source: str = "<campaign>") -> Campaign:
     for c in controllers:
         if c not in known:
             raise BadValue(f"{where}: no controller {c!r} (there are: {', '.join(known)})")
-    machine = load_machine(load_profile(profile).machine)
+    prof = load_profile(profile)
+    machine = load_machine(prof.machine)
 
     raw = d.get("parameter") or []
     if not isinstance(raw, list) or not all(isinstance(p, dict) for p in raw):
@@ -332,7 +341,7 @@ def parse_campaign(d: dict, source: str = "<campaign>") -> Campaign:
     params, seen = [], set()
     for i, p in enumerate(raw):
         ref = f"{where}: parameter {i + 1}"
-        params.append(_parameter(p, ref, machine))
+        params.append(_parameter(p, ref, machine, prof))
         if params[-1].path in seen:
             raise BadValue(f"{ref}: {params[-1].path} is given twice")
         seen.add(params[-1].path)
@@ -343,7 +352,28 @@ def parse_campaign(d: dict, source: str = "<campaign>") -> Campaign:
                     gains=dict(gains), source=source)
 
 
-def _parameter(p: dict, ref: str, machine) -> Parameter:
+def _fmu_parameter(p: dict, ref: str, name: str, profile, dist, relative: bool) -> Parameter:
+    """fmu.<name>: a parameter of the profile's FMU plant; nominal: its [plant.parameters] value, else its start."""
+    if profile is None or profile.plant is None:
+        raise BadValue(f"{ref}: fmu.<name> needs a profile whose [plant] is an FMU (the campaign's profile "
+                       f"{getattr(profile, 'name', None)!r} has the built-in model)")
+    from plant_server.fmu_plant import describe_fmu
+    md = describe_fmu(profile.plant.fmu)
+    v = {x.name: x for x in md.modelVariables}.get(name)
+    if v is None or v.causality != "parameter":
+        raise BadValue(f"{ref}: FMU {profile.plant.name} has no parameter {name!r}"
+                       + (f" ({name} has causality {v.causality})" if v is not None else ""))
+    nominal = profile.plant.parameters.get(name, v.start)
+    try:
+        nominal = float(nominal) if nominal is not None else None
+    except ValueError:
+        nominal = None
+    if relative and nominal is None:
+        raise BadValue(f"{ref}: relative needs a number as {name}'s nominal value")
+    return Parameter(f"fmu.{name}", dist, relative, str(p.get("source", "")), nominal)
+
+
+def _parameter(p: dict, ref: str, machine, profile=None) -> Parameter:
     from exhil_lib.machine import parameter_paths, set_parameter
     from exhil.machine_paths import get_value, is_table
 
@@ -352,21 +382,23 @@ def _parameter(p: dict, ref: str, machine) -> Parameter:
         raise BadValue(f"{ref}: needs a path (plant.<key>... or machine.<path>)")
     ref = f"{ref} ({path})"
     root, _, rest = path.partition(".")
-    if root not in ("plant", "machine") or not rest or "" in rest.split("."):
-        raise BadValue(f"{ref}: a path starts with plant. (the scenario's [plant] table) or machine. "
-                       f"(the machine description)")
+    if root not in ("plant", "machine", "fmu") or not rest or "" in rest.split("."):
+        raise BadValue(f"{ref}: a path starts with plant. (the scenario's [plant] table), machine. "
+                       f"(the machine description) or fmu. (a parameter of the profile's FMU plant)")
     dist = Distribution.parse(p, ref)
     relative = p.get("relative", False)
     if not isinstance(relative, bool):
         raise BadValue(f"{ref}: relative is true or false")
+    if root == "fmu":
+        return _fmu_parameter(p, ref, rest, profile, dist, relative)
     nominal = None
     if root == "plant":
         key = rest.split(".")[0]
         if key not in PLANT_KEYS:
             raise BadValue(f"{ref}: the [plant] table has no key {key!r} (it has {', '.join(PLANT_KEYS)}); "
                            f"a parameter of the machine description is machine.<path>")
-        if key == "machine":
-            return _parameter({**p, "path": rest}, ref, machine)
+        if key in ("machine", "fmu"):
+            return _parameter({**p, "path": rest}, ref, machine, profile)
         if relative:
             raise BadValue(f"{ref}: relative draws need a machine.<path> (the nominal value is the machine file's)")
     else:
@@ -394,11 +426,19 @@ def check_campaign(campaign: Campaign) -> None:
     from exhil_lib.scenario import _merge, load_scenario
     from gateway.controllers.base import load_gains
 
-    machine = load_machine(load_profile(campaign.profile).machine)
+    profile = load_profile(campaign.profile)
+    machine = load_machine(profile.machine)
     plant = campaign.sample(0).plant
     for name in campaign.scenarios:
         sc = load_scenario(name)
         try:
+            if profile.plant is not None:     # an FMU: the sensors' keys, and its parameters by name
+                from plant_server.fmu_plant import Mapping, describe_fmu
+                from plant_server.plant_model import split_fmu_overrides
+                sensors, parameters = split_fmu_overrides(_merge(sc.get("plant", {}), plant), profile.plant.name)
+                with_plant_overrides(machine, sensors)
+                Mapping(profile.plant, describe_fmu(profile.plant.fmu), parameters)
+                continue
             with_plant_overrides(machine, _merge(sc.get("plant", {}), plant))
         except UserError:
             raise
