@@ -273,7 +273,7 @@ def plant_step_costs(profile, steps: int = 3000) -> dict:
     from exhil.run import build_cycle
     from exhil_lib.machine import load_machine
     from exhil_lib.scenario import load_scenario
-    from plant_server.plant_model import make_plant_model
+    from plant_server.plant_factory import make_plant_model
     machine = load_machine(profile.machine)
     start = build_cycle(load_scenario("s1"), machine).cylinder_reference(0.0).position
     cmd, loads = replay_commands(steps)

@@ -30,7 +30,7 @@ from exhil_lib.busio import IN_PROCESS, open_bus
 from exhil_lib.errors import BadValue
 from exhil_lib.clock import LockstepClock, LockstepStalled, RealTimeClock
 from exhil_lib.linkage import Linkage
-from exhil_lib.machine import load_machine, with_plant_overrides
+from exhil_lib.machine import load_machine
 from exhil_lib.node_runtime import frozen_heap
 from exhil_lib.profile import Profile, load_profile
 from exhil_lib.scenario import load_scenario
@@ -42,7 +42,8 @@ from gateway.sequencer import CycleTable
 from gateway.supervisor import Limits
 from exhil_lib import roles
 from plant_server.node import PlantNode
-from plant_server.plant_model import PlantModelFailed, is_fmu_profile, make_plant_model
+from plant_server.plant_factory import is_fmu_profile, make_plant_model
+from plant_server.plant_model import PlantModelFailed
 
 log = logging.getLogger("exhil.run")
 

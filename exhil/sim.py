@@ -45,7 +45,8 @@ from gateway.sequencer import Sequencer
 from gateway.supervisor import Limits, Supervisor
 from exhil_lib import roles
 from plant_server.cycle_clock import CycleClock
-from plant_server.plant_model import PlantModelFailed, make_plant_model
+from plant_server.plant_factory import make_plant_model
+from plant_server.plant_model import PlantModelFailed
 from plant_server.sensor_model import SensorModel
 
 

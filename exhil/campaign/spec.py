@@ -434,7 +434,7 @@ def check_campaign(campaign: Campaign) -> None:
         try:
             if profile.plant is not None:     # an FMU: the sensors' keys, and its parameters by name
                 from plant_server.fmu_plant import Mapping, describe_fmu
-                from plant_server.plant_model import split_fmu_overrides
+                from plant_server.plant_factory import split_fmu_overrides
                 sensors, parameters = split_fmu_overrides(_merge(sc.get("plant", {}), plant), profile.plant.name)
                 with_plant_overrides(machine, sensors)
                 Mapping(profile.plant, describe_fmu(profile.plant.fmu), parameters)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import re
 import sys
 from pathlib import Path
@@ -127,7 +126,7 @@ def cmd_check(args) -> int:
     from exhil_lib.scenario import load_scenario
     from fmpy.validation import validate_fmu
     from plant_server.fmu_plant import variable_unit
-    from plant_server.plant_model import make_plant_model
+    from plant_server.plant_factory import make_plant_model
     profile = resolve_profile(RunConfig(profile=args.profile))
     spec = profile.plant
     if spec is None:
@@ -184,7 +183,7 @@ def cmd_check(args) -> int:
           f"p50 {d['p50']:.1f} us, p99 {d['p99']:.1f} us; the adapter adds {c['overhead_us']:.1f} us, "
           f"{c['set_get_us']['p50']:.1f} of them the FMU's own fmi2SetReal and fmi2GetReal ({args.steps} steps)")
     if s["p99"] > period * 1e6:
-        print(f"  its p99 step is over the period: it cannot keep up with real time here")
+        print("  its p99 step is over the period: it cannot keep up with real time here")
     print("check: " + ("passed" if ok else "FAILED"))
     return 0 if ok else 1
 

@@ -134,21 +134,24 @@ GATEWAY_JOINTS = Stream(1, "gateway", "joints", (
                                    "quantisation), +1 extends; 0 with drive = 0"),
 ), "per tick: what the gateway read, computed and wrote")
 
+# a plant model that does not compute a field (an FMU that maps no such output: docs/fmu.md) gives NaN
+_NOT_GIVEN = " (NaN, null in JSON: not given by the model)"
+
 PLANT_STATE = Stream(2, "plant", "state", (
     _c("tick", "<i8", 1, "", "plant tick index from 0"),
     _c("t", "<f8", 1, "s", "the tick's time on the plant's clock; the state is the one at t, whose positions "
                            "the sensors sent at t"),
     _c("position", "<f8", 3, "m", "true cylinder position (before sensor quantisation)"),
-    _c("velocity", "<f8", 3, "m/s", "true cylinder velocity"),
-    _c("joint_angle", "<f8", 3, "rad", "joint angles"),
-    _c("cap_pressure", "<f4", 3, "Pa", "cap-side chamber pressure"),
-    _c("rod_pressure", "<f4", 3, "Pa", "rod-side chamber pressure"),
-    _c("spool", "<f4", 3, "1", "actual spool position, normalised"),
+    _c("velocity", "<f8", 3, "m/s", "true cylinder velocity" + _NOT_GIVEN),
+    _c("joint_angle", "<f8", 3, "rad", "joint angles" + _NOT_GIVEN),
+    _c("cap_pressure", "<f4", 3, "Pa", "cap-side chamber pressure" + _NOT_GIVEN),
+    _c("rod_pressure", "<f4", 3, "Pa", "rod-side chamber pressure" + _NOT_GIVEN),
+    _c("spool", "<f4", 3, "1", "actual spool position, normalised" + _NOT_GIVEN),
     _c("spool_command", "<f4", 3, "1", "spool command the valves apply over [t, t + T] (0 when a valve is neutral)"),
     _c("load", "<f4", 3, "N", "external load force, + opposes extension"),
-    _c("supply_pressure", "<f4", 1, "Pa", "pump supply pressure"),
-    _c("pump_flow", "<f4", 1, "m^3/s", "flow drawn by the valves"),
-    _c("relief_flow", "<f4", 1, "m^3/s", "flow over the relief valve"),
+    _c("supply_pressure", "<f4", 1, "Pa", "pump supply pressure" + _NOT_GIVEN),
+    _c("pump_flow", "<f4", 1, "m^3/s", "flow drawn by the valves" + _NOT_GIVEN),
+    _c("relief_flow", "<f4", 1, "m^3/s", "flow over the relief valve" + _NOT_GIVEN),
 ), "per tick: the plant's true state, as the plant knows it (for evaluation)")
 
 STREAMS = {s.id: s for s in (GATEWAY_JOINTS, PLANT_STATE)}
