@@ -279,8 +279,13 @@ def plots(out: dict, directory: Path) -> list[Path]:
 
 def main(args) -> int:
     from exhil_lib.profile import load_profile
-    load_profile(args.profile)              # a profile that does not exist is said before any run starts
-    out = run_compare(alpha_sweep=args.alpha_sweep, horizon=args.horizon, workers=args.workers,
+    profile = load_profile(args.profile)    # a profile that does not exist is said before any run starts
+    scenarios = None
+    if profile.plant is not None:            # S3 mismatches the built-in model's valves: nothing to an FMU
+        scenarios = [s for s in SCENARIOS if s != "s3"]
+        print(f"compare: the plant is FMU {profile.plant.name}: {', '.join(s.upper() for s in scenarios)} (S3 changes "
+              f"the built-in model's valve gains, which an FMU plant does not have)", flush=True)
+    out = run_compare(alpha_sweep=args.alpha_sweep, horizon=args.horizon, workers=args.workers, scenarios=scenarios,
                       profile=args.profile, feedforward=getattr(args, "feedforward", "velocity"))
     md = markdown(out)
     print()
