@@ -6,7 +6,7 @@ built-in plant exported as an FMU and run back, every bad input of an FMU plant 
 Costs (this 2-core VM, loaded): the fast tests here take about 40 s together (the FMU builds ~1 s,
 each bad input ~0.1-3 s, the runs that fail after 1 s ~3 s each); the slow ones: the servo over
 udp_multicast in lockstep with the replay ~70 s, in real time ~30 s, the round trip ~15 s, the segfault
-over udp_multicast ~25 s, the campaign ~35 s.
+and the DoStep error over udp_multicast ~25 and ~35 s, the campaign ~35 s: about 3.5 min.
 """
 
 from __future__ import annotations
@@ -296,6 +296,19 @@ def test_a_segfaulting_fmu_takes_down_only_the_plant_process(fmus):
     left = [p for p in Path("/proc").iterdir() if p.name.isdigit() and str(profile).encode() in
             _cmdline(p)]
     assert left == []
+
+
+@pytest.mark.slow
+def test_an_fmu_failing_in_the_plant_process_is_named_by_the_run(fmus):
+    """~35 s: over udp_multicast, the plant process's FMU returns fmi2Error at t = 1 s: its sensors stop,
+    the gateway (this run's process) times them out and goes neutral, and the run's one line names the
+    FMU's status and simulated time, read from the plant's log."""
+    r = exhil("run", "--profile", str(faulty(fmus, 1, 1.0)), "--bus", f"udp_multicast:239.74.177.{os.getpid() % 200 + 20}")
+    ends = [ln for ln in r.stderr.splitlines() if ln.startswith("exhil run: no result")]
+    assert r.returncode == 1 and len(ends) == 1, r.stderr
+    assert ends[0].startswith("exhil run: no result: plant model failed: FMU servo.fmu: fmi2DoStep at t = 1.000000 s "
+                              "(simulated) returned fmi2Error"), ends
+    assert "SENSOR_TIMEOUT" in ends[0] and ends[0].endswith("(valves neutral)") and "Traceback" not in r.stderr
 
 
 def _cmdline(p: Path) -> bytes:
