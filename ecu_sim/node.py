@@ -14,11 +14,15 @@ Modes (the values of role ecu.mode in the DBC): OFF, MANUAL, AUTO, ESTOP.
   saw after it joined, so a gateway that joins later never runs a start meant for another.
 - `autostart` (bench runs): AUTO once the gateway is alive, then one START once the gateway has heard the
   ECU (its status has left INIT), so that the gateway sees the START happen.
-- Bench requests (role bench.request) are E2E protected. A request that comes after a silence longer than
-  the DBC's minimum spacing (100 ms) starts a new counter sequence: every `exhil ecu ...` is a new process
-  whose counter starts at 0. An E-stop is honoured in every state, whatever its counter. The ECU echoes
-  each request it handled (code, counter) with what it did (ecu.request_result), so the tool that sent it
-  can tell done from refused from never received.
+- Operator requests (bench request frames, role bench.request, E2E protected; and the same requests over
+  Zenoh, through `operator_request`) follow one set of rules. An E-stop is honoured in every state,
+  whatever its counter, at once. Any other request closer than the DBC's minimum spacing (100 ms) to the
+  last one the ECU took is refused (REFUSED_TOO_SOON) and does nothing: a flood of valid frames moves
+  nothing more than one request in 100 ms would. A START while one is under way (taken by the gateway and
+  not yet finished: its approach and its cycle) is refused (REFUSED_CYCLE_RUNNING). The ECU echoes each
+  request it handled (code, counter and the requesting tool's own number, ecu.request_client) with what it
+  did (ecu.request_result), so the tool that sent it tells done from refused from never received, and
+  never takes another tool's answer for its own.
 
 A real machine's ECU takes this node's place on the bus; it speaks the same frames.
 """
@@ -37,13 +41,16 @@ from exhil_lib.node_runtime import NodeRuntime
 
 log = logging.getLogger("exhil.ecu")
 
-# Bench requests are events at least this far apart (the DBC's GenMsgDelayTime of the request frame): a request after a
-# longer silence starts a new E2E sequence; closer ones are checked for repetition
+# Operator requests are events at least this far apart (the DBC's GenMsgDelayTime of the request frame): one closer
+# to the last request taken is refused, an E-stop apart
 REQUEST_MIN_SPACING = 0.1
+# a START the gateway has not begun (its status ACTIVE) within this long was not taken: another may be made
+START_TAKE_TIMEOUT = 1.0
 
 # what the ECU did with a request: the names of role ecu.request_result's value table
-DONE, REFUSED_ESTOP, REFUSED_NO_GATEWAY, REFUSED_NOT_AUTO, UNKNOWN, REPEATED = (
-    "DONE", "REFUSED_ESTOP_LATCHED", "REFUSED_NO_GATEWAY", "REFUSED_NOT_AUTO", "UNKNOWN_REQUEST", "REPEATED_IGNORED")
+DONE, REFUSED_ESTOP, REFUSED_NO_GATEWAY, REFUSED_NOT_AUTO, UNKNOWN, TOO_SOON, CYCLE_RUNNING = (
+    "DONE", "REFUSED_ESTOP_LATCHED", "REFUSED_NO_GATEWAY", "REFUSED_NOT_AUTO", "UNKNOWN_REQUEST", "REFUSED_TOO_SOON",
+    "REFUSED_CYCLE_RUNNING")
 
 
 class EcuNode(NodeRuntime):
@@ -60,8 +67,13 @@ class EcuNode(NodeRuntime):
         self.reset_seq = 0
         self.cycle_seq = 0
         self.cycle_request = False       # a start requested for the gateway that is alive now
-        self.last_request: tuple[int, int, str] | None = None   # (code, counter, result) of the last one handled
+        # (code, counter, client, result) of the last operator request handled (client 0: not a bus tool's)
+        self.last_request: tuple[int, int, int, str] | None = None
         self.last_result: str | None = None
+        self._request_taken_at = -math.inf          # when the last operator request was taken (not too soon)
+        self._start = None                          # a START under way: "pending" (not begun) or "cycle"
+        self._start_since = 0.0                     # when it was made
+        self._start_seen_active = False             # the gateway has reported ACTIVE since it was made
         self._gateway_ready = False      # the current gateway has left INIT (a later INIT: it restarted)
         self.autostart = autostart
         self._autostart_pending = autostart          # AUTO, then START: see _autostart_if_due
@@ -82,15 +94,17 @@ class EcuNode(NodeRuntime):
         delta = profile.timing.max_counter_delta
         self._seq = {m: SequenceChecker(max_delta=delta, resync_after=self.timing.heartbeat_timeout)
                      for m in contract.codecs}
-        if self._request_message is not None:
-            self._seq[self._request_message] = SequenceChecker(max_delta=delta, resync_after=REQUEST_MIN_SPACING)
+        if self._request_message is not None:     # requests are judged by their spacing, not their counter
+            del self._seq[self._request_message]
         if self._sim_message is not None:                 # every tick: on the fast path
             self.inbox.route(contract.codecs[self._sim_message], self._sim_tick_reader())
         self._request_results = choice_table(contract, "ecu.request_result") \
             if contract.has_role("ecu.request_result") else {}
+        self.request_codes = {name: code for code, name in self.requests.items()}
         self._status_roles = [r for r in ("ecu.mode", "ecu.enable", "ecu.estop", "ecu.gateway_alive", "ecu.reset_seq",
                                           "ecu.cycle_seq", "ecu.cycle_request", "ecu.request_code",
-                                          "ecu.request_counter", "ecu.request_result") if contract.has_role(r)]
+                                          "ecu.request_counter", "ecu.request_result", "ecu.request_client")
+                              if contract.has_role(r)]
         self._status_encoder = contract.encoder(self._status_roles)
         self._gw_states = {v: k for k, v in choice_table(contract, "gateway.state").items()} \
             if contract.has_role("gateway.state") else {}
@@ -120,18 +134,60 @@ class EcuNode(NodeRuntime):
                 self._clear_cycle_request(f"left AUTO ({why})")
 
     def _clear_cycle_request(self, why: str) -> None:
+        self._start = None                   # nothing under way any more: a new START may be made
         if self.cycle_request:
             self.cycle_request = False
             self._send_now = True
             self.events.append((self._now, f"cycle request {self.cycle_seq} withdrawn: {why}"))
 
     def request(self, name: str, argument: int = 0) -> bool:
-        """Carry out an operator request (also what a bench request frame does). True if done; the
-        outcome's name (the ecu.request_result value table) is in `last_result`."""
+        """Carry out a request of this ECU's own (autostart) or of its host program, without the operator
+        rules' spacing (`operator_request` has them). True if done; the outcome's name (the
+        ecu.request_result value table) is in `last_result`."""
         self.last_result = result = self._carry_out(name)
         if result != DONE:
             log.warning("ECU: %s refused (%s) at t=%.3f s", name, result, self._now)
         return result == DONE
+
+    def operator_request(self, name: str, now: float, *, argument: int = 0, counter: int = 0, client: int = 0) -> str:
+        """An operator's request (a bench request frame, or one over Zenoh): an E-stop at once; anything
+        else refused if it comes closer than REQUEST_MIN_SPACING to the last request taken. Echoed on
+        the bus in the next status frame (sent at once); returns the outcome's name."""
+        self._now = now
+        if name != "ESTOP" and now - self._request_taken_at < REQUEST_MIN_SPACING:
+            self.last_result = result = TOO_SOON
+            log.warning("ECU: %s refused: %.0f ms after the last request (at least %.0f ms apart)", name,
+                        (now - self._request_taken_at) * 1000, REQUEST_MIN_SPACING * 1000)
+        else:
+            self._request_taken_at = now
+            self.request(name, argument)
+            result = self.last_result
+        self.last_request = (self.request_codes.get(name, 0), counter, client, result)
+        self._send_now = True
+        return result
+
+    def _start_under_way(self) -> bool:
+        """A START made and not yet over: not begun by the gateway (for up to START_TAKE_TIMEOUT), or its
+        approach and cycle running."""
+        if self._start == "pending" and not self._start_seen_active \
+                and self._now - self._start_since > START_TAKE_TIMEOUT:
+            self._start = None                # the gateway never took it: another may be made
+        return self._start is not None
+
+    def _follow_start(self, state: str | None, cycle_time: float) -> None:
+        """A START's course, from the gateway's status: ACTIVE while it approaches and runs the cycle (its
+        cycle time above 0 during the cycle), anything else once it has ended or been aborted."""
+        if self._start is None:
+            return
+        if self._start == "pending":
+            if state == "ACTIVE":
+                self._start_seen_active = True
+                if cycle_time > 0.0:
+                    self._start = "cycle"
+            elif self._start_seen_active:
+                self._start = None            # aborted during the approach
+        elif state != "ACTIVE" or cycle_time <= 0.0:
+            self._start = None                # the cycle finished (or was aborted)
 
     def _carry_out(self, name: str) -> str:
         if name == "ESTOP":
@@ -160,8 +216,11 @@ class EcuNode(NodeRuntime):
                 return REFUSED_NOT_AUTO
             if not self.gateway_alive:
                 return REFUSED_NO_GATEWAY
+            if self._start_under_way():
+                return CYCLE_RUNNING
             self.cycle_seq = (self.cycle_seq + 1) & 0xFF
             self.cycle_request = True
+            self._start, self._start_since, self._start_seen_active = "pending", self._now, False
             self.events.append((self._now, f"start cycle {self.cycle_seq}"))
             self._send_now = True
         elif name == "STOP_CYCLE":
@@ -194,23 +253,18 @@ class EcuNode(NodeRuntime):
             if status is not SequenceStatus.REPEATED:
                 self.gateway_time = now
                 self.gateway_state = int(frame.values.get("gateway.state", 0))
-                self._follow_gateway_session(self._gw_states.get(self.gateway_state))
+                state = self._gw_states.get(self.gateway_state)
+                self._follow_gateway_session(state)
+                if self._start is not None:
+                    self._follow_start(state, float(frame.values.get("gateway.cycle_time", 0.0)))
         elif frame.message == self._request_message:
-            code = int(frame.values["bench.request"])
-            name = self.requests.get(code, "NONE")
-            self._now = now
-            # an E-stop is honoured whatever its counter: repeating one can only stop the machine
-            if status is SequenceStatus.REPEATED and name != "ESTOP":
-                result = REPEATED
-                log.warning("ECU: bench request %s ignored: counter %s repeated within %.0f ms",
-                            name, frame.counter, REQUEST_MIN_SPACING * 1000)
-            elif name == "NONE":
+            # the counter is not checked: a repetition within 100 ms is too soon anyway, an E-stop is
+            # honoured whatever its counter (repeating one can only stop the machine)
+            name = self.requests.get(int(frame.values["bench.request"]), "NONE")
+            if name == "NONE":
                 return
-            else:
-                self.request(name, int(frame.values.get("bench.argument", 0)))
-                result = self.last_result
-            self.last_request = (code, frame.counter or 0, result)
-            self._send_now = True
+            self.operator_request(name, now, argument=int(frame.values.get("bench.argument", 0)),
+                                  counter=frame.counter or 0, client=int(frame.values.get("bench.client", 0)))
 
     def _sim_tick_reader(self):
         """The ECU's clock in lockstep (the plant's sim.tick frames): a corrupt or repeated frame is not
@@ -300,12 +354,13 @@ class EcuNode(NodeRuntime):
     def _send_status(self) -> None:
         if self.mute is not None and self.mute[0] <= self._now < self.mute[0] + self.mute[1]:
             return
-        code, counter, result = self.last_request or (0, 0, None)
+        code, counter, client, result = self.last_request or (0, 0, 0, None)
         values = {"ecu.mode": self.modes[self.mode], "ecu.enable": int(self.enable),
                   "ecu.estop": int(self.mode == "ESTOP"), "ecu.gateway_alive": int(self.gateway_alive),
                   "ecu.reset_seq": self.reset_seq, "ecu.cycle_seq": self.cycle_seq,
                   "ecu.cycle_request": int(self.cycle_request), "ecu.request_code": code,
-                  "ecu.request_counter": counter, "ecu.request_result": self._request_results.get(result, 0)}
+                  "ecu.request_counter": counter, "ecu.request_result": self._request_results.get(result, 0),
+                  "ecu.request_client": client}
         for msg in self._status_encoder([values[r] for r in self._status_roles]):
             self.send(msg)
         self._send_now = False

@@ -339,8 +339,8 @@ class Bench:
 
     def request(self, action: str, terminal: str = "A") -> object:
         """An operator request from one of two terminals. Each is what `exhil ecu ACTION` is: a new
-        client, its counter from 0 (two terminals within 100 ms: the second is a repetition to the
-        ECU, and the client sends it again with the next counter)."""
+        client, its own number, its counter from 0 (two requests within 100 ms: the ECU refuses the
+        second as too soon, and its client sends it again once the spacing has passed)."""
         from ecu_sim.client import EcuClient
         self._mark("request", "ecu", f"{terminal}:{action}")
         wait = 0.5 if self.running("ecu") else 0.02
@@ -495,7 +495,7 @@ class Invariants:
         if name == "ESTOP" and self.estop_request is None and not (self.ecu and self.ecu["estop"]):
             self.estop_request = [self.step, 0]
         elif name == "RESET" and self.ecu and self.ecu["estop"]:
-            self.reset_request = [self.step, 0, counter or 0]
+            self.reset_request = [self.step, 0, counter or 0, int(v.get("bench.client", 0))]
 
     def _ecu(self, v: dict) -> None:
         new = {"mode": self.modes.get(int(v["ecu.mode"])), "enable": bool(v.get("ecu.enable", 0)),
@@ -530,10 +530,10 @@ class Invariants:
             self.reset_request[1] += 1
             if not new["estop"]:
                 self.reset_request = None
-            elif self._answered_as_repetition(v, "RESET", self.reset_request[2]):
-                # the ECU took that frame for a repetition of the request before it (the same counter within
-                # 100 ms: two terminals, each a new client) and said so; the client sends it again with
-                # the next counter (ecu_sim/client.py), and that frame is the request to honour
+            elif self._answered_too_soon(v, "RESET", self.reset_request[2], self.reset_request[3]):
+                # the ECU refused that frame as too soon after the request before it (within 100 ms: two
+                # terminals) and said so; the client sends it again once the spacing has passed
+                # (ecu_sim/client.py), and that frame is the request to honour
                 self.reset_request = None
             elif self.reset_request[1] > 3:
                 self.violations.append(f"step {self.reset_request[0]}: a RESET after an E-stop that the ECU did "
@@ -541,11 +541,12 @@ class Invariants:
                 self.reset_request = None
         self.ecu = new
 
-    def _answered_as_repetition(self, v: dict, request: str, counter: int) -> bool:
-        """The ECU's status echoes `request` with `counter`, ignored as a repetition."""
-        return (self.results.get(int(v.get("ecu.request_result", 0))) == "REPEATED_IGNORED"
+    def _answered_too_soon(self, v: dict, request: str, counter: int, client: int) -> bool:
+        """The ECU's status echoes `request` with `counter` of `client`, refused as too soon."""
+        return (self.results.get(int(v.get("ecu.request_result", 0))) == "REFUSED_TOO_SOON"
                 and self.requests.get(int(v.get("ecu.request_code", -1))) == request
-                and int(v.get("ecu.request_counter", -1)) == counter)
+                and int(v.get("ecu.request_counter", -1)) == counter
+                and int(v.get("ecu.request_client", 0)) == client)
 
     def _gateway(self, v: dict) -> None:
         code = int(v.get("gateway.fault", 0))

@@ -166,6 +166,8 @@ def cmd_ecu(args) -> int:
             print(f"ECU on {profile.bus} ({args.mode}){', autostart' if args.autostart else ''}", flush=True)
             ecu.run(clock, stop=lambda: stop[0])
         return 0
+    if args.over_zenoh:
+        return _ecu_request_over_zenoh(args)
     from ecu_sim.client import EcuClient
     with EcuClient(profile) as client:
         if args.action == "status":
@@ -178,6 +180,33 @@ def cmd_ecu(args) -> int:
         ok = client.request(args.action, wait=args.timeout)
         print(ok.message)
         return 0 if ok.accepted else 1
+
+
+def _ecu_request_over_zenoh(args) -> int:
+    """`exhil ecu ACTION --over-zenoh`: the request as a Zenoh query (TelemetryClient.request), with this
+    command's Zenoh flags (an operator's identity: zenoh/client-operator.json5)."""
+    from exhil_lib.errors import BadValue
+    from exhil.telemetry.client import TelemetryClient
+    from exhil.telemetry.config import settings_from_args
+    if args.action in ("run", "status"):
+        raise BadValue(f"--over-zenoh sends a request (estop, reset, auto, ...), not {args.action!r} "
+                       f"(the ECU's status over Zenoh: exhil monitor)")
+    try:
+        client = TelemetryClient(args.machine, settings_from_args(args), retry_for=args.timeout).open()
+    except ConnectionError as exc:
+        print(f"ECU: {args.action} not sent: {exc}")
+        return 1
+    try:
+        answer = client.request(args.action, timeout=args.timeout)
+    finally:
+        client.close()
+    if answer.get("accepted"):
+        print(f"ECU: {args.action} done over Zenoh (mode {answer.get('mode')})")
+        return 0
+    why = answer.get("error") or answer.get("result")
+    mode = f" (mode {answer['mode']})" if answer.get("mode") else ""
+    print(f"ECU: {args.action} over Zenoh refused: {why}{mode}")
+    return 1
 
 
 def add_node_commands(sub) -> None:
@@ -220,6 +249,9 @@ def add_node_commands(sub) -> None:
     _add_node_args(e, scenario=False)
     e.add_argument("--autostart", action="store_true", help="run: go to AUTO and start a dig cycle once the gateway is seen")
     e.add_argument("--timeout", type=positive(float), default=1.0, help="requests: how long to wait for the ECU's answer, s")
+    e.add_argument("--over-zenoh", action="store_true",
+                   help="requests: send it over Zenoh (excavator/<machine>/ecu/request, the ECU run with "
+                        "--zenoh-commands) with the Zenoh flags below, not on the bus")
     e.add_argument("--mute", metavar="START+DURATION", help="run: fault injection, the heartbeat goes silent "
                                                             "over this window of the ECU's time, s")
     e.add_argument("--stall-timeout", type=positive(float), default=60.0, help="lockstep: give up after this many s")

@@ -175,10 +175,10 @@ def _busload(profile_name: str) -> tuple[str, float]:
 
 
 def test_busload_prints_the_canopen_figures():
-    # worst-case bits (55 + 10 n for n data bytes) per ms at 1 Mbit/s: the interlock frames (ECU 6 bytes and
-    # gateway status 8 bytes every 10 ms, the bench request 3 bytes every 100 ms), 6 one-byte heartbeats
+    # worst-case bits (55 + 10 n for n data bytes) per ms at 1 Mbit/s: the interlock frames (ECU 8 bytes and
+    # gateway status 8 bytes every 10 ms, the bench request 5 bytes every 100 ms), 6 one-byte heartbeats
     # every 10 ms, the valves' 4-byte status every 20 ms, and every ms the 3 sensors' 4-byte TPDOs ...
-    common = 115 / 10 + 135 / 10 + 85 / 100 + 6 * 65 / 10 + 3 * 95 / 20 + 3 * 95
+    common = 135 / 10 + 135 / 10 + 105 / 100 + 6 * 65 / 10 + 3 * 95 / 20 + 3 * 95
     out, percent = _busload("canopen")
     assert "SYNC" in out and "VALVES_RPDO1" in out and "BOOM_SENSOR_TPDO1" in out and "BUCKET_VALVE_HEARTBEAT" in out
     assert percent == pytest.approx((common + 55 + 115) / 10, abs=0.05)      # ... a SYNC and one 6-byte RPDO

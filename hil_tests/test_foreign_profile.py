@@ -287,12 +287,12 @@ def test_bus_load(profile):
     fast = [f for f in loads if f.interval_ms == 1.0]
     assert len(fast) == 6 and all(f.extended and f.length == 4 for f in fast)
     assert sum(f.bits_per_second for f in fast) == 6 * 120_000
-    assert percent == pytest.approx(75.47, abs=0.01)
+    assert percent == pytest.approx(75.69, abs=0.01)          # MCU_STATUS 8 bytes, SVC_REQUEST 5 (client numbers)
     assert percent < 100.0                                    # schedulable at 1 Mbit/s ...
     assert bus_load(db, 500_000)[0] > 100.0                   # ... but not at 500 kbit/s at 1 kHz
     # Why not <= 50 % as on the bench: six 29-bit frames a millisecond (three sensors, three valves)
     # cost at least 6 x 90 bits even with one data byte each, worst-case stuffing: 54 % of 1 Mbit/s.
-    # The bench gets 46.0 % with 11-bit IDs and all three spools in one frame.
+    # The bench gets 46.2 % with 11-bit IDs and all three spools in one frame.
     assert 6 * frame_bits(1, True) * 1000 / 1_000_000 > 0.5
     out = subprocess.run([sys.executable, "-m", "exhil.cli", "busload", "--profile", "foreign-j1939",
                           "--bitrate", "1000000"], capture_output=True, text=True, timeout=120)

@@ -142,12 +142,13 @@ def _judged(script) -> list[str]:
     return inv.violations
 
 
-def test_a_reset_the_ecu_answers_as_a_repetition_is_judged_by_the_clients_next_frame():
-    """The client's first RESET after its E-stop (both counter 0, within 100 ms) is a repetition to the ECU,
-    which says so on the bus; the client sends it again with counter 1. However long that takes (4 status
-    frames here: a loaded host), the RESET to honour is the second. Seen in CI beside the vcan session."""
+def test_a_reset_the_ecu_answers_as_too_soon_is_judged_by_the_clients_next_frame():
+    """The client's first RESET after another terminal's E-stop (within 100 ms) is too soon for the ECU,
+    which says so on the bus; the client sends it again with counter 1 once the spacing has passed. However
+    long that takes (4 status frames here: a loaded host), the RESET to honour is the second. (Its ancestor,
+    a RESET taken for a repetition of the E-stop, was seen in CI beside the vcan session.)"""
     estop = ("status", "ESTOP", "ESTOP", 0, "DONE")
-    ignored = ("status", "ESTOP", "RESET", 0, "REPEATED_IGNORED")
+    ignored = ("status", "ESTOP", "RESET", 0, "REFUSED_TOO_SOON")
     assert _judged([estop, ("request", "RESET"), ignored, ignored, ignored, ignored, ("request", "RESET"),
                     ("status", "OFF", "RESET", 1, "DONE")]) == []
 
@@ -156,6 +157,6 @@ def test_a_reset_the_ecu_neither_honours_nor_answers_is_a_violation():
     estop = ("status", "ESTOP", "ESTOP", 0, "DONE")
     assert _judged([estop, ("request", "RESET"), estop, estop, estop, estop]) == [
         "step 1: a RESET after an E-stop that the ECU did not honour (3 status frames later it still reports ESTOP)"]
-    # answered as a repetition, but of another frame (counter 3, not this one's 0): still not honoured
-    other = ("status", "ESTOP", "RESET", 3, "REPEATED_IGNORED")
+    # answered as too soon, but another frame (counter 3, not this one's 0): still not honoured
+    other = ("status", "ESTOP", "RESET", 3, "REFUSED_TOO_SOON")
     assert len(_judged([estop, ("request", "RESET"), other, other, other, other])) == 1

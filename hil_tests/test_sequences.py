@@ -103,41 +103,7 @@ def test_requests_from_separate_shell_commands_each_take_effect_in_order(tmp_pat
         assert "Traceback" not in log.read_text(), log
 
 
-def test_a_repeated_request_within_the_minimum_spacing_is_ignored_and_said_so_but_an_estop_never_is():
-    from ecu_sim.node import EcuNode
-    profile = PROFILE.with_bus(BusSpec.parse("virtual:ecu-requests"))
-    contract = BusContract.from_profile(profile)
-    ecu_bus, tool_bus = (can.Bus(interface="virtual", channel="ecu-requests") for _ in range(2))
-    try:
-        ecu = EcuNode(ecu_bus, contract, profile)
-        tool = BusContract.from_profile(profile)
-        codec = tool.codec_for_role("bench.request")
-        code = choice_table(tool, "bench.request")
-
-        def send(name, counter):
-            codec.tx_counter = counter
-            for m in tool.encode_roles({"bench.request": code[name], "bench.argument": 0}):
-                tool_bus.send(m)
-
-        t = 0.0
-        send("MODE_MANUAL", 3)
-        ecu.step(t)
-        assert ecu.mode == "MANUAL" and ecu.last_request[2] == "DONE"
-        send("MODE_OFF", 3)                            # the same counter 1 ms later: a repetition
-        t += PERIOD
-        ecu.step(t)
-        assert ecu.mode == "MANUAL" and ecu.last_request[2] == "REPEATED_IGNORED"
-        send("ESTOP", 3)                               # an E-stop, whatever its counter
-        t += PERIOD
-        ecu.step(t)
-        assert ecu.mode == "ESTOP" and ecu.last_request[2] == "DONE"
-        t += 0.2                                       # a new process, later, counter from 0 again
-        send("RESET", 3)
-        ecu.step(t)
-        assert ecu.mode == "OFF" and ecu.reset_seq == 1 and ecu.last_request == (code["RESET"], 3, "DONE")
-    finally:
-        ecu_bus.shutdown()
-        tool_bus.shutdown()
+# (the ECU's request rules, spacing and E-stops: hil_tests/test_requests.py)
 
 
 # ---------------------------------------------------------------------------- 2. no motion without START

@@ -309,7 +309,7 @@ def test_an_ecu_request_is_carried_out_in_the_ecu_tick_or_refused_if_it_does_not
     ticking = threading.Event()
     stop = threading.Event()
     try:
-        with Telemetry("bench", s, commands=True, status_period=0.1) as tel, \
+        with Telemetry("bench", s, unauthenticated_loopback=True, status_period=0.1) as tel, \
                 TelemetryClient("bench", s, retry_for=5) as client:
             ecu = build_ecu(bus, profile, autostart=False, telemetry=tel)
 
@@ -330,8 +330,16 @@ def test_an_ecu_request_is_carried_out_in_the_ecu_tick_or_refused_if_it_does_not
                 replies = client.query("ecu", "request", params="action=estop", timeout=3.0)
                 assert replies and replies[0]["accepted"] is True and replies[0]["mode"] == "ESTOP", replies
                 assert ecu.mode == "ESTOP"
-                replies = client.query("ecu", "request", params="action=auto", timeout=3.0)   # refused in ESTOP
+                # the same rules as a bench request frame: too soon after the E-stop, then latched
+                replies = client.query("ecu", "request", params="action=auto", timeout=3.0)
+                assert replies and replies[0]["accepted"] is False and replies[0]["result"] == "REFUSED_TOO_SOON", replies
+                time.sleep(0.15)
+                replies = client.query("ecu", "request", params="action=auto", timeout=3.0)
                 assert replies and replies[0]["accepted"] is False and replies[0]["mode"] == "ESTOP", replies
+                assert replies[0]["result"] == "REFUSED_ESTOP_LATCHED", replies
+                assert client.request("start")["result"] == "REFUSED_TOO_SOON"       # the client's API: the same
+                # echoed on the bus as any request, with client 0 (not a bus tool's)
+                assert ecu.last_request[2:] == (0, "REFUSED_TOO_SOON")
                 # the ECU stops ticking: a request is refused after 2 s, and not carried out when it resumes
                 ticking.clear()
                 time.sleep(0.1)
@@ -344,6 +352,7 @@ def test_an_ecu_request_is_carried_out_in_the_ecu_tick_or_refused_if_it_does_not
                 ticking.set()
                 time.sleep(0.3)
                 assert ecu.mode == "ESTOP" and ecu.reset_seq == 0       # the withdrawn RESET never happened
+                time.sleep(0.15)
                 replies = client.query("ecu", "request", params="action=reset", timeout=3.0)
                 assert replies and replies[0]["accepted"] is True and replies[0]["mode"] == "OFF", replies
                 assert ecu.reset_seq == 1

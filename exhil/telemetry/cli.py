@@ -17,8 +17,9 @@ import contextlib
 import os
 import sys
 
-from exhil_lib.errors import positive
+from exhil_lib.errors import BadValue, positive
 
+from exhil.telemetry.access import LOOPBACK_FLAG
 from exhil.telemetry.config import DEFAULT_RENDEZVOUS, settings_from_args
 
 
@@ -47,17 +48,26 @@ def add_node_arguments(p: argparse.ArgumentParser) -> None:
                    help="publish telemetry over Zenoh (watch with `exhil monitor`, keep with `exhil record`); "
                         "default: off, or $EXHIL_TELEMETRY")
     p.add_argument("--zenoh-commands", action="store_true",
-                   help="ECU: accept operator requests over Zenoh (excavator/<machine>/ecu/request); only with "
-                        "access control in the Zenoh configuration (zenoh/router-acl.json5)")
+                   help="ECU: accept operator requests over Zenoh (exactly excavator/<machine>/ecu/request); "
+                        "refused unless the session is an authenticated client of a router with access control "
+                        "(zenoh/client-machine.json5 + zenoh/router-acl.json5), or has its own")
+    p.add_argument(LOOPBACK_FLAG, dest="zenoh_commands_unauthenticated_loopback", action="store_true",
+                   help="ECU: accept operator requests over Zenoh WITHOUT authentication or access control, for "
+                        "a bench on this host only (every endpoint on loopback); warns at every start")
     _add_zenoh_arguments(p)
 
 
 def telemetry_from_args(args):
     """A context manager giving the Telemetry these flags ask for, or None (telemetry off)."""
+    loopback = bool(getattr(args, "zenoh_commands_unauthenticated_loopback", False))
+    commands = bool(getattr(args, "zenoh_commands", False)) or loopback
     if not getattr(args, "telemetry", False):
+        if commands:
+            raise BadValue(f"{'--zenoh-commands' if not loopback else LOOPBACK_FLAG} needs --telemetry (the "
+                           f"requests come through the telemetry's Zenoh session)")
         return contextlib.nullcontext(None)
     from exhil.telemetry.publisher import Telemetry
-    return Telemetry(args.machine, settings_from_args(args), commands=bool(getattr(args, "zenoh_commands", False)))
+    return Telemetry(args.machine, settings_from_args(args), commands=commands, unauthenticated_loopback=loopback)
 
 
 def open_telemetry(args):

@@ -4,6 +4,7 @@
         while True:
             m = c.get(timeout=1.0)           # Message: node, leaf, kind, decoded data, receive time
             ...
+        c.request("estop")                   # an operator request to the ECU (an operator's identity)
 
 Zenoh callbacks only put the raw sample on a queue (they run on Zenoh's threads with the GIL held);
 decoding happens in the caller's thread. Per-tick streams are checked for order and loss: every batch
@@ -150,6 +151,28 @@ class TelemetryClient:
         except Exception:  # noqa: BLE001 - a sample we cannot read: count it, keep going
             self.decode_errors += 1
         return Message(key, node, leaf, "raw", payload, ns, enc)
+
+    def request(self, action: str, timeout: float = 3.0) -> dict:
+        """One operator request to the ECU over Zenoh (`--zenoh-commands` on the ECU): a query for exactly
+        excavator/<machine>/ecu/request?action=ACTION (estop, reset, auto, manual, off, start, stop). The
+        ECU takes it through the same rules as a bench request frame (an E-stop always; others at least
+        100 ms apart; no START while one is under way). Returns its answer, {"accepted": bool, "action",
+        "mode", "result"} (result: DONE, REFUSED_TOO_SOON, REFUSED_CYCLE_RUNNING, ...), or {"accepted":
+        False, "error": why} when it was refused before the ECU (an unknown action), not taken in time
+        ("ECU not running"), or not answered at all: no ECU takes commands on that key, or the router's
+        access control does not let this identity send them (a denied query gets no reply)."""
+        replies = self.query("ecu", "request", timeout=timeout, params=f"action={action}")
+        for r in replies:
+            if "accepted" in r:
+                return r
+            err = r.get("error")
+            if isinstance(err, dict):
+                return {"accepted": False, **err}
+            if err is not None:
+                return {"accepted": False, "error": str(err)}
+        return {"accepted": False, "action": action,
+                "error": f"no answer within {timeout} s: no ECU takes commands on "
+                         f"{schema.key(self.machine, 'ecu', 'request')}, or this identity may not send them"}
 
     def query(self, node: str, leaf: str = "info", timeout: float = 2.0, params: str = "") -> list:
         """Replies of a node's queryable (decoded JSON; errors as {"error": ...})."""

@@ -21,9 +21,11 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import sys
 
 from exhil.helper_process import Helper, HelperError
 from exhil.telemetry import schema
+from exhil.telemetry.access import LOOPBACK_FLAG, CommandsRefused, command_access
 from exhil.telemetry.config import ZenohSettings
 from exhil.telemetry.sinks import ECU_ACTIONS, EcuSink, GatewaySink, PlantSink  # noqa: F401 (re-exported)
 
@@ -37,14 +39,19 @@ class Telemetry:
 
     def __init__(self, machine: str = "bench", settings: ZenohSettings | None = None, *,
                  batch_period: float = 0.01, lockstep_batch_period: float = 0.05, ring_capacity: int = 8192,
-                 commands: bool = False,
+                 commands: bool = False, unauthenticated_loopback: bool = False,
                  status_period: float = 1.0, loop_period: float = 0.1, required: bool = False):
         self.machine = schema.valid_machine(machine)
         self.settings = settings or ZenohSettings()
+        # the ECU's request queryable only on a session that keeps strangers out (access.py): refused here,
+        # before anything starts, in one line (CommandsRefused)
+        self.commands = bool(commands or unauthenticated_loopback)
+        self.unauthenticated_loopback = bool(unauthenticated_loopback)
+        self.access = command_access(self.settings, unauthenticated_loopback=self.unauthenticated_loopback) \
+            if self.commands else None
         self.batch_period = batch_period                    # real time (and before a clock runs)
         self.lockstep_batch_period = lockstep_batch_period  # lockstep: the loop runs flat out, batch more
         self.ring_capacity = ring_capacity
-        self.commands = commands
         self.status_period = status_period
         self.loop_period = loop_period
         self.required = required            # True: a session that cannot be opened is an error
@@ -60,6 +67,8 @@ class Telemetry:
         client whose router is down), the run goes on without telemetry: a warning, and `bind` gives the
         nodes no sink (`required`: ConnectionError instead)."""
         if self._helper is None and self.error is None and not self._closed:
+            if self.access is not None and self.access.warning:
+                print(self.access.warning.format(machine=self.machine), file=sys.stderr, flush=True)
             helper = Helper.start("exhil.telemetry.pubproc")
             try:
                 reply = helper.call({"op": "open", "machine": self.machine,
@@ -67,12 +76,16 @@ class Telemetry:
                                      "batch_period": self.batch_period,
                                      "lockstep_batch_period": self.lockstep_batch_period,
                                      "status_period": self.status_period, "loop_period": self.loop_period,
-                                     "commands": self.commands}, timeout=START_TIMEOUT)
+                                     "commands": self.commands,
+                                     "access": self.access.describe if self.access else None,
+                                     "probe": bool(self.access and self.access.probe)}, timeout=START_TIMEOUT)
             except HelperError as exc:
                 reply = {"error": f"the telemetry publisher process failed to start: {exc}"}
             if "error" in reply:
                 helper.stop(timeout=5)
                 self.error = reply["error"]
+                if reply.get("commands_refused"):
+                    raise CommandsRefused(self.error)
                 if self.required:
                     raise ConnectionError(self.error)
                 log.warning("telemetry is off for this run: %s", self.error)
@@ -188,7 +201,9 @@ class Telemetry:
     def child_args(self) -> list[str]:
         """Command-line flags that give a child process (`exhil plant`, `exhil ecu run`) the same telemetry."""
         out = ["--telemetry", "--machine", self.machine, *self.settings.to_args(), "--zenoh-child"]
-        if self.commands:
+        if self.unauthenticated_loopback:
+            out.append(LOOPBACK_FLAG)
+        elif self.commands:
             out.append("--zenoh-commands")
         return out
 

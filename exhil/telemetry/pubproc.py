@@ -8,7 +8,10 @@ encodes one batch per stream (schema.py) and puts it with congestion control DRO
 loop statistics (10 Hz), the status (1 Hz and on every change the loop notes), the events, and answers
 the `info` queries. No batch is built for nobody: while no subscriber matches a stream (a matching
 listener says so), its rows are taken and counted (`unwatched`). With `commands`, it declares the
-ECU's request queryable and relays each request through the ECU sink's mailbox.
+ECU's request queryable, answers only a query for exactly its key (a wildcard or overlapping key
+expression is refused in one line), and relays each request through the ECU sink's mailbox; on a
+client of a router it first checks that the router does not forward this identity's command queries
+(`probe_router_access`), and refuses to open otherwise.
 
 It reads commands from its parent on stdin (helper_process.py): open, bind, run, finish, flood,
 close; the end of stdin (the parent closed it or died) ends every stream still open, from what the
@@ -32,7 +35,7 @@ from exhil.helper_process import ParentLink, child_setup, leave_parent_cpus
 from exhil.telemetry import schema, shm
 from exhil.telemetry.ring import Ring
 from exhil.telemetry.sinks import (ACTION_NAMES, ECU_ACTIONS, GATEWAY_DERIVED, NOTE_EVENT, NOTE_STATE, NOTE_STATUS,
-                                   STATE_COLUMNS, STATE_STRUCT, read_notes)
+                                   REQUEST_RESULTS, STATE_COLUMNS, STATE_STRUCT, read_notes)
 
 log = logging.getLogger("exhil.telemetry")
 
@@ -63,6 +66,7 @@ class Publisher:
         self.readers: dict[str, "_Reader"] = {}
         self.lock = threading.RLock()          # Zenoh's threads (queries) against this one
         self.run_info: dict = {}
+        self.access: str | None = None         # who may command, as the parent checked it (access.py)
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_w, False)
         self.wakes = 0
@@ -105,11 +109,21 @@ class Publisher:
         self.status_period = float(msg["status_period"])
         self.loop_period = float(msg["loop_period"])
         self.commands = bool(msg.get("commands"))
+        self.access = msg.get("access")
+        settings = ZenohSettings(**msg["settings"])
         try:
-            self.session = open_session(ZenohSettings(**msg["settings"]), retry_for=0.0)
+            self.session = open_session(settings, retry_for=0.0)
         except ConnectionError as exc:
             self.link.reply({"error": str(exc)})
             return
+        if self.commands and msg.get("probe"):
+            why = probe_router_access(self.session, settings, self.machine)
+            if why is not None:
+                self.session.close()
+                self.session = None
+                self.link.reply({"error": why, "commands_refused": True})
+                return
+            self.access = f"{self.access}, probed: the router does not forward this machine's own command queries"
         self.link.reply({"ok": True, "pid": os.getpid()})
 
     def _bind(self, msg: dict) -> None:
@@ -714,10 +728,13 @@ class _EcuReader(_Reader):
         self._in_flight = None                                       # (query, action, seq, since)
         self.requests_accepted = 0
         self.requests_refused = 0
+        self.requests_not_exact = 0          # queries for another key expression than the request key: refused
         self.q_request = None
+        self._request_key = schema.key(self.machine, "ecu", "request")
         if self.static_config.get("commands"):
-            self.q_request = self.session.declare_queryable(schema.key(self.machine, "ecu", "request"),
-                                                            self._on_request)
+            # complete: this ECU answers the whole of its request key (Zenoh routes ALL_COMPLETE queries to
+            # it); what it answers is decided in _on_request, by the query's own key expression
+            self.q_request = self.session.declare_queryable(self._request_key, self._on_request, complete=True)
 
     def leaves(self):
         return super().leaves() + (["request"] if self.q_request is not None else [])
@@ -746,7 +763,10 @@ class _EcuReader(_Reader):
 
     def live(self) -> dict:
         out = {"t": self._t, "commands": self.q_request is not None,
-               "requests": {"accepted": self.requests_accepted, "refused": self.requests_refused}}
+               "requests": {"accepted": self.requests_accepted, "refused": self.requests_refused,
+                            "not_exact": self.requests_not_exact}}
+        if self.q_request is not None:
+            out["commands_access"] = self.hub.access
         if self._ticks is not None:
             out["ticks"] = self._ticks
         return out
@@ -756,16 +776,21 @@ class _EcuReader(_Reader):
 
     # ---------------------------------------------------------------- requests
     def _on_request(self, query) -> None:          # a Zenoh thread
+        asked = str(query.key_expr)
+        if asked != self._request_key:
+            # Zenoh hands a queryable every query whose key expression intersects its key: a wildcard or
+            # an overlapping expression (excavator/*/*/request, excavator/**, .../req$*) is not a request
+            # to this ECU, whoever sent it and whatever the access control let through
+            self.requests_not_exact += 1
+            self._refuse(query, f"refused: only a query for exactly {self._request_key} is carried out, "
+                                f"not {asked}")
+            return
         action = (query.parameters.get("action") or "").strip().lower()
         if not action and query.payload is not None:
             action = query.payload.to_string().strip().lower()
         name = ECU_ACTIONS.get(action)
         if name is None:
-            try:
-                query.reply_err(schema.encode_json({"accepted": False, "error": f"unknown action {action!r}",
-                                                    "actions": sorted(ECU_ACTIONS)}))
-            except Exception:  # noqa: BLE001
-                pass
+            self._refuse(query, f"unknown action {action!r}", actions=sorted(ECU_ACTIONS))
             return
         with self.hub.lock:
             self._requests.append((query, ACTION_NAMES.index(name), action, time.monotonic()))
@@ -789,8 +814,11 @@ class _EcuReader(_Reader):
                     else:
                         self.requests_refused += 1
                     mode = self._modes.get(int(i[shm.ANSWER_MODE]))
+                    r = int(i[shm.ANSWER_RESULT])
+                    result = REQUEST_RESULTS[r] if 0 <= r < len(REQUEST_RESULTS) else "FAILED"
                     try:
-                        query.reply(query.key_expr, schema.encode_json({"accepted": ok, "action": action, "mode": mode}),
+                        query.reply(query.key_expr, schema.encode_json({"accepted": ok, "action": action, "mode": mode,
+                                                                        "result": result}),
                                     encoding=self._zenoh.Encoding(schema.JSON_ENCODING))
                         query.drop()
                     except Exception:  # noqa: BLE001
@@ -810,6 +838,15 @@ class _EcuReader(_Reader):
                 i[shm.REQUEST_SEQ] = seq                      # last: the ECU sees a complete request
                 self._in_flight = (query, action, seq, since)
 
+    def _refuse(self, query, error: str, **extra) -> None:
+        """A one-line error reply; nothing reaches the ECU."""
+        self.requests_refused += 1
+        try:
+            query.reply_err(schema.encode_json({"accepted": False, "error": error, **extra}))
+            query.drop()
+        except Exception:  # noqa: BLE001
+            pass
+
     def _reply_not_running(self, query, action) -> None:
         try:
             query.reply_err(schema.encode_json({"accepted": False, "action": action, "error": "ECU not running"}))
@@ -827,6 +864,62 @@ class _EcuReader(_Reader):
         for query, _, action, _ in pending:
             self._reply_not_running(query, action)
         return super().finish(given)
+
+
+# ============================================================================ the router's access control
+PROBE_FOR = 1.5             # s: how long a probe of the router's access control is repeated
+PROBE_EVERY = 0.1
+
+
+def probe_router_access(session, settings, machine: str) -> str | None:
+    """Does the router keep the ECU's command queries from identities other than the operators'? Asked
+    of the one such identity at hand, this session's own: a second session with the same settings sends
+    command queries with a nonce, for this ECU's key and for wildcard expressions that overlap it,
+    repeated for PROBE_FOR s (declarations take a moment to reach the router), while a queryable of this
+    session listens. A router with the shipped access control (zenoh/router-acl.json5) forwards none of
+    them; one without access control, or whose rules let the machine identity reach a request key by any
+    expression, does. None if none arrived; else why --zenoh-commands is refused (also when the second
+    session cannot open: nothing was checked, so nothing is allowed). It checks the one identity at hand,
+    not the viewers': what they may do is the router's file."""
+    import secrets
+
+    from exhil.telemetry.config import open_session
+    key = schema.key(machine, "ecu", "request")
+    nonce = secrets.token_hex(8)
+    reached = threading.Event()
+
+    def on_query(query):
+        if query.parameters.get("probe") == nonce:
+            reached.set()
+        try:
+            query.reply_err(b"probe")
+            query.drop()
+        except Exception:  # noqa: BLE001
+            pass
+
+    listener = session.declare_queryable(key, on_query)
+    try:
+        try:
+            other = open_session(settings, retry_for=2.0)
+        except ConnectionError as exc:
+            return f"--zenoh-commands refused: the router's access control could not be checked (a second " \
+                   f"session with this identity did not open: {exc})"
+        try:
+            end = time.monotonic() + PROBE_FOR
+            selectors = [key, "excavator/*/ecu/request", "excavator/*/*/request", "excavator/**", f"{key[:-4]}$*"]
+            while not reached.is_set() and time.monotonic() < end:
+                for sel in selectors:
+                    other.get(f"{sel}?probe={nonce}", lambda reply: None, timeout=PROBE_EVERY * 5)
+                reached.wait(PROBE_EVERY)
+        finally:
+            other.close()
+    finally:
+        listener.undeclare()
+    if reached.is_set():
+        return (f"--zenoh-commands refused: the router ({settings.describe()}) forwarded a command query for "
+                f"{key} from this machine's own identity: it does not keep command queries from identities "
+                f"other than the operators' (zenoh/router-acl.json5 denies them; docs/telemetry.md)")
+    return None
 
 
 # ============================================================================ entry point

@@ -32,6 +32,7 @@ FRAMES_IN = 8           # the node's frame and error counters, sampled every few
 FRAMES_OUT = 9
 SEND_ERRORS = 10
 NEUTRAL_TICKS = 11
+ANSWER_RESULT = 12      # ECU mailbox: what it did (index in sinks.REQUEST_RESULTS)
 # ... by the helper:
 REQUEST_SEQ = 16        # ECU mailbox: +1 per request posted
 REQUEST_ACTION = 17     # ... its action (index in ECU_ACTIONS), written before REQUEST_SEQ

@@ -24,7 +24,9 @@ once, when the sink binds. The sinks read the nodes' public accessors, never the
 
 The ECU's operator requests (`--zenoh-commands`) come the other way through a mailbox in the same
 shared memory: the ECU's tick compares one integer (the publisher's request count against its own),
-and carries out a new request as a bench request frame would be, then writes the answer.
+and hands a new request to the ECU's operator rules as a bench request frame would be
+(`EcuNode.operator_request`: the same spacing, the same refusals, echoed on the bus), then writes the
+answer.
 
 Lockstep: simulated time has no deadline to miss, so a producer whose ring is full waits for the
 publisher instead of overwriting (every row of a run reaches it, even on a loaded machine; bounded: a
@@ -50,6 +52,9 @@ NAN = math.nan
 ECU_ACTIONS = {"off": "MODE_OFF", "manual": "MODE_MANUAL", "auto": "MODE_AUTO", "estop": "ESTOP",
                "reset": "RESET", "start": "START_CYCLE", "stop": "STOP_CYCLE"}
 ACTION_NAMES = list(ECU_ACTIONS.values())           # REQUEST_ACTION is an index in this list
+# what the ECU did with a request (the names of role ecu.request_result's values); ANSWER_RESULT is an index here
+REQUEST_RESULTS = ["DONE", "REFUSED_ESTOP_LATCHED", "REFUSED_NO_GATEWAY", "REFUSED_NOT_AUTO", "UNKNOWN_REQUEST",
+                   "REFUSED_TOO_SOON", "REFUSED_CYCLE_RUNNING", "FAILED"]
 
 # the notes: fixed-size records; a text longer than one record continues in the next (more = 1)
 NOTE_TEXT = 1000
@@ -456,9 +461,10 @@ class EcuSink(_Sink):
     """The ECU's status and its events (mode changes and why); optionally operator requests.
 
     Requests (`excavator/<machine>/ecu/request?action=estop`, only with `commands=True`) reach the
-    ECU's tick through the mailbox and are carried out there, as a bench request frame would be; the
-    publisher replies with the answer. Who may send them is the Zenoh access control's business
-    (zenoh/router-acl.json5): only an authorised identity reaches the queryable."""
+    ECU's tick through the mailbox and go through its operator rules there, as a bench request frame
+    would; the publisher replies with the answer. Who may send them is the Zenoh access control's
+    business (zenoh/router-acl.json5), and the publisher answers only a query for exactly the request
+    key (docs/telemetry.md)."""
 
     node_name = "ecu"
     ROW = ECU_ROW
@@ -501,13 +507,14 @@ class EcuSink(_Sink):
     def _carry_out(self, ecu, t) -> None:
         seq = self.ints[shm.REQUEST_SEQ]
         action = self.ints[shm.REQUEST_ACTION]
-        ok = False
+        result = "FAILED"
         if 0 <= action < len(ACTION_NAMES):          # < 0: withdrawn by the publisher (it timed out)
             try:
-                ok = ecu.request(ACTION_NAMES[action])
+                result = ecu.operator_request(ACTION_NAMES[action], t)
             except Exception:  # noqa: BLE001
-                ok = False
-        self.ints[shm.ANSWER_OK] = int(bool(ok))
+                result = "FAILED"
+        self.ints[shm.ANSWER_OK] = int(result == "DONE")
+        self.ints[shm.ANSWER_RESULT] = REQUEST_RESULTS.index(result) if result in REQUEST_RESULTS else len(REQUEST_RESULTS) - 1
         self.ints[shm.ANSWER_MODE] = int(getattr(ecu, "modes", {}).get(ecu.mode, -1))
         self.ints[shm.ANSWER_SEQ] = seq
         self._answered = seq
