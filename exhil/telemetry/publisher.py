@@ -65,7 +65,8 @@ class Telemetry:
     def open(self) -> "Telemetry":
         """Start the publisher process and let it open its Zenoh session. If Zenoh cannot be reached (a
         client whose router is down), the run goes on without telemetry: a warning, and `bind` gives the
-        nodes no sink (`required`: ConnectionError instead)."""
+        nodes no sink (`required`: ConnectionError instead). With `commands`, CommandsRefused instead: the
+        session did not open, or the router forwarded this identity's command query (access.py)."""
         if self._helper is None and self.error is None and not self._closed:
             if self.access is not None and self.access.warning:
                 print(self.access.warning.format(machine=self.machine), file=sys.stderr, flush=True)
@@ -86,6 +87,9 @@ class Telemetry:
                 self.error = reply["error"]
                 if reply.get("commands_refused"):
                     raise CommandsRefused(self.error)
+                if self.commands:          # asked for a command path: not without one (an operator relies on it)
+                    raise CommandsRefused(f"--zenoh-commands: {self.error}: the ECU does not start without "
+                                          f"its command path")
                 if self.required:
                     raise ConnectionError(self.error)
                 log.warning("telemetry is off for this run: %s", self.error)
