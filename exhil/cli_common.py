@@ -160,13 +160,17 @@ def _one_line(exc: BaseException) -> str:
 
 
 def run_command(args) -> int:
-    """Run a parsed command: its logging set up, a user's mistake in one line (exit 2); anything else is a
-    bug and keeps its traceback."""
+    """Run a parsed command: its logging set up, a user's mistake in one line (exit 2), a run the machine
+    refused in one line (exit 1, as a run with no result); anything else is a bug and keeps its traceback."""
+    from exhil_lib.errors import RunFailed
     listener = _setup_logging(args.log_level)
     try:
         return args.func(args)
     except _user_errors() as exc:
         print(f"exhil {args.command}: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except RunFailed as exc:
+        print(f"exhil {args.command}: {_one_line(exc)}", file=sys.stderr)
+        return 1
     finally:
         listener.stop()

@@ -1,8 +1,9 @@
-"""The project's own errors: what a user got wrong, said in one line.
+"""The project's own errors: what a user got wrong, or what the machine would not do, said in one line.
 
 The CLI (exhil/cli.py) turns a `UserError` (and the errors of the libraries it wraps: python-can's,
-cantools', TOML's) into one line on stderr and exit code 2. Anything else is a bug and keeps its
-traceback.
+cantools', TOML's) into one line on stderr and exit code 2: the command line must change. A `RunFailed`
+is one line and exit code 1, as a run that ended without a result: the command was right, the machine
+(or a node of the run) said no. Anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -35,3 +36,9 @@ def positive(kind):
         return value
     parse.__name__ = f"positive {kind.__name__}"
     return parse
+
+
+class RunFailed(Exception):
+    """The run could not go on, with a command line that was right: the machine or a node refused (a CANopen
+    device's bring-up, ...). Its message is the whole answer; exit code 1, as a run with no result."""
+

@@ -1,7 +1,7 @@
 """The gateway as the CANopen machine's NMT master, with the `canopen` library (on python-can).
 
     master = CanopenMaster(bus, cfg)            # cfg = dbc.canopen_map.canopen_config(profile)
-    report = master.bring_up()                  # before the loop; raises BringUpRefused (a UserError)
+    report = master.bring_up()                  # before the loop; raises BringUpRefused (a RunFailed: exit 1)
     ... the loop: PDOs, SYNC, heartbeats and EMCY through the contract (dbc/codec.py), no SDO ...
     master.shutdown(neutral_frames(contract, cfg))   # after the loop: set points neutral, then pre-operational
 
@@ -42,7 +42,7 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from dbc.canopen_map import (DSM_ACTIVE, EMCY_BASE, HEARTBEAT_BASE, NMT_STATES, SDO_TX_BASE, TPDO_BASE,
                              CanopenConfig, NodeSpec, dsm_state_name, shipped_eds, sync_frame)
-from exhil_lib.errors import UserError
+from exhil_lib.errors import RunFailed
 from exhil_lib.machine import JOINTS
 from gateway.preflight import Check, frames_from_now
 from gateway.supervisor import Fault
@@ -54,8 +54,9 @@ NMT_START, NMT_PRE_OPERATIONAL, NMT_RESET_COMMUNICATION = 1, 128, 130     # CiA 
 OPERATIONAL, PRE_OPERATIONAL = 0x05, 0x7F
 
 
-class BringUpRefused(UserError):
-    """The machine's devices cannot be brought up: one node, what is wrong, and the fault code."""
+class BringUpRefused(RunFailed):
+    """The machine's devices cannot be brought up: one node, what is wrong, and the fault code. The machine
+    said no, not the command line: exit code 1 (docs/operation.md, Endings)."""
 
     def __init__(self, fault: Fault, node: NodeSpec | None, message: str):
         self.fault = fault

@@ -25,7 +25,7 @@ import pytest
 from dbc.canopen_map import (DSM_ACTIVE, INTERLOCK_MESSAGES, bus_ids, canopen_config, main as canopen_map_main,
                              measuring_step, standard_roles, sync_frame)
 from dbc.codec import BusContract, choice_table
-from exhil_lib.errors import UserError
+from exhil_lib.errors import RunFailed, UserError
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import load_profile
 from gateway.canopen_loop import CanopenGateway
@@ -301,7 +301,7 @@ def test_bringup_configures_and_starts_every_device(served, gateway_bus, cfg):
 def _refusal(gateway_bus, cfg):
     with pytest.raises(BringUpRefused) as e:
         CanopenMaster(gateway_bus, cfg).bring_up()
-    assert isinstance(e.value, UserError) and "\n" not in str(e.value)
+    assert isinstance(e.value, RunFailed) and not isinstance(e.value, UserError) and "\n" not in str(e.value)
     return e.value
 
 
@@ -319,6 +319,30 @@ def test_bringup_refuses_an_sdo_abort_naming_the_object(served, gateway_bus, cfg
     assert err.fault is Fault.CANOPEN_SDO_ABORT and err.node == "bucket_sensor"
     assert "08000022h" in str(err) and "1800h:02" in str(err) and "Transmission type" in str(err)
     assert served.devices["bucket_sensor"].nmt_state == 0x7F        # nothing was started
+
+
+def test_a_refused_bring_up_exits_1_in_one_line_and_a_wrong_command_line_2(tmp_path):
+    """`exhil canopen bringup` against devices (their own process) of which one aborts an SDO download: the
+    machine said no, the command line was right: one line on stderr and exit 1, as a run that failed
+    (docs/operation.md, Endings). Before, it exited 2, the code of a user's mistake. A mistake in the
+    command line (a profile without [canopen]) is still 2."""
+    group = f"udp_multicast:239.74.173.{os.getpid() % 200 + 20}:{44800 + os.getpid() % 100}"
+    devices = subprocess.Popen([sys.executable, "-m", "exhil.cli", "canopen", "devices", "--bus", group,
+                                "--duration", "60", "--inject", "bucket_sensor:abort_sdo:index=0x1800,sub=2,code=0x08000022"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert "CANopen devices of canopen" in devices.stdout.readline()
+        p = subprocess.run([sys.executable, "-m", "exhil.cli", "canopen", "bringup", "--bus", group, "--hold", "0.1"],
+                           capture_output=True, text=True, timeout=120)
+    finally:
+        devices.terminate()
+        devices.wait(10)
+    assert p.returncode == 1, (p.returncode, p.stdout, p.stderr)
+    assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stdout + p.stderr, p.stderr
+    assert "CANopen bring-up refused [CANOPEN_SDO_ABORT]" in p.stderr and "1800h:02" in p.stderr, p.stderr
+    wrong = subprocess.run([sys.executable, "-m", "exhil.cli", "canopen", "bringup", "--profile", "bench"],
+                           capture_output=True, text=True, timeout=120)
+    assert wrong.returncode == 2 and "has no [canopen] table" in wrong.stderr
 
 
 def test_bringup_refuses_a_missing_node(served, gateway_bus, cfg):

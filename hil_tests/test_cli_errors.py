@@ -136,10 +136,10 @@ def test_help_still_prints_the_usage(argv):
 
 
 def test_busload_says_when_a_layout_cannot_run_at_the_bitrate():
-    """The J1939 example needs 150 % of a 500 kbit/s bus: the table, then the verdict, and a failure."""
+    """The J1939 example needs 151 % of a 500 kbit/s bus: the table, then the verdict, and a failure."""
     r = _exhil(["busload", "--profile", "foreign-j1939", "--bitrate", "500000"])
     last = r.stdout.strip().splitlines()[-1]
-    assert r.returncode == 1 and "cannot run at 500000 bit/s" in last and "150." in last
+    assert r.returncode == 1 and "cannot run at 500000 bit/s" in last and "151.4 %" in last
     ok = _exhil(["busload", "--profile", "foreign-j1939", "--bitrate", "1000000"])
     assert ok.returncode == 0 and "cannot run" not in ok.stdout and ok.stdout.strip().endswith("%")
 
