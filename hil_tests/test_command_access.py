@@ -14,6 +14,7 @@ every query of the matrix against them.
   key, `*`, `**`, `$*` inside a chunk, expressions that overlap it); only the operator's exact key
   (with its parameters, or the action as payload) moves anything on the bus: every other query leaves
   every ECU status frame as it was (mode, reset count, cycle count, the echo of the last request);
+  `exhil ecu estop --over-zenoh` with the viewer's file is refused, with the operator's done;
 - the default peer on loopback: `--zenoh-commands` refuses to start (exit 2, one line); with
   `--zenoh-commands-unauthenticated-loopback` it warns, any local peer's exact query is carried out, and
   every other selector is refused by the ECU itself in one line, the bus unchanged; the flag with an
@@ -287,7 +288,7 @@ def _operator_exact(ecu: EcuProcess, operator, before: tuple) -> None:
 
 # ---------------------------------------------------------------------------- the matrix
 @pytest.mark.parametrize("kind", ["userpass", "mtls"])
-def test_only_the_operators_exact_key_is_carried_out(kind, tmp_path, certs):
+def test_only_the_operators_exact_key_is_carried_out(kind, tmp_path, certs, capsys):
     transport = Transport(kind, tmp_path, certs if kind == "mtls" else None)
     ecu = sessions = None
     try:
@@ -321,6 +322,20 @@ def test_only_the_operators_exact_key_is_carried_out(kind, tmp_path, certs):
         _operator_exact(ecu, sessions["operator"], before)
         # a viewer still reads telemetry and info
         assert ecu.info(sessions["viewer"])["node"] == "ecu"
+        # the operator's command line (exhil ecu ACTION --over-zenoh, in this process): the viewer's is refused
+        from exhil.cli import main
+        for who, code, said in (("viewer", 1, "over Zenoh refused: no answer within 2.0 s"),
+                                ("operator", 0, "estop done over Zenoh (mode ESTOP)")):
+            time.sleep(0.12)
+            capsys.readouterr()
+            assert main(["ecu", "estop", "--over-zenoh", "--zenoh-config", transport.client_file(who),
+                         "--timeout", "2"]) == code
+            out = capsys.readouterr().out
+            assert said in out, out
+        end = time.monotonic() + 5
+        while ecu.watch.last()[0] != "ESTOP" and time.monotonic() < end:
+            time.sleep(0.02)
+        assert ecu.watch.last()[0] == "ESTOP" and ecu.watch.last()[3] == ("ESTOP", 0, 0, "DONE")
     finally:
         for s in (sessions or {}).values():
             if s is not None:
