@@ -96,6 +96,9 @@ def _stop(proc: subprocess.Popen) -> None:
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory) -> Path:
     """make-certs.sh's CA and certificates, and one more of the same CA for a name the ACL does not know."""
+    import shutil
+    if shutil.which("openssl") is None:
+        pytest.fail("the mTLS transport needs the openssl command (zenoh/make-certs.sh makes its certificates)")
     out = tmp_path_factory.mktemp("certs")
     subprocess.run(["bash", str(REPO / "zenoh" / "make-certs.sh"), str(out), "localhost"], check=True,
                    capture_output=True, timeout=120)
