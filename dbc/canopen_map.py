@@ -34,6 +34,7 @@ from pathlib import Path
 
 import cantools
 
+from dbc.frame import Frame
 from exhil_lib.errors import BadValue, NotFound
 from exhil_lib.machine import JOINTS
 from exhil_lib.resources import data_dir, find_resource
@@ -559,12 +560,11 @@ def standard_roles(cfg: CanopenConfig) -> dict[str, str]:
     return roles
 
 
-def sync_frame(contract):
-    """The SYNC frame of a CANopen contract's DBC (no counter, no data): the gateway sends it after its set
-    points, once a tick, where the profile has `sync = true`."""
-    from dbc.codec import CanFrame
+def sync_frame(contract, frame=Frame):
+    """The SYNC frame of a CANopen contract's DBC (no counter, no data), as frame(ID, payload, extended):
+    the gateway sends it after its set points, once a tick, where the profile has `sync = true`."""
     m = contract.db.get_message_by_frame_id(SYNC_ID)
-    return CanFrame.build(m.frame_id, bytearray(m.length), m.is_extended_frame)
+    return frame(m.frame_id, bytearray(m.length), m.is_extended_frame)
 
 
 def device_reads(cfg: CanopenConfig) -> list[int]:

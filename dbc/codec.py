@@ -5,8 +5,14 @@ Nodes never name a frame ID, a scale or a byte layout: they name roles ("boom.po
 is protected (dbc/e2e.py). Pointing a node at other hardware is a new DBC and a new mapping, not new code.
 
     contract = BusContract.from_profile(profile)
-    msgs = contract.encode_roles({"boom.valve_command": 0.2, ...})   # one can.Message per DBC message
-    frame = contract.decode(msg)       # DecodedFrame, or None for an ID the contract does not know
+    frames = contract.encode_roles({"boom.valve_command": 0.2, ...})  # one Frame per DBC message
+    msgs = contract.encode_roles({...}, frame=CanFrame.build)        # ... or the sender's own frame type
+    decoded = contract.decode(msg)     # DecodedFrame, or None for an ID the contract does not know
+
+The contract is bytes in, bytes out, as cantools is: an encoder gives each frame's ID, payload and format
+as plain data (a dbc.frame.Frame, or what the `frame` callable it is given makes of them: a node passes
+its bus's message type, exhil_lib/frames.py), and decode reads a received frame's ID, flags and payload
+(a can.Message, or a Frame). It imports no bus library.
 
 `decode` never raises: a frame of the wrong length or with a bad CRC comes back with `length_ok` /
 `crc_ok` False and no values, for the receiver's supervisor to act on.
@@ -32,11 +38,10 @@ from pathlib import Path
 
 import math
 
-import can
 import cantools
 
 from dbc.e2e import Scheme, j1939_checksum, profile2_crc
-from dbc.frame import CanFrame  # noqa: F401 (the codec's frames; re-exported)
+from dbc.frame import Frame
 
 DBC_DIR = Path(__file__).resolve().parent
 
@@ -142,7 +147,8 @@ class FrameCodec:
     def frame_id(self) -> int:
         return self.message.frame_id
 
-    def encode(self, values_by_role: dict[str, float]) -> can.Message:
+    def encode(self, values_by_role: dict[str, float], frame=Frame):
+        """frame(arbitration_id, payload, is_extended_id) of this message with these role values."""
         data = dict(self._template)
         roles = self.roles
         limits = self._limits
@@ -170,13 +176,13 @@ class FrameCodec:
             b = e2e.checksum_byte
             payload[b] = (payload[b] & 0x0F)
             payload[b] |= j1939_checksum(payload, self.message.frame_id, b) << 4
-        return CanFrame.build(self._frame_id, payload, self._extended)
+        return frame(self._frame_id, payload, self._extended)
 
-    def encoder(self, roles: list[str]):
+    def encoder(self, roles: list[str], frame=Frame):
         """The 1 kHz path: a function (values of `roles`, in order) -> frame, equal to encode()
         (dbc/fastpath.py)."""
         from dbc.fastpath import encoder
-        return encoder(self, list(roles))
+        return encoder(self, list(roles), frame)
 
     def decoder(self, roles: list[str]):
         """The 1 kHz path: a function payload -> (counter, values of `roles`), or BAD_LENGTH / BAD_CRC
@@ -184,7 +190,7 @@ class FrameCodec:
         from dbc.fastpath import decoder
         return decoder(self, list(roles))
 
-    def decode(self, msg: can.Message) -> DecodedFrame:
+    def decode(self, msg) -> DecodedFrame:
         data = msg.data
         if len(data) != self._length:
             return DecodedFrame(self.name, {}, None, False, False, msg.timestamp, msg.arbitration_id)
@@ -367,23 +373,24 @@ class BusContract:
         return filters
 
     # --- encode / decode ---------------------------------------------------------------------
-    def encode_roles(self, values_by_role: dict[str, float]) -> list[can.Message]:
-        """One frame per DBC message touched by these roles, in a stable order."""
+    def encode_roles(self, values_by_role: dict[str, float], frame=Frame) -> list:
+        """One frame per DBC message touched by these roles, in a stable order: each
+        frame(arbitration_id, payload, is_extended_id) (a Frame unless told)."""
         grouped: dict[str, dict[str, float]] = {}
         for role, value in values_by_role.items():
             grouped.setdefault(self.codec_for_role(role).name, {})[role] = value
-        return [self.codecs[name].encode(vals) for name, vals in grouped.items()]
+        return [self.codecs[name].encode(vals, frame) for name, vals in grouped.items()]
 
-    def encoder(self, roles: list[str]):
+    def encoder(self, roles: list[str], frame=Frame):
         """The 1 kHz path of encode_roles: a function (values of `roles`, in order) -> frames (one per
         message), compiled once (dbc/fastpath.py)."""
         from dbc.fastpath import RoleEncoder
-        return RoleEncoder(self, list(roles))
+        return RoleEncoder(self, list(roles), frame)
 
-    def encode(self, message_name: str, values_by_role: dict[str, float]) -> can.Message:
-        return self.codecs[message_name].encode(values_by_role)
+    def encode(self, message_name: str, values_by_role: dict[str, float], frame=Frame):
+        return self.codecs[message_name].encode(values_by_role, frame)
 
-    def reseal(self, msg: can.Message) -> None:
+    def reseal(self, msg) -> None:
         """Recompute the E2E CRC of a frame in place (fault injection: corrupt one field, not the CRC)."""
         codec = self._by_id.get((msg.arbitration_id, msg.is_extended_id))
         if codec is not None and codec.e2e.scheme is Scheme.AUTOSAR_P2:
@@ -392,7 +399,7 @@ class BusContract:
             b = codec.e2e.checksum_byte
             msg.data[b] = (msg.data[b] & 0x0F) | (j1939_checksum(msg.data, codec.frame_id, b) << 4)
 
-    def decode(self, msg: can.Message) -> DecodedFrame | None:
+    def decode(self, msg) -> DecodedFrame | None:
         codec = self._by_id.get((msg.arbitration_id, msg.is_extended_id))
         if codec is None or msg.is_error_frame or msg.is_remote_frame:
             return None

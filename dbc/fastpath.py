@@ -1,8 +1,8 @@
 """The 1 kHz path through the contract: an encoder and a decoder per message, built once, for the roles a
 node sends or reads, compiled to straight-line Python.
 
-    encode = codec.encoder(["boom.valve_command", "arm.valve_command", ...])   # at set-up
-    frame = encode(0.12, -0.3, ...)                      # in the tick: the frame, counter and E2E applied
+    encode = codec.encoder(["boom.valve_command", "arm.valve_command", ...], frame=CanFrame.build)  # set-up
+    msg = encode(0.12, -0.3, ...)       # in the tick: frame(ID, payload, extended), counter and E2E applied
     decode = codec.decoder(["boom.position", "boom.sensor_status"])
     r = decode(msg.data)             # (counter, position, status), or BAD_LENGTH / BAD_CRC
 
@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 
 from dbc.e2e import _CRC8H2F_TABLE, Scheme, j1939_checksum
-from dbc.frame import CanFrame
+from dbc.frame import Frame
 
 BAD_LENGTH = -1      # what a decoder returns for a frame of the wrong length
 BAD_CRC = -2         # ... and for one that fails its E2E check (CRC or checksum)
@@ -80,16 +80,17 @@ def _compile(name: str, source: str, env: dict):
     return scope[name]
 
 
-def encoder(codec, roles: list[str]):
-    """A function (value of roles[0], value of roles[1], ...) -> CanFrame, equal to
-    `codec.encode(dict(zip(roles, values)))`; roles not on this message are refused."""
+def encoder(codec, roles: list[str], frame=Frame):
+    """A function (value of roles[0], value of roles[1], ...) -> frame(arbitration_id, payload,
+    is_extended_id), equal to `codec.encode(dict(zip(roles, values)), frame)`; roles not on this message
+    are refused."""
     for role in roles:
         if role not in codec.roles:
             raise KeyError(f"{codec.name} carries no role {role!r}")
     args = [f"a{k}" for k in range(len(roles))]
     if not _covered(codec):
         def general(*values):
-            return codec.encode(dict(zip(roles, values)))
+            return codec.encode(dict(zip(roles, values)), frame)
         return general
     m = codec.message
     sigs = {s.name: s for s in m.signals}
@@ -138,12 +139,12 @@ def encoder(codec, roles: list[str]):
     if e2e.scheme is Scheme.J1939:
         b = e2e.checksum_byte
         lines.append(f"    p[{b}] = (p[{b}] & 15) | (_j1939(p, {m.frame_id}, {b}) << 4)")
-    lines.append(f"    return _build({m.frame_id}, p, {m.is_extended_frame})")
+    lines.append(f"    return _frame({m.frame_id}, p, {m.is_extended_frame})")
 
     def _general(*values):
-        return codec.encode(dict(zip(roles, values)))
+        return codec.encode(dict(zip(roles, values)), frame)
     return _compile("encode", "\n".join(lines) + "\n",
-                    {"_codec": codec, "_T": _CRC8H2F_TABLE, "_j1939": j1939_checksum, "_build": CanFrame.build,
+                    {"_codec": codec, "_T": _CRC8H2F_TABLE, "_j1939": j1939_checksum, "_frame": frame,
                      "_general": _general, "_lin_int": _lin_int, "round": round})
 
 
@@ -156,9 +157,7 @@ def decoder(codec, roles: list[str]):
     e2e = codec.e2e
     if not _covered(codec):
         def general(data):
-            import can
-            f = codec.decode(can.Message(arbitration_id=codec.frame_id, data=data,
-                                         is_extended_id=codec.message.is_extended_frame))
+            f = codec.decode(Frame(codec.frame_id, data, codec.message.is_extended_frame))
             if not f.length_ok:
                 return BAD_LENGTH
             if not f.crc_ok:
@@ -202,13 +201,14 @@ def decoder(codec, roles: list[str]):
 class RoleEncoder:
     """Roles that span several messages: `encode(values)` -> one frame per message (in the order the
     messages first appear in `roles`), each from its own compiled encoder; equal to
-    BusContract.encode_roles(dict(zip(roles, values)))."""
+    BusContract.encode_roles(dict(zip(roles, values)), frame)."""
 
-    def __init__(self, contract, roles: list[str]):
+    def __init__(self, contract, roles: list[str], frame=Frame):
         groups: dict[str, list[int]] = {}
         for k, role in enumerate(roles):
             groups.setdefault(contract.codec_for_role(role).name, []).append(k)
-        self._parts = [(encoder(contract.codecs[name], [roles[k] for k in ks]), ks) for name, ks in groups.items()]
+        self._parts = [(encoder(contract.codecs[name], [roles[k] for k in ks], frame), ks)
+                       for name, ks in groups.items()]
 
     def __call__(self, values) -> list:
         return [enc(*[values[k] for k in ks]) for enc, ks in self._parts]

@@ -1,46 +1,25 @@
-"""The frame type the contract builds (dbc/codec.py, dbc/fastpath.py): a cheap-to-copy can.Message."""
+"""What the contract's encoders give: one classical CAN data frame as plain data, as cantools gives it (the
+payload bytes; the frame ID and its format from the DBC message), with no bus library behind it.
+
+    Frame(arbitration_id, data, is_extended_id)
+
+A node that sends passes its bus's frame type instead (`frame=CanFrame.build`, exhil_lib/frames.py): every
+encoder calls `frame(arbitration_id, data, is_extended_id)` once per frame and returns what it returns, so
+the 1 kHz path builds the one object it sends. The contract's decode reads a Frame as it reads a received
+can.Message (the fields it reads: arbitration_id, is_extended_id, data, timestamp and the remote and error
+flags, which are False for what an encoder made).
+"""
 
 from __future__ import annotations
 
-import can
+from typing import NamedTuple
 
 
-class CanFrame(can.Message):
-    """A `can.Message` that copies cheaply. python-can's virtual bus deep-copies every frame once per
-    receiver; the generic deepcopy of a Message costs ~11 us here, this one ~2.5 us (same fields)."""
-
-    __slots__ = ()
-
-    @classmethod
-    def build(cls, arbitration_id: int, data: bytearray, is_extended_id: bool) -> "CanFrame":
-        """A classical data frame, without can.Message's argument checks (the codec made it)."""
-        new = object.__new__(cls)
-        new.timestamp = 0.0
-        new.arbitration_id = arbitration_id
-        new.is_extended_id = is_extended_id
-        new.is_remote_frame = False
-        new.is_error_frame = False
-        new.channel = None
-        new.dlc = len(data)
-        new.data = data
-        new.is_fd = False
-        new.is_rx = False
-        new.bitrate_switch = False
-        new.error_state_indicator = False
-        return new
-
-    def __deepcopy__(self, memo):
-        new = object.__new__(CanFrame)
-        new.timestamp = self.timestamp
-        new.arbitration_id = self.arbitration_id
-        new.is_extended_id = self.is_extended_id
-        new.is_remote_frame = self.is_remote_frame
-        new.is_error_frame = self.is_error_frame
-        new.channel = self.channel
-        new.dlc = self.dlc
-        new.data = bytearray(self.data)
-        new.is_fd = self.is_fd
-        new.is_rx = self.is_rx
-        new.bitrate_switch = self.bitrate_switch
-        new.error_state_indicator = self.error_state_indicator
-        return new
+class Frame(NamedTuple):
+    arbitration_id: int
+    data: bytearray
+    is_extended_id: bool = False
+    # what the contract's decode also reads of a received frame (class constants: an encoded data frame)
+    timestamp = 0.0
+    is_remote_frame = False
+    is_error_frame = False

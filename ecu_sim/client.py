@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from dbc.codec import BusContract, choice_table
 from exhil_lib.busio import open_bus
 from exhil_lib.errors import BadValue
+from exhil_lib.frames import CanFrame
 
 ACTIONS = {"off": "MODE_OFF", "manual": "MODE_MANUAL", "auto": "MODE_AUTO", "estop": "ESTOP",
            "reset": "RESET", "start": "START_CYCLE", "stop": "STOP_CYCLE"}
@@ -75,7 +76,7 @@ class EcuClient:
             raise BadValue(f"unknown ECU request {action!r}; known: {', '.join(ACTIONS)}")
         code = self.requests[name]
         counter = self._request_codec.tx_counter
-        for msg in self.contract.encode_roles({"bench.request": code, "bench.argument": argument}):
+        for msg in self.contract.encode_roles({"bench.request": code, "bench.argument": argument}, CanFrame.build):
             self.bus.send(msg, timeout=0.1)
         return code, counter
 

@@ -33,6 +33,7 @@ import can
 from dbc.codec import BusContract, choice_table
 from dbc.e2e import SequenceChecker, SequenceStatus
 from exhil_lib.clock import TickFollower
+from exhil_lib.frames import CanFrame
 from exhil_lib.node_runtime import NodeRuntime
 
 log = logging.getLogger("exhil.ecu")
@@ -91,7 +92,7 @@ class EcuNode(NodeRuntime):
         self._status_roles = [r for r in ("ecu.mode", "ecu.enable", "ecu.estop", "ecu.gateway_alive", "ecu.reset_seq",
                                           "ecu.cycle_seq", "ecu.cycle_request", "ecu.request_code",
                                           "ecu.request_counter", "ecu.request_result") if contract.has_role(r)]
-        self._status_encoder = contract.encoder(self._status_roles)
+        self._status_encoder = contract.encoder(self._status_roles, CanFrame.build)
         self._gw_states = {v: k for k, v in choice_table(contract, "gateway.state").items()} \
             if contract.has_role("gateway.state") else {}
         self._now = 0.0

@@ -32,6 +32,7 @@ import can
 from dbc.canopen_map import canopen_config
 from dbc.codec import BusContract
 from exhil.run import RunConfig, build_gateway
+from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import load_profile
 
@@ -52,19 +53,20 @@ class _Traffic:
             values = {f"{j}.position": self.positions[i] + 1e-6 * k}
             if c.has_role(f"{j}.sensor_status"):
                 values[f"{j}.sensor_status"] = 0
-            frames += c.encode_roles(values)
+            frames += c.encode_roles(values, CanFrame.build)
         if k % 10 == 0:
             frames += c.encode_roles({"ecu.mode": 2, "ecu.enable": 1, "ecu.estop": 0, "ecu.gateway_alive": 1,
-                                      "ecu.reset_seq": 0, "ecu.cycle_seq": 1})
+                                      "ecu.reset_seq": 0, "ecu.cycle_seq": 1}, CanFrame.build)
         if k % 20 == 5:
             for j in JOINTS:
                 if cfg is None:
-                    frames += c.encode_roles({f"{j}.valve_state": 0, f"{j}.spool_feedback": 0.1})
+                    frames += c.encode_roles({f"{j}.valve_state": 0, f"{j}.spool_feedback": 0.1}, CanFrame.build)
                 else:
-                    frames += c.encode_roles({f"{j}.valve_status_word": 0x000F, f"{j}.spool_feedback": 0.1})
+                    frames += c.encode_roles({f"{j}.valve_status_word": 0x000F, f"{j}.spool_feedback": 0.1},
+                                             CanFrame.build)
         if cfg is not None and k % 10 == 3:
             for n in cfg.nodes:
-                frames += c.encode_roles({f"{n.name}.nmt_state": 5})
+                frames += c.encode_roles({f"{n.name}.nmt_state": 5}, CanFrame.build)
         return frames
 
 

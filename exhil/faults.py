@@ -41,6 +41,7 @@ from dbc.codec import BusContract, choice_table
 from dbc.e2e import SequenceChecker, SequenceStatus
 from exhil.bus_recorder import Recorder
 from exhil_lib.busio import open_bus
+from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS, load_machine
 from exhil_lib.profile import MACHINE_TIMING, BusSpec, Profile, load_profile
 from gateway.supervisor import Fault, Limits
@@ -423,7 +424,7 @@ def _act(case: Case, procs: _Procs, sender, contract: BusContract, common) -> No
 
 def _request(bus, contract: BusContract, name: str) -> None:
     value = choice_table(contract, "bench.request")[name]
-    for msg in contract.encode_roles({"bench.request": value, "bench.argument": 0}):
+    for msg in contract.encode_roles({"bench.request": value, "bench.argument": 0}, CanFrame.build):
         try:
             bus.send(msg)
         except Exception:  # noqa: BLE001

@@ -16,6 +16,7 @@ or the CANopen library in the tick.
 from __future__ import annotations
 
 from dbc.canopen_map import CanopenConfig, canopen_config, sync_frame
+from exhil_lib.frames import CanFrame
 from gateway.canopen_master import BringUpReport, CanopenMaster, neutral_frames
 from gateway.device_supervision import DeviceSupervision
 
@@ -25,7 +26,7 @@ class CanopenGateway:
         self.cfg = cfg
         self.contract = contract
         self.supervision = DeviceSupervision.from_contract(cfg, contract)
-        self._sync = [sync_frame(contract)] if cfg.sync else []
+        self._sync = [sync_frame(contract, CanFrame.build)] if cfg.sync else []
         self.master: CanopenMaster | None = None
         self.report: BringUpReport | None = None
         self.started = False

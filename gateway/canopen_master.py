@@ -43,6 +43,7 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 from dbc.canopen_map import (DSM_ACTIVE, EMCY_BASE, HEARTBEAT_BASE, NMT_STATES, SDO_TX_BASE, TPDO_BASE,
                              CanopenConfig, NodeSpec, dsm_state_name, shipped_eds, sync_frame)
 from exhil_lib.errors import UserError
+from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from gateway.preflight import Check, frames_from_now
 from gateway.supervisor import Fault
@@ -303,9 +304,9 @@ class CanopenMaster:
 
 def neutral_frames(contract, cfg: CanopenConfig) -> list[can.Message]:
     """Every valve's set point at 0 (through the contract), then SYNC if the profile runs synchronous."""
-    frames = contract.encode_roles({f"{j}.valve_command": 0.0 for j in JOINTS})
+    frames = contract.encode_roles({f"{j}.valve_command": 0.0 for j in JOINTS}, CanFrame.build)
     if cfg.sync:
-        frames.append(sync_frame(contract))
+        frames.append(sync_frame(contract, CanFrame.build))
     return frames
 
 

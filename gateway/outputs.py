@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dbc.codec import BusContract, choice_table
 from exhil_lib import roles
+from exhil_lib.frames import CanFrame
 
 STATUS_ROLES = roles.GATEWAY_STATUS_ROLES
 
@@ -41,7 +42,7 @@ class GatewayOutputs:
         for role in enable_roles:
             groups[contract.message_for_role(role)][2].append(role)
         self.valve_frames = list(groups.values())
-        self._valve_encoders = [(codec.encoder([r for _, r in spools] + enables), [k for k, _ in spools],
+        self._valve_encoders = [(codec.encoder([r for _, r in spools] + enables, CanFrame.build), [k for k, _ in spools],
                                  [0.0] * (len(spools) + len(enables)), len(spools))
                                 for codec, spools, enables in self.valve_frames]
         self.status_every = status_every(contract, period)    # ticks between status frames (None: none)
@@ -52,7 +53,7 @@ class GatewayOutputs:
             self._status_slots = [STATUS_ROLES.index(r) for r in carried]
             self._status_all = [0] * len(STATUS_ROLES)
             self._status_values = [0] * len(carried)
-            self._status_encoder = contract.encoder(carried)
+            self._status_encoder = contract.encoder(carried, CanFrame.build)
 
     def valves(self, command) -> None:
         """Valve command frames; `command` None: neutral with the valve enable off."""

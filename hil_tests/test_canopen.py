@@ -26,6 +26,7 @@ from dbc.canopen_map import (DSM_ACTIVE, INTERLOCK_MESSAGES, bus_ids, canopen_co
                              measuring_step, standard_roles, sync_frame)
 from dbc.codec import BusContract, choice_table
 from exhil_lib.errors import UserError
+from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import load_profile
 from gateway.canopen_loop import CanopenGateway
@@ -245,9 +246,10 @@ def test_a_canopen_listener_sees_the_bus_as_cia_301_specifies(served, gateway_bu
             nodes[spec.name].tpdo[1].add_callback(lambda m, j=spec.joint: got.setdefault(j, m["Position value"].raw))
         set_points = {"boom": 0.5, "arm": -0.25, "bucket": 0.125}
         # the gateway's side of the loop: set points through the contract, then SYNC, as the tick sends them
-        sync = sync_frame(contract)
+        sync = sync_frame(contract, CanFrame.build)
         for k in range(30):
-            for msg in contract.encode_roles({f"{j}.valve_command": v for j, v in set_points.items()}):
+            for msg in contract.encode_roles({f"{j}.valve_command": v for j, v in set_points.items()},
+                                             CanFrame.build):
                 gateway_bus.send(msg)
             gateway_bus.send(sync)
             time.sleep(0.002)
@@ -405,7 +407,7 @@ class MiniLoop:
         verdict = self.supervisor.evaluate(t, inputs.pos, inputs.pos_time, ecu_age=0.0,
                                            ecu_enabled=True, estop=False)
         values = {f"{j}.valve_command": (self.command[i] if verdict.drive else 0.0) for i, j in enumerate(JOINTS)}
-        for msg in self.contract.encode_roles(values) + self.canopen.after_commands():
+        for msg in self.contract.encode_roles(values, CanFrame.build) + self.canopen.after_commands():
             self.gw_bus.send(msg)
         self.sent.append((self.k, values))
         self.k += 1
@@ -546,7 +548,7 @@ def test_devices_in_their_own_process_over_udp_multicast(cfg, profile):
         contract = BusContract.from_profile(profile)
         got = {}
         for _ in range(50):
-            bus.send(sync_frame(contract))
+            bus.send(sync_frame(contract, CanFrame.build))
             time.sleep(0.002)
             while (m := bus.recv(0)) is not None:
                 f = contract.decode(m)

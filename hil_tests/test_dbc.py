@@ -129,7 +129,7 @@ def test_valve_command_round_trip(contract):
     cmd = {"boom.valve_command": 0.5, "arm.valve_command": -0.25, "bucket.valve_command": -1.0,
            "boom.valve_enable": 1, "arm.valve_enable": 1, "bucket.valve_enable": 1}
     msgs = contract.encode_roles(cmd)
-    assert len(msgs) == 1 and msgs[0].dlc == 8
+    assert len(msgs) == 1 and len(msgs[0].data) == 8
     frame = contract.decode(msgs[0])
     assert frame.valid
     for j in JOINTS:

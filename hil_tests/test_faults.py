@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 
 from dbc.codec import BusContract, choice_value
 from exhil_lib.busio import send_frame
+from exhil_lib.frames import CanFrame
 from exhil.faults import default_cases, run_matrix
 from exhil_lib.profile import MACHINE_TIMING, BusSpec, load_profile
 from exhil.run import RunConfig, build_gateway, resolve_profile, run_embedded_lockstep
@@ -116,7 +117,7 @@ def test_ecu_refuses_auto_without_a_live_gateway_and_leaves_auto_when_it_goes_si
         ecu.step(0.0)
         assert not ecu.request("MODE_AUTO") and ecu.mode == "OFF"      # no gateway heartbeat yet
         gw_contract = BusContract.from_profile(profile)
-        for msg in gw_contract.encode_roles({"gateway.state": 1}):
+        for msg in gw_contract.encode_roles({"gateway.state": 1}, CanFrame.build):
             gw_bus.send(msg)
         ecu.step(0.001)
         assert ecu.request("MODE_AUTO") and ecu.mode == "AUTO" and ecu.enable

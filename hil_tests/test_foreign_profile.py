@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 from dbc.busload import bus_load, frame_bits
 from dbc.codec import BusContract, ContractError, choice_value
 from dbc.e2e import Scheme, j1939_checksum
+from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS, load_machine
 from exhil_lib.profile import load_profile
 
@@ -100,7 +101,7 @@ def test_one_command_frame_per_valve_addressed_to_that_valve(contract):
     # the gateway's whole output per tick: three 4-byte frames
     msgs = contract.encode_roles({**{f"{j}.valve_command": 0.1 for j in JOINTS},
                                   **{f"{j}.valve_enable": 1 for j in JOINTS}})
-    assert len(msgs) == 3 and {m.dlc for m in msgs} == {4} and all(m.is_extended_id for m in msgs)
+    assert len(msgs) == 3 and {len(m.data) for m in msgs} == {4} and all(m.is_extended_id for m in msgs)
 
 
 def test_every_role_of_the_bench_is_mapped_and_the_contract_differs(profile, bench):
@@ -265,7 +266,7 @@ def test_an_estop_request_over_the_foreign_bus(profile):
         ecu = EcuNode(ecu_bus, contract, profile)
         ecu.step(0.0)
         tool.send(contract.encode_roles({"bench.request": choice_value(contract, "bench.request", "ESTOP"),
-                                         "bench.argument": 0})[0])
+                                         "bench.argument": 0}, CanFrame.build)[0])
         ecu.step(0.001)
         assert ecu.mode == "ESTOP"
         statuses = []

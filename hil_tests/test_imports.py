@@ -16,12 +16,28 @@ LIBRARY = ("exhil_lib",)
 PACKAGES = SHELL + NODES + CONTRACT + LIBRARY
 
 
-def import_graph() -> dict[str, set[str]]:
+def project_modules() -> dict[str, Path]:
     modules = {}
     for pkg in PACKAGES:
         for f in (ROOT / pkg).rglob("*.py"):
             name = ".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
             modules[name] = f
+    return modules
+
+
+def imports_of(source: str, filename: str = "<source>") -> set[str]:
+    """Every module name one source file imports (dotted, as written)."""
+    targets = set()
+    for node in ast.walk(ast.parse(source, filename)):
+        if isinstance(node, ast.Import):
+            targets.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            targets.update(f"{node.module}.{a.name}" for a in node.names)
+    return targets
+
+
+def import_graph() -> dict[str, set[str]]:
+    modules = project_modules()
 
     def resolve(name: str) -> str | None:
         while name and name not in modules:
@@ -30,16 +46,10 @@ def import_graph() -> dict[str, set[str]]:
 
     graph: dict[str, set[str]] = {m: set() for m in modules}
     for m, f in modules.items():
-        for node in ast.walk(ast.parse(f.read_text(), str(f))):
-            targets = []
-            if isinstance(node, ast.Import):
-                targets = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                targets = [f"{node.module}.{a.name}" for a in node.names]
-            for t in targets:
-                r = resolve(t)
-                if r is not None and r != m:
-                    graph[m].add(r)
+        for t in imports_of(f.read_text(), str(f)):
+            r = resolve(t)
+            if r is not None and r != m:
+                graph[m].add(r)
     return graph
 
 
@@ -121,3 +131,25 @@ def test_every_package_keeps_to_its_layer():
     assert any(m.startswith("exhil_lib.") for m in graph) and "exhil_lib.node_runtime" in graph["gateway.node"]
     bad = layering_violations(graph)
     assert not bad, "imports across the layers' rule (docs/architecture.md):\n" + "\n".join(bad)
+
+
+# libraries a layer may not use: the contract is bytes in, bytes out, as cantools is; which bus library
+# carries its frames is the nodes' choice (exhil_lib/frames.py)
+FORBIDDEN_LIBRARIES = {"dbc": {"can"}}
+
+
+def library_violations(modules: dict[str, str]) -> list[str]:
+    """modules: name -> source."""
+    bad = []
+    for m, source in modules.items():
+        forbidden = FORBIDDEN_LIBRARIES.get(m.split(".")[0], set())
+        bad += [f"{m} imports {t}" for t in sorted(imports_of(source)) if t.split(".")[0] in forbidden]
+    return bad
+
+
+def test_the_contract_imports_no_bus_library():
+    assert library_violations({"dbc.x": "import cantools\ndef f():\n    import can.interfaces.virtual\n"}) == [
+        "dbc.x imports can.interfaces.virtual"]
+    assert library_violations({"gateway.x": "import can"}) == []
+    bad = library_violations({m: f.read_text() for m, f in project_modules().items()})
+    assert not bad, "the contract (dbc/) imports a bus library:\n" + "\n".join(bad)

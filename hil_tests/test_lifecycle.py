@@ -26,6 +26,7 @@ import can
 from dbc.codec import BusContract, choice_table
 from exhil.lifecycle import (ACTIONS, LIFECYCLE_CASES, MARKER_ID, NODES, Bench, Event, Invariants, Launcher,
                              run_steps, start_all)
+from exhil_lib.frames import CanFrame
 from exhil_lib.profile import load_profile
 
 SEQUENCES = int(os.environ.get("LIFECYCLE_SEQUENCES", "200"))
@@ -127,7 +128,8 @@ def _judged(script) -> list[str]:
     terminal = BusContract.from_profile(load_profile("bench"))      # a client of its own: its own counter
     modes, requests = choice_table(contract, "ecu.mode"), choice_table(contract, "bench.request")
     results = choice_table(contract, "ecu.request_result")
-    ecu, client = contract.encoder(ECU_ROLES), terminal.encoder(["bench.request", "bench.argument"])
+    ecu = contract.encoder(ECU_ROLES, CanFrame.build)
+    client = terminal.encoder(["bench.request", "bench.argument"], CanFrame.build)
     inv = Invariants(contract)
     frames = [can.Message(arbitration_id=MARKER_ID, data=(1).to_bytes(4, "little"), is_extended_id=False)]
     for kind, *a in script:

@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 
 from dbc.codec import BusContract, choice_table
+from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import MACHINE_TIMING, BusSpec, load_profile
 from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
@@ -116,7 +117,7 @@ def test_a_repeated_request_within_the_minimum_spacing_is_ignored_and_said_so_bu
 
         def send(name, counter):
             codec.tx_counter = counter
-            for m in tool.encode_roles({"bench.request": code[name], "bench.argument": 0}):
+            for m in tool.encode_roles({"bench.request": code[name], "bench.argument": 0}, CanFrame.build):
                 tool_bus.send(m)
 
         t = 0.0
@@ -231,7 +232,7 @@ def test_a_gateway_that_joins_after_a_start_does_not_run_it():
         plant.use_clock(clock)
         ecu.use_clock(clock)
         gw_alive = BusContract.from_profile(profile)
-        for m in gw_alive.encode_roles({"gateway.state": 1}):     # a previous gateway, alive
+        for m in gw_alive.encode_roles({"gateway.state": 1}, CanFrame.build):     # a previous gateway, alive
             buses[2].send(m)
         ecu.step(0.0)
         assert ecu.request("MODE_AUTO") and ecu.request("START_CYCLE") and ecu.cycle_request
@@ -299,7 +300,7 @@ def test_a_latched_fault_is_on_the_bus_in_the_tick_it_is_latched():
 def _tick_frames(profile, ticks):
     contract = BusContract.from_profile(profile)
     codec = contract.codec_for_role("sim.tick")
-    return [codec.encode({"sim.tick": k & 0xFFFF}) for k in ticks]
+    return [codec.encode({"sim.tick": k & 0xFFFF}, CanFrame.build) for k in ticks]
 
 
 def test_a_spoofed_tick_moves_no_nodes_time_and_the_gateway_says_what_it_was():
@@ -359,7 +360,7 @@ def test_a_valve_that_timed_out_takes_a_restarted_gateways_first_frame():
         codec.tx_counter = 7
         t = 0.0
         for _ in range(5):
-            gw_bus.send(codec.encode(cmd))
+            gw_bus.send(codec.encode(cmd, CanFrame.build))
             plant.step(t)
             t += PERIOD
         assert plant.valves[0].state == "ACTIVE"
@@ -368,7 +369,7 @@ def test_a_valve_that_timed_out_takes_a_restarted_gateways_first_frame():
             t += PERIOD
         assert plant.valves[0].state == "NEUTRAL_TIMEOUT"
         codec.tx_counter = 0                          # the new gateway's first frame
-        gw_bus.send(codec.encode(cmd))
+        gw_bus.send(codec.encode(cmd, CanFrame.build))
         plant.step(t)
         assert plant.valves[0].state == "ACTIVE"
     finally:

@@ -43,7 +43,7 @@ from durand.services.sdo.server import SDODomainAbort
 
 from dbc.canopen_map import (HEARTBEAT_BASE, NMT_ID, CanopenConfig, NodeSpec, dsm_state_name,
                              measuring_step, spool_step)
-from dbc.codec import CanFrame
+from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 
 log = logging.getLogger("exhil.plant.canopen")

@@ -25,6 +25,7 @@ import numpy as np
 
 from dbc.codec import BusContract, choice_table
 from dbc.e2e import SequenceChecker, SequenceStatus
+from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from exhil_lib.node_runtime import NodeRuntime
 from exhil_lib.scenario import LoadSchedule
@@ -167,9 +168,9 @@ class PlantNode(NodeRuntime):
         self.telemetry = telemetry.bind(self) if telemetry is not None else None   # exhil/telemetry
         # the 1 kHz path (dbc/fastpath.py): compiled encoders for the sensors' frames and the tick, and
         # the valve command frames read on their own route; fault injection needs the general path
-        self._sensor_encoders = [codec.encoder([pos_role, status_role]) for pos_role, status_role, codec
+        self._sensor_encoders = [codec.encoder([pos_role, status_role], CanFrame.build) for pos_role, status_role, codec
                                  in self._sensor_roles] if self.canopen is None else []
-        self._tick_encoder = self._sim_codec.encoder(["sim.tick"]) if self._sim_codec is not None else None
+        self._tick_encoder = self._sim_codec.encoder(["sim.tick"], CanFrame.build) if self._sim_codec is not None else None
         # each valve's status roles the contract carries, as (joint index, is the spool feedback)
         status = [(i, role, feedback) for i in range(3)
                   for role, feedback in ((roles.VALVE_STATE[i], False), (roles.SPOOL_FEEDBACK[i], True))
@@ -177,7 +178,8 @@ class PlantNode(NodeRuntime):
         self._valve_status_roles = [role for _, role, _ in status]
         self._valve_status_slots = [(i, feedback) for i, _, feedback in status]
         self._valve_status_values = [0.0] * len(status)
-        self._valve_status_encoder = contract.encoder(self._valve_status_roles) if self.canopen is None else None
+        self._valve_status_encoder = contract.encoder(self._valve_status_roles, CanFrame.build) \
+            if self.canopen is None else None
         if self.canopen is not None:
             self._status_every = None                       # the valves send their own status
         elif faults is None:
@@ -384,7 +386,7 @@ class PlantNode(NodeRuntime):
                 if values is None:
                     continue
             values[pos_role] = self.calibration[i].to_signal(values[pos_role])   # the sensor's own units
-            msg = codec.encode(values)
+            msg = codec.encode(values, CanFrame.build)
             if lost:                       # built (its counter advanced), never arrives
                 continue
             if faults is not None:
