@@ -6,14 +6,18 @@ node sends or reads, compiled to straight-line Python.
     decode = codec.decoder(["boom.position", "boom.sensor_status"])
     r = decode(msg.data)             # (counter, position, status), or BAD_LENGTH / BAD_CRC
 
-Where FrameCodec.encode/decode take and build dicts and loop over every signal through cantools'
-conversion objects (the general path: tools, tests, foreign layouts), these are generated for one
-message and one list of roles: the bit positions, masks, scale factors and limits are constants in the
-code, the role values are arguments and results, and no dict is built. The arithmetic is cantools'
-(each signal's conversion: raw = round((value - offset) / scale), value = raw * scale + offset), and the
-bytes are FrameCodec.encode's, bit for bit: hil_tests/test_dbc.py checks both on random values for every
-message of every shipped DBC. A message whose layout or conversions this does not cover (Motorola byte
-order, floats, multiplexing) gets FrameCodec's general path behind the same call.
+Where FrameCodec.encode/decode take and build dicts and loop over every signal (the general path: tools,
+tests, foreign layouts), these are generated for one message and one list of roles: the bit positions,
+masks, scale factors and limits are constants in the code, the role values are arguments and results, and
+no dict is built. They read only cantools' public data of each signal (start, length, byte order,
+is_signed, is_float, scale, offset, minimum, maximum; `Signal.scaled_to_raw` for the bits no role sets).
+The arithmetic is the one cantools' `BaseConversion.factory` picks for a signal's scale and offset:
+raw = round(v) and v = raw where scale is 1 and offset 0; the exact integer division where both are
+integers; raw = round((v - offset) / scale), v = raw * scale + offset otherwise. The bytes and the values
+are cantools' own, bit for bit: hil_tests/test_fastpath.py checks both against cantools' encode and decode
+for every message of every shipped DBC, and that nothing private of cantools is read. A message whose
+layout this does not cover (Motorola byte order, floats, multiplexing) gets FrameCodec's general path
+behind the same call.
 """
 
 from __future__ import annotations
@@ -27,32 +31,36 @@ BAD_LENGTH = -1      # what a decoder returns for a frame of the wrong length
 BAD_CRC = -2         # ... and for one that fails its E2E check (CRC or checksum)
 
 
+def _is_integer(x) -> bool:
+    return isinstance(x, int) or (isinstance(x, float) and x.is_integer())
+
+
 def _to_raw(signal, v: str) -> str | None:
     """cantools' scaled -> raw for this signal, as an expression of `v` (None: not covered)."""
-    conv = getattr(signal.conversion, "_conversion", signal.conversion)      # NamedSignalConversion wraps
-    kind = type(conv).__name__
-    if kind == "IdentityConversion" and not conv.is_float:
+    if signal.is_float:
+        return None
+    scale, offset = signal.scale, signal.offset
+    if scale == 1 and offset == 0:
         return f"round({v})"
-    if kind == "LinearConversion" and not conv.is_float:
-        return f"round(({v} - {conv.offset!r}) / {conv.scale!r})"
-    if kind == "LinearIntegerConversion":
-        return f"_lin_int({v}, {conv.offset!r}, {conv.scale!r})"
-    return None
+    if _is_integer(scale) and _is_integer(offset):
+        return f"_lin_int({v}, {int(offset)!r}, {int(scale)!r})"
+    return f"round(({v} - {offset!r}) / {scale!r})"
 
 
 def _to_scaled(signal, r: str) -> str | None:
     """cantools' raw -> scaled (choices not decoded), as an expression of `r`."""
-    conv = getattr(signal.conversion, "_conversion", signal.conversion)
-    kind = type(conv).__name__
-    if kind == "IdentityConversion":
+    if signal.is_float:
+        return None
+    scale, offset = signal.scale, signal.offset
+    if scale == 1 and offset == 0:
         return r
-    if kind in ("LinearConversion", "LinearIntegerConversion"):
-        return f"{r} * {conv.scale!r} + {conv.offset!r}"
-    return None
+    if _is_integer(scale) and _is_integer(offset):
+        return f"{r} * {int(scale)!r} + {int(offset)!r}"
+    return f"{r} * {scale!r} + {offset!r}"
 
 
 def _lin_int(value, offset, scale):
-    """cantools' LinearIntegerConversion.numeric_scaled_to_raw."""
+    """cantools' scaled -> raw for integer scale and offset (exact where the division is)."""
     raw = value - offset
     quotient, remainder = divmod(raw, scale)
     return round(quotient if remainder == 0 else raw / scale)
@@ -70,7 +78,7 @@ def _crc_lines(byte, length: int, data_id: int, out: str) -> list[str]:
 def _covered(codec) -> bool:
     m = codec.message
     return (codec._layout is not None and m.length <= 8
-            and all(_to_raw(s, "v") is not None and _to_scaled(s, "r") is not None for s in m.signals))
+            and all(_to_raw(s, "v") is not None for s in m.signals))
 
 
 def _compile(name: str, source: str, env: dict):
@@ -103,7 +111,7 @@ def encoder(codec, roles: list[str], frame=Frame):
     for s in m.signals:
         if s.name in last or s.name == counter_sig:
             continue
-        raw = s.conversion.numeric_scaled_to_raw(codec._template[s.name])
+        raw = s.scaled_to_raw(codec._template[s.name])
         base |= (raw & ((1 << s.length) - 1)) << s.start
     lines = [f"def encode({', '.join(args)}):"]
     for sig_name, k in last.items():
