@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import NamedTuple
 
 from exhil_lib.errors import BadValue
-from exhil_lib.resources import find_resource, read_toml
+from exhil_lib.layers import read_layers
+from exhil_lib.resources import find_resource
 
 JOINTS = ("boom", "arm", "bucket")
 
@@ -405,29 +406,15 @@ def with_plant_overrides(machine: Machine, overrides: dict | None) -> Machine:
     return machine
 
 
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def _machine_file(name_or_path) -> Path:
     return find_resource("machine", name_or_path, "exhil_lib.machines",
                          aliases=lambda name: [name.replace("-", "_")]).resolve()
 
 
-def _read_layers(path: Path, seen: tuple = ()) -> dict:
-    """A machine file; with `extends = "other"` it is a layer over that machine (tables merged key by
-    key, anything else replaced). (Not `base`, as scenarios say: [base] is the machine's base frame.)"""
-    if path in seen:
-        raise BadValue(f"machine base cycle: {' -> '.join(str(p) for p in seen + (path,))}")
-    own = read_toml(path)
-    base = own.pop("extends", None)
-    if not base:
-        return own
-    local = path.parent / f"{base}.toml"
-    return _merge(_read_layers(local if local.is_file() else _machine_file(base), seen + (path,)), own)
+def _read_layers(path: Path) -> dict:
+    """A machine file; with `extends = "other"` a layer over that machine (exhil_lib/layers.py). (Not
+    `base`, as scenarios say: [base] is the machine's base frame.)"""
+    return read_layers(path, "machine", "extends", _machine_file)
 
 
 def load_machine(name_or_path: str | Path | None = None) -> Machine:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 from exhil_lib.machine import JOINTS
 from exhil_lib.errors import BadValue, NotFound
-from exhil_lib.resources import data_dir, find_resource, read_toml
+from exhil_lib.layers import read_layers
+from exhil_lib.resources import data_dir, find_resource
 
 
 @dataclass(frozen=True)
@@ -123,27 +124,11 @@ class Profile:
         return dataclasses.replace(self, bus=spec)
 
 
-def _read_profile(path: Path, seen: tuple = ()) -> dict:
-    """A profile file; with `extends = "other"` a layer over that profile (tables merged key by key)."""
-    if path in seen:
-        raise BadValue(f"profile extends itself: {' -> '.join(str(p) for p in seen + (path,))}")
-    d = read_toml(path)
-    base = d.pop("extends", None)
-    if not base:
-        return d
-    local = path.parent / f"{base}.toml"
-    base_path = local if local.is_file() else find_resource("profile", base, "exhil_lib.profiles").resolve()
-    merged = _read_profile(base_path, seen + (path,))
-    merged.pop("name", None)
-    merged.pop("description", None)
-    return _merge(merged, d)
-
-
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
+def _read_profile(path: Path) -> dict:
+    """A profile file; with `extends = "other"` a layer over that profile (exhil_lib/layers.py), which
+    names itself: the name and description are not inherited."""
+    return read_layers(path, "profile", "extends", lambda name: find_resource("profile", name, "exhil_lib.profiles"),
+                       not_inherited=("name", "description"))
 
 
 def load_profile(name_or_path: str | Path | None = None) -> Profile:

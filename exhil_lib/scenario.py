@@ -4,10 +4,10 @@
     cycle = DigCycle.from_scenario(scenario, linkage)        # exhil_lib/trajectory.py
     f = external_forces(scenario, t)            # (3,) N on boom, arm, bucket; positive opposes extension
 
-A scenario may name a `base` scenario: the base is loaded first (recursively) and the scenario's own
-keys are merged into it: tables merge key by key, everything else (numbers, strings, arrays such as
-[[phases]] or [[loads]]) replaces the base's value. The returned dict has `loads` (a list, empty when
-there are none) and `source` (the file), and keeps `base` as the name it was built on.
+A scenario may name a `base` scenario: the scenario's own keys are laid over it (exhil_lib/layers.py):
+tables merge key by key, everything else (numbers, strings, arrays such as [[phases]] or [[loads]])
+replaces the base's value. The returned dict has `loads` (a list, empty when there are none) and
+`source` (the file), and keeps `base` as the name it was built on.
 
 Load entries ([[loads]]): joint ("boom" | "arm" | "bucket"), start, end (s), force (N, positive opposes
 extension, the paper's F_ext), rise_time (s, default 0.1). The force is zero outside [start, end], rises
@@ -22,40 +22,28 @@ from pathlib import Path
 
 import numpy as np
 
+from exhil_lib.layers import read_layers
 from exhil_lib.machine import JOINTS
-from exhil_lib.resources import find_resource, read_toml
+from exhil_lib.resources import find_resource
 
 DEFAULT_RISE_TIME = 0.1  # s
 
 
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = v
-    return out
+def _find(name: str) -> Path:
+    return find_resource("scenario", name, "exhil_lib.scenarios")
 
 
-def load_scenario(name_or_path: str | Path, _seen: tuple = ()) -> dict:
-    """Read a scenario, resolve its `base` chain, check its loads."""
-    path = find_resource("scenario", name_or_path, "exhil_lib.scenarios").resolve()
-    if path in _seen:
-        raise ValueError(f"scenario base cycle: {' -> '.join(map(str, _seen + (path,)))}")
-    own = read_toml(path)
-    base_name = own.get("base")
-    if base_name:
-        base_path = path.parent / f"{base_name}.toml"
-        base = load_scenario(base_path if base_path.exists() else base_name, _seen + (path,))
-        base.pop("source", None)
-        d = _merge(base, own)
-    else:
-        d = own
+def _check_loads(own: dict, path: Path) -> None:
+    for entry in own.get("loads", []):
+        _check_load(entry, path)
+
+
+def load_scenario(name_or_path: str | Path) -> dict:
+    """Read a scenario, resolve its `base` chain, check its loads (each in the file that gives it)."""
+    path = _find(name_or_path).resolve()
+    d = read_layers(path, "scenario", "base", _find, keep_key=True, check=_check_loads)
     d.setdefault("loads", [])
     d["source"] = str(path)
-    for entry in d["loads"]:
-        _check_load(entry, path)
     return d
 
 

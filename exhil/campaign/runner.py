@@ -63,11 +63,11 @@ def gain_dicts(campaign) -> dict:
 def sample_scenario(base: dict, sample, campaign_name: str) -> dict:
     """The scenario a sample runs: its scenario's content with the sample's [plant] values over the
     scenario's own (tables merge key by key, as a scenario's `base` does)."""
-    from exhil_lib.scenario import _merge
+    from exhil_lib.layers import merge_tables
 
     out = dict(base)
     out["name"] = f"{base.get('name', sample.scenario)}-{campaign_name}-{sample.index}"
-    out["plant"] = _merge(base.get("plant", {}), sample.plant)
+    out["plant"] = merge_tables(base.get("plant", {}), sample.plant)
     return out
 
 

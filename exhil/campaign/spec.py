@@ -391,7 +391,8 @@ def check_campaign(campaign: Campaign) -> None:
     applied to the machine (a cylinder field that does not exist, a value of the wrong kind)."""
     from exhil_lib.machine import load_machine, with_plant_overrides
     from exhil_lib.profile import load_profile
-    from exhil_lib.scenario import _merge, load_scenario
+    from exhil_lib.layers import merge_tables
+    from exhil_lib.scenario import load_scenario
     from gateway.controllers.base import load_gains
 
     machine = load_machine(load_profile(campaign.profile).machine)
@@ -399,7 +400,7 @@ def check_campaign(campaign: Campaign) -> None:
     for name in campaign.scenarios:
         sc = load_scenario(name)
         try:
-            with_plant_overrides(machine, _merge(sc.get("plant", {}), plant))
+            with_plant_overrides(machine, merge_tables(sc.get("plant", {}), plant))
         except UserError:
             raise
         except (TypeError, ValueError, KeyError) as exc:
