@@ -2,7 +2,7 @@
 
     python -m gateway.bench_controllers [--controller NAME ...] [--n 20000] [--period 0.001]
 
-Each registered controller (or the named ones) is built from its default gain file, reset, and fed a
+Each installed controller (or the named ones) is built from its default gain file, reset, and fed a
 precomputed, realistic error signal (a few mm, slowly varying, with 10 um quantisation); the time of
 each update() call alone is measured with perf_counter_ns. The garbage collector stays enabled, as in
 the gateway.
@@ -15,11 +15,11 @@ import time
 
 import numpy as np
 
-from gateway.controllers.base import list_controllers, load_gains, make_controller
+from gateway.controllers.base import default_gain_set, list_controllers, load_gains, make_controller
 
 
 def bench(name: str, n: int = 20000, period: float = 0.001, warmup: int = 2000) -> dict:
-    ctrl = make_controller(name, load_gains(name), period)
+    ctrl = make_controller(name, load_gains(default_gain_set(name)), period)
     t = np.arange(n + warmup) * period
     rng = np.random.default_rng(1)
     errors = 2e-3 * np.sin(2 * np.pi * np.array([0.3, 0.5, 0.7])[None, :] * t[:, None])

@@ -10,9 +10,11 @@ cylinder; the gateway adds the shared feedforward and saturates the sum to -1 ..
     u = ctrl.update(error)        # (3,) -> (3,) feedback command
     ctrl.diagnostics              # ControllerDiagnostics: error_rate, error_accel, sliding, gain
 
-A new control law is one new module in gateway/controllers/ whose class is decorated with
-`@register("name")`; `make_controller` and `list_controllers` import the modules of this package on
-first use, so nothing else has to be edited.
+The laws are found by name through the `exhil.controllers` entry point group, as python-can finds its
+interfaces: the shipped ones are registered there in pyproject.toml, and a law from another installed
+package is registered in its own (docs/controllers.md, "A law from your own package"). An entry point is
+loaded when its law is first asked for; `@register("name")` names a class and makes it available in the
+process that defined it (a script, a test) without an entry point.
 
 Gain files (`gains/<name>.toml`, installed as package `exhil_lib.gains`) hold a `[common]` table and
 optional `[boom]`, `[arm]`, `[bucket]` tables; a per-joint value overrides the common one. Top-level
@@ -21,8 +23,6 @@ keys other than these tables (e.g. `controller = "fo-astsmc"`, `description`) ar
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 
 from exhil_lib.machine import JOINTS
-from exhil_lib.errors import NotFound
+from exhil_lib.errors import BadValue, NotFound
 from exhil_lib.resources import find_resource, read_toml
 
-_NO_CONTROLLER_MODULES = {"base"}
+ENTRY_POINT_GROUP = "exhil.controllers"
 
 
 def _nan3() -> np.ndarray:
@@ -85,6 +85,8 @@ class Controller(ABC):
     """Base class of the control laws (see the module docstring for the contract)."""
 
     name: str = "?"
+    # a law from another package: its own default gain file (a path), used where gains/ has none
+    gain_file: str | Path | None = None
 
     def __init__(self, gains: dict, period: float):
         if not period > 0.0:
@@ -122,7 +124,6 @@ class Controller(ABC):
 
 # ---------------------------------------------------------------- registry
 _REGISTRY: dict[str, type[Controller]] = {}
-_DISCOVERED = False
 
 
 def register(name: str):
@@ -138,31 +139,55 @@ def register(name: str):
     return deco
 
 
-def _discover() -> None:
-    global _DISCOVERED
-    if _DISCOVERED:
-        return
-    import gateway.controllers as pkg
-
-    for info in pkgutil.iter_modules(pkg.__path__):
-        if info.name.startswith("_") or info.name in _NO_CONTROLLER_MODULES:
-            continue
-        importlib.import_module(f"{pkg.__name__}.{info.name}")
-    _DISCOVERED = True
+def _entry_points() -> dict[str, list]:
+    """The installed packages' laws by name (not loaded)."""
+    from importlib.metadata import entry_points
+    found: dict[str, list] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep not in found.setdefault(ep.name, []):
+            found[ep.name].append(ep)
+    return found
 
 
 def list_controllers() -> list[str]:
-    _discover()
-    return sorted(_REGISTRY)
+    """Every law by name: the installed packages' (entry points, not loaded) and this process's."""
+    return sorted(set(_entry_points()) | set(_REGISTRY))
 
 
 def controller_class(name: str) -> type[Controller]:
-    """The control law registered as `name` (its class: search space, defaults)."""
-    _discover()
+    """The control law registered as `name` (its class: search space, defaults), its package loaded now
+    if it was not yet."""
+    cls = _REGISTRY.get(name)
+    if cls is not None:
+        return cls
+    eps = _entry_points().get(name)
+    if not eps:
+        known = list_controllers()
+        hint = "" if known else (f" (no package registers a law in the {ENTRY_POINT_GROUP!r} entry points: "
+                                 f"is excavator-hil installed? pip install -e .)")
+        raise NotFound(f"unknown controller {name!r}; known: {', '.join(known) or '(none)'}{hint}")
+    if len({ep.value for ep in eps}) > 1:
+        raise BadValue(f"controller {name!r} is registered by more than one installed package: "
+                       + ", ".join(f"{_dist(ep)} ({ep.value})" for ep in eps))
+    ep = eps[0]
     try:
-        return _REGISTRY[name]
-    except KeyError:
-        raise NotFound(f"unknown controller {name!r}; known: {', '.join(sorted(_REGISTRY))}") from None
+        cls = ep.load()
+    except Exception as exc:  # noqa: BLE001 - another package's code: say which and why, in one line
+        raise BadValue(f"controller {name!r} ({ep.value}, from {_dist(ep)}) cannot be loaded: "
+                       f"{type(exc).__name__}: {exc}") from exc
+    if not (isinstance(cls, type) and issubclass(cls, Controller)):
+        raise BadValue(f"controller {name!r}: {ep.value} (from {_dist(ep)}) is not a subclass of "
+                       f"gateway.controllers.base.Controller")
+    if _REGISTRY.get(name) is not cls:
+        if cls.name != Controller.name and cls.name != name:
+            raise BadValue(f"controller {name!r}: {ep.value} (from {_dist(ep)}) registers itself as {cls.name!r}")
+        register(name)(cls)
+    return cls
+
+
+def _dist(ep) -> str:
+    dist = getattr(ep, "dist", None)
+    return dist.name if dist is not None else "?"
 
 
 def make_controller(name: str, gains: dict | None = None, period: float = 0.001) -> Controller:
@@ -182,12 +207,16 @@ def default_gain_set(controller: str, feedforward: str = "velocity", folder: str
     without the shared feedforward reads gains/no-feedforward/<controller>.toml (exhil tune
     --feedforward none writes it). folder: the gain folder of a profile's machine (a profile's
     `gains = "realistic"`: gains/realistic/<controller>.toml, tuned on that machine); a controller not
-    tuned there yet runs on the set tuned on the paper's machine."""
+    tuned there yet runs on the set tuned on the paper's machine. A law from another package that has no
+    gains/<controller>.toml runs on its own `gain_file` (with the feedforward)."""
     name = controller if feedforward == "velocity" else f"no-feedforward/{controller}"
-    if folder:
-        from exhil_lib.resources import data_dir
-        if (data_dir("exhil_lib.gains") / folder / f"{name}.toml").is_file():
-            return f"{folder}/{name}"
+    from exhil_lib.resources import data_dir
+    if folder and (data_dir("exhil_lib.gains") / folder / f"{name}.toml").is_file():
+        return f"{folder}/{name}"
+    if feedforward == "velocity" and not (data_dir("exhil_lib.gains") / f"{name}.toml").is_file():
+        own = controller_class(controller).gain_file      # a law from another package brings its own
+        if own is not None:
+            return str(own)
     return name
 
 
