@@ -14,7 +14,8 @@
     exhil preflight  the checks before AUTO: every sensor present, plausible, fresh; valves answering; ECU
     exhil jog        bring-up: one cylinder, a small bounded command, a dead man's handle
     exhil canopen    a CANopen machine: scan its nodes, bring them up, generate its DBC, emulate its devices
-    exhil uml        run a command inside user-mode Linux with vcan0 (kernels without SocketCAN)
+    exhil uml        run a command inside user-mode Linux with vcan0 (kernels without SocketCAN; a development
+                     tool: devtools/, installed by the test command)
 """
 
 from __future__ import annotations
@@ -311,17 +312,31 @@ def build_parser() -> argparse.ArgumentParser:
     from exhil.campaign.cli import add_parser as add_campaign_parser
     add_campaign_parser(sub)
 
-    u = sub.add_parser("uml", help="run a command in user-mode Linux with vcan0 (see docs/vcan-on-any-kernel.md)",
-                       add_help=False)
-    u.set_defaults(func=None)
+    for name, what in DEV_COMMANDS.items():
+        sub.add_parser(name, help=f"{what} (a development tool: excavator-hil-dev)", add_help=False)
     return p
+
+
+# development tools: not part of the runtime packages; a package of their own (devtools/, installed by
+# the test command) provides them through the `exhil.dev_commands` entry points
+DEV_COMMANDS = {"uml": "run a command in user-mode Linux with vcan0 (see docs/vcan-on-any-kernel.md)"}
+
+
+def dev_command(name: str, argv: list[str]) -> int:
+    """`exhil NAME ARGS`: the development tool's own main(ARGS), from the package that provides it."""
+    from importlib.metadata import entry_points
+    found = list(entry_points(group="exhil.dev_commands", name=name))
+    if not found:
+        print(f"exhil {name}: a development tool, not installed here: pip install -e devtools (in a clone of "
+              f"excavator-hil; the test command, hil_tests/run, installs it)", file=sys.stderr)
+        return 2
+    return found[0].load()(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["uml"]:
-        from exhil import uml
-        return uml.main(argv[1:])
+    if argv[:1] and argv[0] in DEV_COMMANDS:
+        return dev_command(argv[0], argv[1:])
     return run_command(build_parser().parse_args(argv))
 
 

@@ -24,7 +24,7 @@ def pytest_collection_modifyitems(config, items):
                 item.add_marker(fail)
         return
     skip = pytest.mark.skip(reason="needs SocketCAN vcan0: this kernel has none; hil_tests/run runs it in "
-                                   "user-mode-linux (python -m exhil.uml)")
+                                   "user-mode-linux (python -m exhil_dev.uml)")
     for item in items:
         if "vcan" in item.keywords:
             item.add_marker(skip)

@@ -1,7 +1,9 @@
 """The import graph of the project's packages, read from the source (ast: every import, also those inside
 functions, which run as surely as the ones at the top): no import loops, and the three layers
 (docs/architecture.md): the shell imports anything; a node imports the contract and the library, never
-the shell nor another node; the contract imports the library; the library imports only itself."""
+the shell nor another node; the contract imports the library; the library imports only itself. The
+development tools (devtools/exhil_dev, a distribution of their own) may import anything, and no runtime
+package imports them."""
 
 from __future__ import annotations
 
@@ -13,14 +15,17 @@ SHELL = ("exhil",)
 NODES = ("gateway", "plant_server", "ecu_sim")
 CONTRACT = ("dbc",)
 LIBRARY = ("exhil_lib",)
-PACKAGES = SHELL + NODES + CONTRACT + LIBRARY
+DEV_TOOLS = ("exhil_dev",)
+PACKAGES = DEV_TOOLS + SHELL + NODES + CONTRACT + LIBRARY
+FOLDERS = {"exhil_dev": ROOT / "devtools" / "exhil_dev"}        # the others: ROOT / <package>
 
 
 def project_modules() -> dict[str, Path]:
     modules = {}
     for pkg in PACKAGES:
-        for f in (ROOT / pkg).rglob("*.py"):
-            name = ".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+        folder = FOLDERS.get(pkg, ROOT / pkg)
+        for f in folder.rglob("*.py"):
+            name = ".".join(f.relative_to(folder.parent).with_suffix("").parts).removesuffix(".__init__")
             modules[name] = f
     return modules
 
@@ -102,7 +107,11 @@ def test_no_import_loops():
 def may_import(importer: str, imported: str) -> bool:
     """The layering rule for one import, by top-level package."""
     a, b = importer.split(".")[0], imported.split(".")[0]
-    if a == b or a in SHELL:
+    if a == b or a in DEV_TOOLS:
+        return True
+    if b in DEV_TOOLS:                           # development tools are never a runtime dependency
+        return False
+    if a in SHELL:
         return True
     if a in NODES:
         return b in CONTRACT + LIBRARY
@@ -122,6 +131,7 @@ def test_the_layering_rule_says_what_docs_architecture_says():
     assert not may_import("gateway.node", "plant_server.model")   # nor another node
     assert not may_import("exhil_lib.profile", "dbc.codec")       # the library imports only itself
     assert not may_import("exhil_lib.machine", "exhil.run")
+    assert may_import("exhil_dev.uml", "exhil.run") and not may_import("exhil.cli", "exhil_dev.uml")
     assert layering_violations({"exhil_lib.a": {"gateway.b"}, "gateway.b": {"exhil_lib.a"}}) == [
         "exhil_lib.a -> gateway.b"]
 
@@ -129,6 +139,7 @@ def test_the_layering_rule_says_what_docs_architecture_says():
 def test_every_package_keeps_to_its_layer():
     graph = import_graph()
     assert any(m.startswith("exhil_lib.") for m in graph) and "exhil_lib.node_runtime" in graph["gateway.node"]
+    assert "exhil_dev.uml" in graph and not any(m.startswith("exhil.uml") for m in graph)
     bad = layering_violations(graph)
     assert not bad, "imports across the layers' rule (docs/architecture.md):\n" + "\n".join(bad)
 

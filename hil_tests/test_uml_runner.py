@@ -1,4 +1,5 @@
-"""exhil.uml: a command runs on a real Linux kernel (user-mode-linux) with SocketCAN vcan up.
+"""exhil_dev.uml (also `exhil uml`): a command runs on a real Linux kernel (user-mode-linux) with SocketCAN
+vcan up.
 
 These tests boot UML (about 1.5 s a boot). They skip, with the reason, where UML cannot be set up
 (not Linux/x86_64, no network for the first download, ...); set EXHIL_REQUIRE_UML=1 to make that a
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from exhil import uml
+from exhil_dev import uml
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,7 +39,7 @@ def kernel() -> uml.Kernel:
 def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p))
-    return subprocess.run([sys.executable, "-m", "exhil.uml", *args], cwd=ROOT, env=env,
+    return subprocess.run([sys.executable, "-m", "exhil_dev.uml", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -113,7 +114,7 @@ def test_timeout_gives_124_and_kills_uml(kernel):
 def test_two_instances_at_once_do_not_clash(kernel):
     script = PYTHON_CAN.replace("ok", "ok {}")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    procs = [subprocess.Popen([sys.executable, "-m", "exhil.uml", "--vcan", "2", "--",
+    procs = [subprocess.Popen([sys.executable, "-m", "exhil_dev.uml", "--vcan", "2", "--",
                                sys.executable, "-c", script.format(i)],
                               cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True) for i in range(2)]
@@ -138,3 +139,19 @@ def test_check_says_uml_or_native(kernel):
     r = _cli("--check")
     assert r.returncode in (0, 2), r.stdout + r.stderr
     assert ("uml: works" in r.stdout) == (r.returncode == 2)
+
+
+def test_exhil_uml_is_the_development_package_s_runner(kernel):
+    """`exhil uml` hands its arguments to the runner of the development tools (devtools/, its own
+    distribution), not to code of the runtime packages."""
+    r = subprocess.run([sys.executable, "-m", "exhil.cli", "uml", "--check"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == _cli("--check").returncode and "uml: " in r.stdout
+    assert not (ROOT / "exhil" / "uml.py").exists()       # hil_tests/test_imports.py: no runtime code imports it
+
+
+def test_a_development_tool_that_is_not_installed_says_how_to_install_it(capsys):
+    from exhil import cli
+    assert cli.dev_command("no-such-tool", ["--check"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a development tool, not installed here: pip install -e devtools" in err

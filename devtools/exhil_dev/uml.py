@@ -6,9 +6,9 @@ ships it with ``vcan.ko``. This module boots it with the host's own ``/`` as its
 (hostfs), loads ``vcan``, brings up ``vcan0`` (..``vcanN-1``), runs one command as root in the same
 directory tree, streams the command's output back and exits with the command's exit code::
 
-    python -m exhil.uml [--vcan N] [--mem 1G] [--cwd DIR] [--timeout S] [--env K=V ...] -- CMD ARGS...
-    python -m exhil.uml --setup [--force]     # find or provision a kernel that works here
-    python -m exhil.uml --check               # 0: native vcan works; 2: UML needed and works; 1: neither
+    python -m exhil_dev.uml [--vcan N] [--mem 1G] [--cwd DIR] [--timeout S] [--env K=V ...] -- CMD ARGS...
+    python -m exhil_dev.uml --setup [--force]     # find or provision a kernel that works here
+    python -m exhil_dev.uml --check               # 0: native vcan works; 2: UML needed and works; 1: neither
 
 Exit codes of a run: the command's own; 124 if it ran past ``--timeout``; 125 if UML could not boot or
 vcan could not be created (the reason and the kernel log's tail go to stderr); 130 on Ctrl-C.
@@ -65,7 +65,7 @@ KEEP_MODULES = re.compile(
 # project, python) is the same path inside. The init's environment comes from the kernel command
 # line (EXHIL_RUN=...) and has no PATH.
 INIT_SH = r"""#!/bin/sh
-# exhil.uml: pid 1 inside user-mode-linux
+# exhil_dev.uml: pid 1 inside user-mode-linux
 PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
 export PATH
 R="$EXHIL_RUN"
@@ -391,7 +391,7 @@ def _explain(kernel_log: str) -> str:
     if "ptrace set fp regs failed" in kernel_log or "set fp regs" in kernel_log:
         return (" -- this UML is too old for this CPU (AMX: the host's XSTATE is larger than the "
                 "UML passes to PTRACE_SETREGSET); a newer one (Debian sid's) works: "
-                "`python -m exhil.uml --setup --force`")
+                "`python -m exhil_dev.uml --setup --force`")
     if "GLIBC_" in kernel_log and "not found" in kernel_log:
         return " -- the host's glibc is too old for this linux.uml (`--setup --force` patches one in)"
     if "Operation not permitted" in kernel_log and "ptrace" in kernel_log.lower():
@@ -791,7 +791,7 @@ def setup(force: bool = False, *, allow_download: bool = True) -> Kernel:
             _say(f"system linux.uml does not work here: {why}")
             reasons.append(f"system linux.uml: {why}")
         if not allow_download:
-            raise UmlError("no working UML kernel; run `python -m exhil.uml --setup`")
+            raise UmlError("no working UML kernel; run `python -m exhil_dev.uml --setup`")
         tried: set[str] = set()
         for suite in UML_SUITES:
             try:
@@ -888,7 +888,7 @@ def check() -> int:
     if ok:
         print(f"uml: works with {k.describe()}: {why2}")
         return 2
-    print(f"uml: {k.describe()} does not work: {why2} (try `python -m exhil.uml --setup --force`)")
+    print(f"uml: {k.describe()} does not work: {why2} (try `python -m exhil_dev.uml --setup --force`)")
     return 1
 
 
@@ -902,7 +902,7 @@ def _parse_env(items: Iterable[str]) -> dict[str, str]:
     return out
 
 
-def build_parser(prog: str = "python -m exhil.uml") -> argparse.ArgumentParser:
+def build_parser(prog: str = "python -m exhil_dev.uml") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=prog, description="Run a command on a user-mode-linux kernel with SocketCAN vcan up "
         "(for hosts, WSL2 and containers without vcan).",
@@ -923,7 +923,7 @@ def build_parser(prog: str = "python -m exhil.uml") -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None, prog: str = "python -m exhil.uml") -> int:
+def main(argv: Sequence[str] | None = None, prog: str = "python -m exhil_dev.uml") -> int:
     args = build_parser(prog).parse_args(argv)
     cmd = list(args.command)
     if cmd and cmd[0] == "--":
