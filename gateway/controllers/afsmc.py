@@ -1,72 +1,6 @@
-"""AFSMC baseline: adaptive fuzzy sliding mode control, standard form (a sliding mode law whose switching
-term is a fuzzy system with seven rules, its consequents adapted online).
-
-Per cylinder (boom, arm, bucket), every period T, with the tracking error e = y_ref - y (m):
-
-    HOSM differentiator (gateway/controllers/hosm.py, the one FO-ASTSMC uses):  e_dot ~ z1, e_ddot ~ z2
-    sliding variable:   s   = e_ddot + 2 lambda e_dot + lambda^2 e                            (m/s^2)
-    normalisation:      x   = clip(s / s_scale, -1, 1)                                        (-)
-    memberships:        mu_j(x) = exp(-(x - c_j)^2 / (2 w^2)),   j = NB, NM, NS, ZE, PS, PM, PB
-                        c = (-1, -2/3, -1/3, 0, 1/3, 2/3, 1),   w = membership_width (default 1/3)
-    fuzzy basis:        xi_j = mu_j / sum_k mu_k            (normalised firing strengths, sum 1)
-    control:            u   = theta^T xi(s)                 (centre-of-gravity defuzzification)
-    adaptation:         theta' = gamma s xi(s) - leakage (theta - theta0)
-                        theta <- clip(theta + T theta', -theta_max, +theta_max)   (box projection)
-    initial rule base:  theta0_j = k_fuzzy c_j   (NB -> -k_fuzzy, ..., ZE -> 0, ..., PB -> +k_fuzzy)
-
-Rule base (one input, one output, seven rules; the consequents theta_j are in command units):
-
-    R1: IF s is NB THEN u = theta_1 (initially -k_fuzzy)       R5: IF s is PS THEN u = theta_5 (+k_fuzzy/3)
-    R2: IF s is NM THEN u = theta_2 (-2 k_fuzzy / 3)           R6: IF s is PM THEN u = theta_6 (+2k_fuzzy/3)
-    R3: IF s is NS THEN u = theta_3 (-k_fuzzy / 3)             R7: IF s is PB THEN u = theta_7 (+k_fuzzy)
-    R4: IF s is ZE THEN u = theta_4 (0)
-
-With the initial consequents the fuzzy output is a smooth saturation of s (slope 0.996 k_fuzzy / s_scale
-at s = 0, +-0.827 k_fuzzy for |s| >= s_scale, where the neighbouring rules still fire): the boundary-layer
-switching term of a classical SMC. The
-adaptation then reshapes it: theta_j grows where s dwells (ZE and its neighbours near the surface, which
-gives the integral action that removes the feedforward's steady mismatch), the PB/NB consequents grow
-with large sustained |s| (a larger switching gain: the "switching gain a fuzzy system adapts online").
-
-Why this surface. The cylinder is a third-order plant (the paper's Eq. 7): the command first appears in
-e''' (relative degree 3), so s must contain e'' for u to appear in s'. s = e'' + 2 lambda e' + lambda^2 e
-is (d/dt + lambda)^2 e: on s = 0 the error decays with a double pole at -lambda.
-
-Adaptation law (Lyapunov). With s' = -g u + Phi (g > 0: see SIGN), V = s^2/2 + g/(2 gamma) |theta -
-theta*|^2 and theta*^T xi the best fuzzy approximation of Phi/g, V' = -g s (theta - theta*)^T xi +
-g/gamma (theta - theta*)^T theta' + s eps = s eps with theta' = gamma s xi. The leakage (sigma-modification
-towards the initial rule base theta0) and the box projection keep theta bounded when eps (the fuzzy
-approximation error, the noise of s) would otherwise make it drift. leakage = 0 leaves the projection
-alone.
-
-SIGN. e = y_ref - y > 0: the cylinder lags; a positive command extends it, so s' = e''' + ... = -g u +
-Phi with g > 0: positive s needs positive u (theta0 increasing in c_j, k_fuzzy > 0), and the adaptation
-carries the + sign above.
-
-Discrete order within one update: the differentiator takes e(t_k), its updated states (the estimates at
-t_(k+1), as in FO-ASTSMC) are e_dot, e_ddot; u is computed with theta before this period's adaptation
-step (explicit Euler), then theta advances.
-
-The output is the feedback command only (normalised, not saturated here): the gateway adds the shared
-velocity feedforward and saturates the sum to -1 .. 1. Pure math: no I/O, no clock.
-
-Diagnostics: error_rate = z1 (m/s), error_accel = z2 (m/s^2), sliding = s (m/s^2), gain = the adapted
-switching gain (theta_PB - theta_NB) / 2 (command; k_fuzzy at start). The consequents are in
-`self.theta`, a (3, 7) array, rows boom/arm/bucket, columns NB .. PB.
-
-Gains (gains/afsmc.toml; [common], overridden per joint by [boom], [arm], [bucket]):
-
-    lambda           surface pole (1/s)
-    s_scale          normalisation of s: the universe of discourse is |s| <= s_scale (m/s^2)
-    membership_width Gaussian width w on the normalised universe (-), default 1/3 (the centre spacing)
-    k_fuzzy          initial switching gain: consequents theta0 = k_fuzzy c (command)
-    gamma            adaptation rate (command / (m/s^2 s), i.e. theta' per unit s and unit firing), >= 0
-                     (0: a fixed fuzzy SMC, the initial rule base throughout)
-    leakage          sigma-modification rate towards theta0 (1/s), >= 0
-    theta_max        box bound of every consequent |theta_j| (command, > k_fuzzy)
-    hosm_alpha0, hosm_alpha1, hosm_alpha2   differentiator gains (-), Levant's recursive (1.1, 1.5, 2)
-    hosm_lipschitz   differentiator Lipschitz constant L, a bound on |e'''| (m/s^3)
-"""
+"""AFSMC baseline: adaptive fuzzy sliding mode control, standard form: a sliding mode law whose switching
+term is a fuzzy system of seven rules, its consequents adapted online. Equations, the reasoning behind
+them, the sign convention and the gains: docs/controllers.md, "AFSMC"."""
 
 from __future__ import annotations
 
@@ -124,7 +58,7 @@ def fuzzy_basis(x: float, width: float = 1.0 / 3.0) -> list[float]:
 
 @register("afsmc")
 class Afsmc(Controller):
-    """Adaptive fuzzy sliding mode control, three cylinders (see the module docstring)."""
+    """Adaptive fuzzy sliding mode control, three cylinders (docs/controllers.md)."""
 
     def __init__(self, gains: dict, period: float):
         super().__init__(gains, period)

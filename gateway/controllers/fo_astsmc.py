@@ -1,58 +1,6 @@
-"""FO-ASTSMC: fractional-order adaptive super-twisting sliding mode control (Zhou et al. 2025, Sec. 3.2).
-
-Per cylinder (boom, arm, bucket), every period T, with the tracking error e = y_ref - y (m):
-
-    HOSM differentiator (gateway/controllers/hosm.py):   e_dot ~ z1,  e_ddot ~ z2
-    Grünwald-Letnikov (gateway/controllers/fractional.py): D^alpha e, memory N samples
-    sliding variable (Eq. 15):   s = e_ddot + lambda1 e_dot + lambda0 D^alpha e            (m/s^2)
-    control (Eqs. 16-18):        u = u_st + u_int
-                                 u_st   = + k |s|^(1/2) sgn(s)
-                                 u_int' = + k_int sgn(s),        u_int clamped to +-integral_limit
-    adaptive gain (Eq. 19):      k' = gamma |s| - sigma (k - k_min)   if |s| >  h
-                                 k' = gamma h   - sigma (k - k_min)   if |s| <= h
-                                 k <- clip(k + T k', k_min, k_max)
-
-SIGN. The paper prints u_st = -k |s|^(1/2) sgn(s) and u_int' = -k_int sgn(s); its proof writes
-s' = -g u + Phi, i.e. it takes the plant gain as negative. Here e = y_ref - y and a positive command
-extends the cylinder (y' grows with u), so s' = e''' + ... = -y''' + ... = -g u + Phi with g > 0 only if
-the feedback carries a PLUS sign: a positive s means the cylinder lags its reference, and the command must
-push it forward. Hence the + signs above (negative feedback on this plant).
-
-Discrete order within one update: the differentiator takes e(t_k) and its updated states (its
-estimates for t_(k+1), one period ahead, which offsets part of the one-period actuation delay) are used
-as e_dot, e_ddot; D^alpha e includes e(t_k); k is updated with s(t_k) and then used; u_st + u_int is
-returned with the integral state *before* this period's increment (explicit Euler), then u_int advances.
-
-Option `linear_boundary_layer` (0/1, default 0): the paper's text says the law is "linearised" inside the
-boundary layer, which its equations do not show. With 1, for |s| <= h the terms become
-u_st = k s / sqrt(h) and u_int' = k_int s / h (continuous at |s| = h); with 0 the equations above hold
-exactly.
-
-The output is the feedback command only (normalised, not saturated here): the gateway adds the shared
-feedforward and saturates the sum to -1 .. 1. Pure math: no I/O, no clock.
-
-One update is one numba-compiled call (`_step`: the differentiator and the law for the three joints;
-the whole update p50 3.5 us here, 8.2 us as a Python loop) after the fractional derivative's matrix-vector product, which stays
-numpy's (BLAS), so that its summation order and every figure are the same as the Python loop gave.
-The compiled code does the same IEEE operations in the same order (no fastmath, no fused multiply-add;
-pow, sqrt and copysign are libm's, as in Python): the results are equal bit for bit (tested).
-
-Gains (gains/fo-astsmc.toml; [common], overridden per joint by [boom], [arm], [bucket]):
-
-    alpha            fractional order of the surface, 0 < alpha < 1 (-)
-    memory           Grünwald-Letnikov memory N (samples; the same for all joints)
-    lambda0          weight of D^alpha e in s (1/s^(2-alpha))
-    lambda1          weight of e_dot in s (1/s)
-    k_min, k_max     bounds of the adaptive super-twisting gain k (command / sqrt(m/s^2))
-    gamma            adaptation rate of k (command s / (m/s^2)^(3/2), i.e. k' per unit |s|)
-    sigma            leakage of k towards k_min (1/s)
-    h                boundary layer of |s| (m/s^2); must exceed the noise floor of s
-    k_int            integral (twisting) gain (command / s)
-    integral_limit   clamp of |u_int| (command, at most 1: no wind-up beyond the command range)
-    hosm_alpha0, hosm_alpha1, hosm_alpha2   differentiator gains (-), Levant's recursive (1.1, 1.5, 2)
-    hosm_lipschitz   differentiator Lipschitz constant L, a bound on |e'''| (m/s^3)
-    linear_boundary_layer   0 or 1, see above
-"""
+"""FO-ASTSMC: fractional-order adaptive super-twisting sliding mode control (Zhou et al. 2025, Sec. 3.2),
+one numba-compiled update for the three joints, equal bit for bit to the Python loop. Equations (15-19),
+the sign convention, the boundary-layer option and the gains: docs/controllers.md, "FO-ASTSMC"."""
 
 from __future__ import annotations
 
@@ -123,7 +71,7 @@ SEARCH_FIXED = {
 
 @register("fo-astsmc")
 class FoAstsmc(Controller):
-    """Fractional-order adaptive super-twisting SMC, three cylinders (see the module docstring)."""
+    """Fractional-order adaptive super-twisting SMC, three cylinders (docs/controllers.md)."""
 
     def __init__(self, gains: dict, period: float):
         super().__init__(gains, period)
@@ -207,8 +155,8 @@ N_PARAMS = 16
 @njit(cache=True, nogil=True)
 def _step(e, frac, z, p, tt, k, integral, out, diag):
     """One period for the three joints, in place: the HOSM differentiator advanced on e (as
-    HosmDifferentiator.update), then the law (the module docstring) with D^alpha e = frac; diag's rows
-    the diagnostics (e', e'', s, k)."""
+    HosmDifferentiator.update), then the law (Eqs. 15-19, docs/controllers.md) with D^alpha e = frac;
+    diag's rows the diagnostics (e', e'', s, k)."""
     T, hT2 = tt[0], tt[1]
     for i in range(3):
         # the differentiator (gateway/controllers/hosm.py)

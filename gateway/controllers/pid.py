@@ -1,40 +1,5 @@
-"""PID baseline: a discrete PID on the tracking error, derivative from the HOSM differentiator.
-
-Per cylinder (boom, arm, bucket), every period T, with the tracking error e = y_ref - y (m):
-
-    HOSM differentiator (gateway/controllers/hosm.py, the one FO-ASTSMC uses):   e_dot ~ z1
-    control:        u   = kp e + kd e_dot + u_i
-    integral:       u_i <- clip(u_i + T ki e, -integral_limit, +integral_limit)
-
-The derivative is the HOSM estimate z1 of e' (no filtered difference): the same differentiator, with the
-same kind of Lipschitz constant, as the sliding-mode laws, so every law sees the same quality of e'.
-
-SIGN. e = y_ref - y > 0 means the cylinder lags its reference; a positive command extends it, so all
-three gains are positive (negative feedback on this plant).
-
-Anti-windup: the integral state u_i is the integral *term* (in command units), clamped to
-+-integral_limit (at most 1, the command range): it cannot wind up beyond what the valve can use, and it
-leaves the clamp as soon as the error changes sign.
-
-Discrete order within one update: the differentiator takes e(t_k), its updated z1 (the estimate at
-t_(k+1), as in FO-ASTSMC) is e_dot; the returned command uses the integral state *before* this period's
-increment (explicit Euler, as FO-ASTSMC's u_int), then u_i advances.
-
-The output is the feedback command only (normalised, not saturated here): the gateway adds the shared
-velocity feedforward and saturates the sum to -1 .. 1. Pure math: no I/O, no clock.
-
-Diagnostics: error_rate = z1 (m/s), error_accel = z2 (m/s^2); sliding and gain are NaN (no surface, fixed
-gains).
-
-Gains (gains/pid.toml; [common], overridden per joint by [boom], [arm], [bucket]):
-
-    kp               proportional gain (command / m)
-    ki               integral gain (command / (m s))
-    kd               derivative gain (command s / m)
-    integral_limit   clamp of |u_i| (command, in (0, 1])
-    hosm_alpha0, hosm_alpha1, hosm_alpha2   differentiator gains (-), Levant's recursive (1.1, 1.5, 2)
-    hosm_lipschitz   differentiator Lipschitz constant L, a bound on |e'''| (m/s^3)
-"""
+"""PID baseline: a discrete PID on the tracking error, its derivative from the HOSM differentiator, its
+integral clamped to the command range. Equations and gains: docs/controllers.md, "PID"."""
 
 from __future__ import annotations
 
@@ -72,7 +37,7 @@ SEARCH_FIXED = {
 
 @register("pid")
 class Pid(Controller):
-    """Discrete PID with a HOSM derivative and a clamped integral, three cylinders (module docstring)."""
+    """Discrete PID with a HOSM derivative and a clamped integral, three cylinders (docs/controllers.md)."""
 
     def __init__(self, gains: dict, period: float):
         super().__init__(gains, period)

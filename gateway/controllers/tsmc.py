@@ -1,66 +1,6 @@
-"""TSMC baseline: nonsingular terminal sliding mode control (Feng, Yu, Man, Automatica 2002), standard form.
-
-Per cylinder (boom, arm, bucket), every period T, with the tracking error e = y_ref - y (m):
-
-    HOSM differentiator (gateway/controllers/hosm.py, the one FO-ASTSMC uses):  e_dot ~ z1, e_ddot ~ z2
-    inner variable:          sigma  = e_dot + c e                                            (m/s)
-                             sigma' = e_ddot + c e_dot                                       (m/s^2)
-    NTSM surface:            s = sigma + (1/beta) |sigma'|^(p/q) sgn(sigma'),  p, q odd, 1 < p/q < 2   (m/s)
-    control:                 u = u_eq + u_sw + u_int
-      equivalent part        u_eq  = (1/g_hat) [ beta (q/p) |sigma'|^(2 - p/q) sgn(sigma') + c e_ddot ]
-      switching (reaching)   u_sw  = k_switch sat(s / phi)
-      integral               u_int <- clip(u_int + T k_int sat(s / phi), -integral_limit, +integral_limit)
-
-WHY sigma = e' + c e. The cylinder is a third-order plant from the command to the position (valve,
-oil compliance, mass: the paper's Eq. 7, a3 y''' + a2 y'' + a1 y' + a0 y = b0 u - F_d), so the command
-first appears in e''' (relative degree 3). A sliding variable must have relative degree 1: s must
-contain e''. Feng-Yu-Man's surface is written for a double integrator x1'' = f + b u,
-s = x1 + (1/beta) |x1'|^(p/q) sgn(x1'). Taking x1 = sigma = e' + c e gives sigma'' = e''' + c e'' =
--g u + Phi (g = b0/a3 > 0, Phi the drift, the reference's jerk and the load), a double integrator in
-sigma driven by u, and s contains e'' through sigma'. On s = 0, sigma' = -(beta sigma)^(q/p) sgn(sigma):
-sigma reaches 0 in finite time t = p/(p-q) |sigma(0)|^(1-q/p) / beta^(q/p) without the singularity of the
-plain terminal surface (the exponent 2 - p/q of u_eq is positive), then e -> 0 exponentially with rate c.
-(sigma = e would leave s without e'', and u would not appear in s'.)
-
-Reaching law. From s' = sigma' + (1/beta)(p/q) |sigma'|^(p/q - 1) sigma'' and sigma'' = -g u + Phi,
-u = (1/g_hat) [Phi_known + beta (q/p) |sigma'|^(2-p/q) sgn(sigma')] + K sgn(s) gives
-s s' <= -(1/beta)(p/q) |sigma'|^(p/q-1) g (K - |Phi - Phi_known|/g) |s|: K above the disturbance bound
-(in command units) makes s reach 0. Phi_known = c e_ddot is the only part of the drift the law knows
-(the plant model terms are not available to it; the shared feedforward already supplies the reference
-velocity). The sgn is replaced by the standard saturation boundary layer sat(s/phi) = clip(s/phi, -1, 1)
-(Slotine): at 1 kHz, with the valve's 80 Hz dynamics and 10 um sensor steps, a true sgn chatters the
-spool by +-k_switch. Inside |s| < phi the law is a high-gain linear one, which leaves a bounded error;
-the integral term removes the steady part of it (the feedforward's mismatch under gravity load): it is
-the usual integral-augmented practice (and matches FO-ASTSMC's u_int), bounded to the command range.
-With k_int = 0 the law is Feng-Yu-Man's with a boundary layer.
-
-SIGN. e = y_ref - y > 0: the cylinder lags; a positive command extends it (y''' grows with u), so
-sigma'' = e''' + ... = -g u + Phi with g > 0, and every term above carries a + sign (negative feedback).
-
-Discrete order within one update: the differentiator takes e(t_k), its updated states (the estimates at
-t_(k+1), as in FO-ASTSMC) are e_dot, e_ddot; the command uses the integral state before this period's
-increment (explicit Euler), then u_int advances.
-
-The output is the feedback command only (normalised, not saturated here): the gateway adds the shared
-velocity feedforward and saturates the sum to -1 .. 1. Pure math: no I/O, no clock.
-
-Diagnostics: error_rate = z1 (m/s), error_accel = z2 (m/s^2), sliding = s (m/s); gain NaN (fixed gains).
-
-Gains (gains/tsmc.toml; [common], overridden per joint by [boom], [arm], [bucket]):
-
-    c                inner surface slope, sigma = e' + c e (1/s)
-    beta             NTSM weight (1/beta multiplies |sigma'|^(p/q)): unit (m/s^2)^(p/q) / (m/s),
-                     i.e. m^(2/3) s^(-7/3) for p/q = 5/3
-    p, q             odd positive integers, 1 < p/q < 2 (default 5, 3)
-    g_hat            nominal control gain of sigma'' = -g u + Phi (m/s^3 per unit command); u_eq scales
-                     with 1/g_hat
-    k_switch         switching gain K (command); must exceed the disturbance bound |Phi - Phi_known| / g
-    phi              boundary layer of |s| (m/s)
-    k_int            integral gain (command / s)
-    integral_limit   clamp of |u_int| (command, in (0, 1])
-    hosm_alpha0, hosm_alpha1, hosm_alpha2   differentiator gains (-), Levant's recursive (1.1, 1.5, 2)
-    hosm_lipschitz   differentiator Lipschitz constant L, a bound on |e'''| (m/s^3)
-"""
+"""TSMC baseline: nonsingular terminal sliding mode control (Feng, Yu, Man, Automatica 2002), standard
+form, on sigma = e' + c e with a boundary layer and an integral term. Equations, why this surface, the
+reaching law and the gains: docs/controllers.md, "TSMC"."""
 
 from __future__ import annotations
 
@@ -115,7 +55,7 @@ def ntsm_surface(sigma: float, sigma_dot: float, beta: float, p: float = 5.0, q:
 
 @register("tsmc")
 class Tsmc(Controller):
-    """Nonsingular terminal sliding mode control, three cylinders (see the module docstring)."""
+    """Nonsingular terminal sliding mode control, three cylinders (docs/controllers.md)."""
 
     def __init__(self, gains: dict, period: float):
         super().__init__(gains, period)
