@@ -1,19 +1,23 @@
 """The 1 kHz path through the contract: an encoder and a decoder per message, built once, for the roles a
 node sends or reads, compiled to straight-line Python.
 
-    encode = codec.encoder(["boom.valve_command", "arm.valve_command", ...])   # at set-up
-    frame = encode(0.12, -0.3, ...)                      # in the tick: the frame, counter and E2E applied
+    encode = codec.encoder(["boom.valve_command", "arm.valve_command", ...], frame=CanFrame.build)  # set-up
+    msg = encode(0.12, -0.3, ...)       # in the tick: frame(ID, payload, extended), counter and E2E applied
     decode = codec.decoder(["boom.position", "boom.sensor_status"])
     r = decode(msg.data)             # (counter, position, status), or BAD_LENGTH / BAD_CRC
 
-Where FrameCodec.encode/decode take and build dicts and loop over every signal through cantools'
-conversion objects (the general path: tools, tests, foreign layouts), these are generated for one
-message and one list of roles: the bit positions, masks, scale factors and limits are constants in the
-code, the role values are arguments and results, and no dict is built. The arithmetic is cantools'
-(each signal's conversion: raw = round((value - offset) / scale), value = raw * scale + offset), and the
-bytes are FrameCodec.encode's, bit for bit: hil_tests/test_dbc.py checks both on random values for every
-message of every shipped DBC. A message whose layout or conversions this does not cover (Motorola byte
-order, floats, multiplexing) gets FrameCodec's general path behind the same call.
+Where FrameCodec.encode/decode take and build dicts and loop over every signal (the general path: tools,
+tests, foreign layouts), these are generated for one message and one list of roles: the bit positions,
+masks, scale factors and limits are constants in the code, the role values are arguments and results, and
+no dict is built. They read only cantools' public data of each signal (start, length, byte order,
+is_signed, is_float, scale, offset, minimum, maximum; `Signal.scaled_to_raw` for the bits no role sets).
+The arithmetic is the one cantools' `BaseConversion.factory` picks for a signal's scale and offset:
+raw = round(v) and v = raw where scale is 1 and offset 0; the exact integer division where both are
+integers; raw = round((v - offset) / scale), v = raw * scale + offset otherwise. The bytes and the values
+are cantools' own, bit for bit: hil_tests/test_fastpath.py checks both against cantools' encode and decode
+for every message of every shipped DBC, and that nothing private of cantools is read. A message whose
+layout this does not cover (Motorola byte order, floats, multiplexing) gets FrameCodec's general path
+behind the same call.
 """
 
 from __future__ import annotations
@@ -21,38 +25,42 @@ from __future__ import annotations
 import math
 
 from dbc.e2e import _CRC8H2F_TABLE, Scheme, j1939_checksum
-from dbc.frame import CanFrame
+from dbc.frame import Frame
 
 BAD_LENGTH = -1      # what a decoder returns for a frame of the wrong length
 BAD_CRC = -2         # ... and for one that fails its E2E check (CRC or checksum)
 
 
+def _is_integer(x) -> bool:
+    return isinstance(x, int) or (isinstance(x, float) and x.is_integer())
+
+
 def _to_raw(signal, v: str) -> str | None:
     """cantools' scaled -> raw for this signal, as an expression of `v` (None: not covered)."""
-    conv = getattr(signal.conversion, "_conversion", signal.conversion)      # NamedSignalConversion wraps
-    kind = type(conv).__name__
-    if kind == "IdentityConversion" and not conv.is_float:
+    if signal.is_float:
+        return None
+    scale, offset = signal.scale, signal.offset
+    if scale == 1 and offset == 0:
         return f"round({v})"
-    if kind == "LinearConversion" and not conv.is_float:
-        return f"round(({v} - {conv.offset!r}) / {conv.scale!r})"
-    if kind == "LinearIntegerConversion":
-        return f"_lin_int({v}, {conv.offset!r}, {conv.scale!r})"
-    return None
+    if _is_integer(scale) and _is_integer(offset):
+        return f"_lin_int({v}, {int(offset)!r}, {int(scale)!r})"
+    return f"round(({v} - {offset!r}) / {scale!r})"
 
 
 def _to_scaled(signal, r: str) -> str | None:
     """cantools' raw -> scaled (choices not decoded), as an expression of `r`."""
-    conv = getattr(signal.conversion, "_conversion", signal.conversion)
-    kind = type(conv).__name__
-    if kind == "IdentityConversion":
+    if signal.is_float:
+        return None
+    scale, offset = signal.scale, signal.offset
+    if scale == 1 and offset == 0:
         return r
-    if kind in ("LinearConversion", "LinearIntegerConversion"):
-        return f"{r} * {conv.scale!r} + {conv.offset!r}"
-    return None
+    if _is_integer(scale) and _is_integer(offset):
+        return f"{r} * {int(scale)!r} + {int(offset)!r}"
+    return f"{r} * {scale!r} + {offset!r}"
 
 
 def _lin_int(value, offset, scale):
-    """cantools' LinearIntegerConversion.numeric_scaled_to_raw."""
+    """cantools' scaled -> raw for integer scale and offset (exact where the division is)."""
     raw = value - offset
     quotient, remainder = divmod(raw, scale)
     return round(quotient if remainder == 0 else raw / scale)
@@ -70,7 +78,7 @@ def _crc_lines(byte, length: int, data_id: int, out: str) -> list[str]:
 def _covered(codec) -> bool:
     m = codec.message
     return (codec._layout is not None and m.length <= 8
-            and all(_to_raw(s, "v") is not None and _to_scaled(s, "r") is not None for s in m.signals))
+            and all(_to_raw(s, "v") is not None for s in m.signals))
 
 
 def _compile(name: str, source: str, env: dict):
@@ -80,16 +88,17 @@ def _compile(name: str, source: str, env: dict):
     return scope[name]
 
 
-def encoder(codec, roles: list[str]):
-    """A function (value of roles[0], value of roles[1], ...) -> CanFrame, equal to
-    `codec.encode(dict(zip(roles, values)))`; roles not on this message are refused."""
+def encoder(codec, roles: list[str], frame=Frame):
+    """A function (value of roles[0], value of roles[1], ...) -> frame(arbitration_id, payload,
+    is_extended_id), equal to `codec.encode(dict(zip(roles, values)), frame)`; roles not on this message
+    are refused."""
     for role in roles:
         if role not in codec.roles:
             raise KeyError(f"{codec.name} carries no role {role!r}")
     args = [f"a{k}" for k in range(len(roles))]
     if not _covered(codec):
         def general(*values):
-            return codec.encode(dict(zip(roles, values)))
+            return codec.encode(dict(zip(roles, values)), frame)
         return general
     m = codec.message
     sigs = {s.name: s for s in m.signals}
@@ -102,7 +111,7 @@ def encoder(codec, roles: list[str]):
     for s in m.signals:
         if s.name in last or s.name == counter_sig:
             continue
-        raw = s.conversion.numeric_scaled_to_raw(codec._template[s.name])
+        raw = s.scaled_to_raw(codec._template[s.name])
         base |= (raw & ((1 << s.length) - 1)) << s.start
     lines = [f"def encode({', '.join(args)}):"]
     for sig_name, k in last.items():
@@ -138,12 +147,12 @@ def encoder(codec, roles: list[str]):
     if e2e.scheme is Scheme.J1939:
         b = e2e.checksum_byte
         lines.append(f"    p[{b}] = (p[{b}] & 15) | (_j1939(p, {m.frame_id}, {b}) << 4)")
-    lines.append(f"    return _build({m.frame_id}, p, {m.is_extended_frame})")
+    lines.append(f"    return _frame({m.frame_id}, p, {m.is_extended_frame})")
 
     def _general(*values):
-        return codec.encode(dict(zip(roles, values)))
+        return codec.encode(dict(zip(roles, values)), frame)
     return _compile("encode", "\n".join(lines) + "\n",
-                    {"_codec": codec, "_T": _CRC8H2F_TABLE, "_j1939": j1939_checksum, "_build": CanFrame.build,
+                    {"_codec": codec, "_T": _CRC8H2F_TABLE, "_j1939": j1939_checksum, "_frame": frame,
                      "_general": _general, "_lin_int": _lin_int, "round": round})
 
 
@@ -156,9 +165,7 @@ def decoder(codec, roles: list[str]):
     e2e = codec.e2e
     if not _covered(codec):
         def general(data):
-            import can
-            f = codec.decode(can.Message(arbitration_id=codec.frame_id, data=data,
-                                         is_extended_id=codec.message.is_extended_frame))
+            f = codec.decode(Frame(codec.frame_id, data, codec.message.is_extended_frame))
             if not f.length_ok:
                 return BAD_LENGTH
             if not f.crc_ok:
@@ -202,13 +209,14 @@ def decoder(codec, roles: list[str]):
 class RoleEncoder:
     """Roles that span several messages: `encode(values)` -> one frame per message (in the order the
     messages first appear in `roles`), each from its own compiled encoder; equal to
-    BusContract.encode_roles(dict(zip(roles, values)))."""
+    BusContract.encode_roles(dict(zip(roles, values)), frame)."""
 
-    def __init__(self, contract, roles: list[str]):
+    def __init__(self, contract, roles: list[str], frame=Frame):
         groups: dict[str, list[int]] = {}
         for k, role in enumerate(roles):
             groups.setdefault(contract.codec_for_role(role).name, []).append(k)
-        self._parts = [(encoder(contract.codecs[name], [roles[k] for k in ks]), ks) for name, ks in groups.items()]
+        self._parts = [(encoder(contract.codecs[name], [roles[k] for k in ks], frame), ks)
+                       for name, ks in groups.items()]
 
     def __call__(self, values) -> list:
         return [enc(*[values[k] for k in ks]) for enc, ks in self._parts]

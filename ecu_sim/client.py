@@ -27,6 +27,7 @@ from dbc.codec import BusContract, choice_table
 from ecu_sim.node import REQUEST_MIN_SPACING
 from exhil_lib.busio import open_bus
 from exhil_lib.errors import BadValue
+from exhil_lib.frames import CanFrame
 
 ACTIONS = {"off": "MODE_OFF", "manual": "MODE_MANUAL", "auto": "MODE_AUTO", "estop": "ESTOP",
            "reset": "RESET", "start": "START_CYCLE", "stop": "STOP_CYCLE"}
@@ -97,7 +98,7 @@ class EcuClient:
         values = {"bench.request": code, "bench.argument": argument}
         if self._sends_client:
             values["bench.client"] = self.client_id
-        for msg in self.contract.encode_roles(values):
+        for msg in self.contract.encode_roles(values, CanFrame.build):
             self.bus.send(msg, timeout=0.1)
         self._last_sent = time.monotonic()
         self._sent_wall = time.time()

@@ -29,13 +29,14 @@ def _traffic(channel: str, port: int, stop) -> None:
     """What a running bench sends, at its rates (frames of the contract, by role)."""
     from dbc.codec import BusContract
     from exhil_lib.busio import open_bus
+    from exhil_lib.frames import CanFrame
     from exhil_lib.profile import BusSpec, load_profile
     profile = load_profile("bench").with_bus(BusSpec.parse(f"udp_multicast:{channel}:{port}"))
     contract = BusContract.from_profile(profile)
     bus = open_bus(profile.bus)
-    pos = [contract.encode_roles({f"{j}.position": 0.1, f"{j}.sensor_status": 0})[0] for j in ("boom", "arm", "bucket")]
-    ecu = contract.encode_roles({"ecu.mode": 0})[0]
-    gw = contract.encode_roles({"gateway.state": 1})[0]
+    pos = [contract.encode_roles({f"{j}.position": 0.1, f"{j}.sensor_status": 0}, CanFrame.build)[0] for j in ("boom", "arm", "bucket")]
+    ecu = contract.encode_roles({"ecu.mode": 0}, CanFrame.build)[0]
+    gw = contract.encode_roles({"gateway.state": 1}, CanFrame.build)[0]
     k = 0
     next_t = time.monotonic()
     try:

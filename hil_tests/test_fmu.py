@@ -64,7 +64,10 @@ def children() -> list[int]:
     """This process's child processes (none may be left by a run)."""
     out = []
     for task in Path("/proc/self/task").iterdir():
-        text = (task / "children").read_text().split()
+        try:
+            text = (task / "children").read_text().split()
+        except FileNotFoundError:          # a thread that ended meanwhile has no children
+            continue
         out += [int(p) for p in text]
     return out
 

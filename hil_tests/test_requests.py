@@ -27,6 +27,7 @@ import can
 import pytest
 
 from dbc.codec import BusContract, choice_table
+from exhil_lib.frames import CanFrame
 from exhil_lib.profile import BusSpec, load_profile
 
 PROFILE = load_profile("bench")
@@ -50,7 +51,7 @@ class _Bench:
         self._ecu_message = self.tool.message_for_role("ecu.mode")
 
     def send(self, name: str, client: int = 7) -> None:
-        for m in self.tool.encode_roles({"bench.request": self.codes[name], "bench.argument": 0, "bench.client": client}):
+        for m in self.tool.encode_roles({"bench.request": self.codes[name], "bench.argument": 0, "bench.client": client}, CanFrame.build):
             self.tool_bus.send(m)
 
     def echo(self) -> tuple:
@@ -178,7 +179,7 @@ def _fake_ecu_status(bus, contract, echo: tuple, stop: threading.Event) -> threa
 
     def run():
         while not stop.is_set():
-            for m in contract.encode_roles(values):
+            for m in contract.encode_roles(values, CanFrame.build):
                 bus.send(m)
             time.sleep(0.01)
     th = threading.Thread(target=run, daemon=True)
@@ -272,7 +273,7 @@ def test_an_estop_leaves_before_the_client_reads_anything_even_with_a_full_recei
     with EcuClient(profile) as client:
         sender = open_bus(spec)
         try:
-            frame = contract.encode_roles({"boom.position": 0.1, "boom.sensor_status": 0})[0]
+            frame = contract.encode_roles({"boom.position": 0.1, "boom.sensor_status": 0}, CanFrame.build)[0]
             for _ in range(20_000):
                 sender.send(frame)
         finally:

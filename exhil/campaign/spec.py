@@ -423,7 +423,8 @@ def check_campaign(campaign: Campaign) -> None:
     applied to the machine (a cylinder field that does not exist, a value of the wrong kind)."""
     from exhil_lib.machine import load_machine, with_plant_overrides
     from exhil_lib.profile import load_profile
-    from exhil_lib.scenario import _merge, load_scenario
+    from exhil_lib.layers import merge_tables
+    from exhil_lib.scenario import load_scenario
     from gateway.controllers.base import load_gains
 
     profile = load_profile(campaign.profile)
@@ -435,11 +436,11 @@ def check_campaign(campaign: Campaign) -> None:
             if profile.plant is not None:     # an FMU: the sensors' keys, and its parameters by name
                 from plant_server.fmu_plant import Mapping, describe_fmu
                 from plant_server.plant_factory import split_fmu_overrides
-                sensors, parameters = split_fmu_overrides(_merge(sc.get("plant", {}), plant), profile.plant.name)
+                sensors, parameters = split_fmu_overrides(merge_tables(sc.get("plant", {}), plant), profile.plant.name)
                 with_plant_overrides(machine, sensors)
                 Mapping(profile.plant, describe_fmu(profile.plant.fmu), parameters)
                 continue
-            with_plant_overrides(machine, _merge(sc.get("plant", {}), plant))
+            with_plant_overrides(machine, merge_tables(sc.get("plant", {}), plant))
         except UserError:
             raise
         except (TypeError, ValueError, KeyError) as exc:
