@@ -39,6 +39,7 @@ import numpy as np
 
 from dbc.codec import BusContract, choice_table
 from dbc.e2e import SequenceChecker, SequenceStatus
+from ecu_sim.node import REQUEST_MIN_SPACING
 from exhil.bus_recorder import Recorder
 from exhil_lib.busio import open_bus
 from exhil_lib.frames import CanFrame
@@ -330,6 +331,25 @@ class _Procs:
         return path.read_text()[-2000:] if path.exists() else ""
 
 
+def _latest_tick(rec: Recorder, contract: BusContract) -> int:
+    """The newest plant tick number the recorder has seen (-1: none yet)."""
+    sim_id = contract.frame_id("sim.tick")
+    for _, msg in reversed(rec.frames[-50:]):
+        if msg.arbitration_id == sim_id:
+            f = contract.decode(msg)
+            if f is not None and f.valid:
+                return int(f.values["sim.tick"])
+    return -1
+
+
+def _request_spaced(rec: Recorder, sender, contract: BusContract, clock_joint: str, period: float, name: str) -> None:
+    """A request once the ECU's minimum spacing since the one before has passed on the plant's clock (the
+    ECU's own: in lockstep plant time, not this process's wall time), as an operator's client spaces them."""
+    after = _latest_tick(rec, contract) + int(round(REQUEST_MIN_SPACING / period)) + 20
+    _wait_tick(rec, contract, clock_joint, after, 60)
+    _request(sender, contract, name)
+
+
 def _wait_tick(rec: Recorder, contract: BusContract, clock_joint: str, tick: int, timeout: float) -> bool:
     """Wait until the recorder has seen the plant's tick number `tick` (its sim.tick frames)."""
     sim_id = contract.frame_id("sim.tick")
@@ -388,13 +408,13 @@ def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=N
                               procs.log("plant") + procs.log("gateway"))
         _act(case, procs, sender, contract, common)
         if case.action == "kill-gateway":
-            _recover_after_kill(procs, rec, sender, contract, common)
+            _recover_after_kill(procs, rec, sender, contract, common, clock_joint, profile.timing.period)
         else:
             _wait_tick(rec, contract, clock_joint, recover_tick, 60)
             _request(sender, contract, "RESET")
             _wait_tick(rec, contract, clock_joint, recover_tick + 100, 60)
             _request(sender, contract, "MODE_AUTO")       # the valves move again only on a new START
-            _request(sender, contract, "START_CYCLE")
+            _request_spaced(rec, sender, contract, clock_joint, profile.timing.period, "START_CYCLE")
             procs.procs["gateway"].wait(timeout=120)
     finally:
         time.sleep(0.3)
@@ -462,7 +482,8 @@ def judge(case: Case, tl: Timeline, profile: Profile, inject_tick: int, work: Pa
     return CaseResult(case.name, case.expect, detected, detected_as, ttn, recovered, detail)
 
 
-def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContract, common) -> None:
+def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContract, common, clock_joint: str,
+                        period: float) -> None:
     """After the gateway was killed: the plant runs on alone (its valves time out); a new gateway
     joins, the operator resets and asks for AUTO again (the ECU left AUTO when the heartbeat went)."""
     time.sleep(3.0)                                    # the plant notices, runs on alone for a while
@@ -478,7 +499,7 @@ def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContr
         _request(sender, contract, "RESET")
         time.sleep(0.3)
         _request(sender, contract, "MODE_AUTO")
-        _request(sender, contract, "START_CYCLE")
+        _request_spaced(rec, sender, contract, clock_joint, period, "START_CYCLE")
         time.sleep(1.0)
         frames = [contract.decode(m) for _, m in rec.frames[n_before:] if m.arbitration_id == valve_id]
         if any(f is not None and f.valid and f.values.get("boom.valve_enable", 1) for f in frames):
