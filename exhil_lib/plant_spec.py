@@ -1,8 +1,8 @@
 """A profile's [plant] table: what emulates the machine on the bench. Pure data: parsed and checked
-against itself here, against the FMU in plant_server/fmu_plant.py.
+against itself here, against the FMU (FMI 2.0 or 3.0) in plant_server/fmu_plant.py.
 
 Without a [plant] table the bench runs the built-in model (plant_server/model.py) of the profile's
-`machine`. With one, an FMI co-simulation FMU:
+`machine`. With one, an FMI 2.0 or 3.0 co-simulation FMU:
 
     [plant]
     fmu = "my_machine.fmu"            # relative to the profile file that says it
@@ -60,6 +60,13 @@ UNIT_FACTORS = {
     "rad": ("rad", 1.0), "deg": ("rad", math.pi / 180.0),
     "m3/s": ("m3/s", 1.0), "m^3/s": ("m3/s", 1.0), "l/min": ("m3/s", 1e-3 / 60.0), "L/min": ("m3/s", 1e-3 / 60.0),
     "1": ("1", 1.0), "": ("1", 1.0), "%": ("1", 1e-2),
+}
+#: the SI units of the roles as the exponents of an FMI <BaseUnit> (kg, m, s, A, K, mol, cd, rad): a unit
+#: the FMU defines in its <UnitDefinitions> is that base unit times its factor, whatever its name
+BASE_UNIT_EXPONENTS = {
+    "m": (0, 1, 0, 0, 0, 0, 0, 0), "m/s": (0, 1, -1, 0, 0, 0, 0, 0), "N": (1, 1, -2, 0, 0, 0, 0, 0),
+    "Pa": (1, -1, -2, 0, 0, 0, 0, 0), "rad": (0, 0, 0, 0, 0, 0, 0, 1), "m3/s": (0, 3, -1, 0, 0, 0, 0, 0),
+    "1": (0, 0, 0, 0, 0, 0, 0, 0),
 }
 PLANT_KEYS = ("fmu", "inputs", "outputs", "start", "parameters", "scale")
 

@@ -1,21 +1,28 @@
-"""An FMI 2.0 co-simulation FMU as the bench's plant, through fmpy: the second implementation of
+"""An FMI 2.0 or 3.0 co-simulation FMU as the bench's plant, through fmpy: the second implementation of
 plant_server.plant_model.PlantModel.
 
     desc = describe_fmu(path)                      # fmpy's model description, checked: co-simulation, this platform
     plant = FmuPlant(spec, sensors=..., parameters={}, strokes=...)   # spec: the profile's [plant] (exhil_lib/plant_spec.py)
     state = plant.reset(positions)                 # [plant.start] parameters set, initialised at t = 0
-    state = plant.step(0.001, spools, loads)       # fmi2SetReal inputs, fmi2DoStep(t, dt), fmi2GetReal outputs
+    state = plant.step(0.001, spools, loads)       # set the inputs, DoStep(t, dt), get the outputs
+
+`FmuPlant(spec, ...)` gives the FMU's version's implementation: `Fmi2Plant` (fmi2SetReal, fmi2DoStep,
+fmi2GetReal) or `Fmi3Plant` (fmi3SetFloat64, fmi3DoStep, fmi3GetFloat64). FMI 1.0, model exchange and
+scheduled execution are refused.
 
 Everything the user got wrong is found before a run and said in one line naming the FMU and the
-variable or the call (a BadValue: exit 2): a file that is not an FMU, FMI 1.0, model exchange only, no
-binary for this platform, a mapped variable that does not exist, has the wrong causality or type or a
-unit that does not match its role, an instantiation or initialisation that fails. During a run, a
-DoStep that returns discard, error or fatal, or an output that is NaN or infinite, raises
-PlantModelFailed (the FMU, the call's status, the simulated time, the FMU's last log message).
+variable or the call (a BadValue: exit 2): a file that is not an FMU, FMI 1.0, model exchange or
+scheduled execution only, no binary for this platform, a mapped variable that does not exist, has the
+wrong causality or type or a unit that does not match its role, an instantiation or initialisation
+that fails. During a run, a DoStep that returns discard, error or fatal, an FMI 3.0 DoStep that asks to
+stop the simulation, asks for Event Mode or returns early where that was not allowed, or an output
+that is NaN or infinite, raises PlantModelFailed (the FMU, the call's status, the simulated time, the
+FMU's last log message). An FMI 3.0 FMU whose modelDescription says mightReturnEarlyFromDoStep may
+return early: the period is then finished with more DoSteps from where it stopped.
 
-The period's path is three ctypes calls on buffers made once (fmi2SetReal, fmi2DoStep, fmi2GetReal),
-through prototypes bound here to the FMU's own library (fmpy loads and instantiates it); `exhil bench
---profile` measures what the adapter adds to the FMU's own DoStep.
+The period's path is three ctypes calls on buffers made once, through prototypes bound here to the
+FMU's own library (fmpy loads and instantiates it); `exhil bench --profile` measures what the adapter
+adds to the FMU's own DoStep.
 """
 
 from __future__ import annotations
@@ -27,17 +34,20 @@ import os
 import shutil
 import tempfile
 import zipfile
-from ctypes import POINTER, byref, c_double, c_int, c_size_t, c_uint, c_void_p
+from ctypes import POINTER, byref, c_bool, c_double, c_int, c_size_t, c_uint, c_uint32, c_void_p
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from exhil_lib.errors import BadValue, NotFound
 from exhil_lib.machine import JOINTS
-from exhil_lib.plant_spec import INPUT_ROLES, OUTPUT_ROLES, START_ROLES, UNIT_FACTORS, FmuPlantSpec
+from exhil_lib.plant_spec import (BASE_UNIT_EXPONENTS, INPUT_ROLES, OUTPUT_ROLES, START_ROLES, UNIT_FACTORS,
+                                  FmuPlantSpec)
 from plant_server.plant_model import PlantModel, PlantModelFailed, PlantState
 
 STATUS = ("fmi2OK", "fmi2Warning", "fmi2Discard", "fmi2Error", "fmi2Fatal", "fmi2Pending")
+STATUS3 = ("fmi3OK", "fmi3Warning", "fmi3Discard", "fmi3Error", "fmi3Fatal")
 #: PlantState's layout as a flat vector (as plant_server.hydraulics' outputs): field -> first index
 _LAYOUT = {"positions": 0, "velocities": 3, "joint_angles": 6, "cap_pressures": 9, "rod_pressures": 12,
            "spools": 15, "supply_pressure": 18, "pump_flow": 19, "relief_flow": 20, "pump_speed": 21,
@@ -47,44 +57,89 @@ _N_STATE = 24
 _setReal = ctypes.CFUNCTYPE(c_int, c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double))
 _getReal = ctypes.CFUNCTYPE(c_int, c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double))
 _doStep = ctypes.CFUNCTYPE(c_int, c_void_p, c_double, c_double, c_int)
+# FMI 3.0: the typed calls take the number of values too; fmi3DoStep gives three flags and a time back
+_setFloat64 = ctypes.CFUNCTYPE(c_int, c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double), c_size_t)
+_getFloat64 = ctypes.CFUNCTYPE(c_int, c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double), c_size_t)
+_doStep3 = ctypes.CFUNCTYPE(c_int, c_void_p, c_double, c_double, c_bool, POINTER(c_bool), POINTER(c_bool),
+                            POINTER(c_bool), POINTER(c_double))
+_reset = ctypes.CFUNCTYPE(c_int, c_void_p)
 
 
-def _status(code: int) -> str:
-    return STATUS[code] if 0 <= code < len(STATUS) else f"status {code}"
+def _status(code: int, names: tuple = STATUS) -> str:
+    return names[code] if 0 <= code < len(names) else f"status {code}"
 
 
 # ---------------------------------------------------------------------------- reading an FMU
 def describe_fmu(path, *, platform: bool = True):
     """fmpy's model description of the FMU at `path`, checked to be something the bench can step:
-    FMI 2.0, co-simulation and (platform) a binary for this machine. Raises NotFound / BadValue."""
-    import fmpy
-    from fmpy import read_model_description, supported_platforms
-
+    FMI 2.0 or 3.0, co-simulation and (platform) a binary for this machine. Raises NotFound / BadValue."""
     path = Path(path)
-    name = path.name
     if not path.is_file():
         raise NotFound(f"FMU {path}: no such file")
+    st = path.stat()
+    return _describe(str(path.resolve()), st.st_mtime_ns, st.st_size, platform)
+
+
+@lru_cache(maxsize=32)
+def _describe(path: str, mtime_ns: int, size: int, platform: bool):
+    """describe_fmu's work, once per file version (a plant, its campaign's samples and `exhil fmu` ask
+    again and again)."""
+    import fmpy
+    from fmpy import read_model_description
+
+    name = Path(path).name
     if not zipfile.is_zipfile(path):
         raise BadValue(f"FMU {name}: not an FMU (an FMU is a zip archive with a modelDescription.xml)")
     with zipfile.ZipFile(path) as zf:
         if "modelDescription.xml" not in zf.namelist():
             raise BadValue(f"FMU {name}: not an FMU (the zip archive has no modelDescription.xml)")
     try:
-        md = read_model_description(str(path), validate=False)
+        md = read_model_description(path, validate=False)
     except Exception as exc:  # noqa: BLE001 - fmpy raises plain Exceptions on a malformed description
         raise BadValue(f"FMU {name}: its modelDescription.xml cannot be read: {' '.join(str(exc).split())}") from None
-    if md.fmiVersion != "2.0":
-        raise BadValue(f"FMU {name}: FMI {md.fmiVersion}; the bench steps FMI 2.0 co-simulation FMUs "
+    if md.fmiVersion not in ("2.0",) and not str(md.fmiVersion).startswith("3."):
+        raise BadValue(f"FMU {name}: FMI {md.fmiVersion}; the bench steps FMI 2.0 and 3.0 co-simulation FMUs "
                        f"(docs/fmu.md, what is not supported)")
     if md.coSimulation is None:
-        raise BadValue(f"FMU {name}: model exchange only; the bench needs a co-simulation FMU (one that "
-                       f"brings its own solver): export it for co-simulation")
+        have = [k for k, i in (("model exchange", md.modelExchange),
+                               ("scheduled execution", getattr(md, "scheduledExecution", None))) if i is not None]
+        raise BadValue(f"FMU {name}: {' and '.join(have) or 'no interface'} only; the bench needs a co-simulation FMU "
+                       f"(one that brings its own solver and is stepped by fmi{md.fmiVersion[0]}DoStep): export it "
+                       f"for co-simulation")
     if platform:
-        have = supported_platforms(str(path))
-        if fmpy.platform not in have:
-            raise BadValue(f"FMU {name}: no binary for this platform ({fmpy.platform}); it has "
-                           f"{', '.join(have) or 'none'}")
+        here = fmpy.platform if md.fmiVersion == "2.0" else fmpy.platform_tuple
+        if here not in fmu_platforms(path, md):
+            have = fmu_platforms(path, md)
+            raise BadValue(f"FMU {name}: no binary for this platform ({here}); it has {', '.join(have) or 'none'}")
     return md
+
+
+def fmu_platforms(path, md) -> list[str]:
+    """The platforms the FMU has a binary for, named as its FMI version names them: FMI 2.0's linux64,
+    win64, ... (fmpy's supported_platforms); FMI 3.0's platform tuples (x86_64-linux, ...), each only
+    where binaries/<tuple>/ holds the co-simulation library; "c-code" for sources."""
+    from fmpy import sharedLibraryExtension, supported_platforms
+    if md.fmiVersion == "2.0":
+        return supported_platforms(str(path))
+    lib = md.coSimulation.modelIdentifier if md.coSimulation is not None else None
+    out = []
+    with zipfile.ZipFile(path) as zf:
+        names = zf.namelist()
+    for n in names:
+        parts = n.split("/")
+        if len(parts) == 3 and parts[0] == "binaries" and parts[2].endswith((".so", ".dll", ".dylib")):
+            if lib is not None and parts[1] == _this_tuple() and parts[2] != lib + sharedLibraryExtension:
+                continue                   # not the library fmpy loads
+            if parts[1] not in out:
+                out.append(parts[1])
+    if any(n.startswith("sources/") and n.endswith(".c") for n in names):
+        out.append("c-code")
+    return out
+
+
+def _this_tuple() -> str:
+    import fmpy
+    return fmpy.platform_tuple
 
 
 def variable_unit(v) -> str | None:
@@ -95,19 +150,39 @@ def variable_unit(v) -> str | None:
     return unit
 
 
-def check_unit(name: str, what: str, var, role: str, si_unit: str, spec: FmuPlantSpec) -> None:
+def unit_quantity(md, unit: str) -> tuple[str, float] | None:
+    """The unit as (the role SI unit it measures, SI per unit): from the FMU's own <UnitDefinitions>
+    (its <BaseUnit> exponents and factor) where it defines the unit, else by its name (UNIT_FACTORS);
+    None: not known. A quantity no role has is given as its base-unit exponents."""
+    for u in getattr(md, "unitDefinitions", None) or ():
+        if u.name == unit and u.baseUnit is not None:
+            b = u.baseUnit
+            if b.offset:
+                return f"{unit} (an offset of {b.offset:g})", float(b.factor)
+            exps = (b.kg, b.m, b.s, b.A, b.K, b.mol, b.cd, b.rad)
+            for si, e in BASE_UNIT_EXPONENTS.items():
+                if tuple(int(x) for x in exps) == e:
+                    return si, float(b.factor)
+            parts = [f"{k}^{v}" if v != 1 else k for k, v in zip(("kg", "m", "s", "A", "K", "mol", "cd", "rad"), exps) if v]
+            return " ".join(parts), float(b.factor)
+    return UNIT_FACTORS.get(unit)
+
+
+def check_unit(name: str, what: str, var, role: str, si_unit: str, spec: FmuPlantSpec, md=None) -> None:
     """The FMU variable's unit against its role's SI unit: equal, or converted by [plant.scale]."""
     unit = variable_unit(var)
     scale = spec.scale.get(role)
     if unit is None:
         return                        # no unit declared: taken as the role's (exhil fmu check says so)
-    known = UNIT_FACTORS.get(unit)
+    known = unit_quantity(md, unit)
     if known is None:
         if scale is None and unit != si_unit:
             raise BadValue(f"FMU {name}: {what} {var.name} is in {unit!r}, role {role} is in {si_unit}: give "
                            f"[plant.scale] \"{role}\" = (SI {si_unit} per {unit}) in the profile")
         return
     dim, factor = known
+    if dim == "1" and si_unit == "rad":
+        dim = "rad"                   # an angle is a ratio: a unit defined without exponents measures it
     if dim != si_unit:
         raise BadValue(f"FMU {name}: {what} {var.name} is in {unit}, role {role} is in {si_unit}: not the same "
                        f"quantity (map another variable)")
@@ -125,6 +200,7 @@ class Mapping:
     def __init__(self, spec: FmuPlantSpec, md, parameters: dict | None = None):
         name = spec.name
         by_name = {v.name: v for v in md.modelVariables}
+        real_type = "Real" if md.fmiVersion == "2.0" else "Float64"     # what the period's calls exchange
 
         def var(what: str, vname: str, causalities: tuple, real: bool = True):
             v = by_name.get(vname)
@@ -133,14 +209,17 @@ class Mapping:
             if v.causality not in causalities:
                 raise BadValue(f"FMU {name}: {vname} has causality {v.causality}; {what} needs "
                                f"{' or '.join(causalities)}")
-            if real and v.type not in ("Real", "Float64"):
-                raise BadValue(f"FMU {name}: {vname} is a {v.type}; {what} needs a Real")
+            if getattr(v, "dimensions", None):
+                raise BadValue(f"FMU {name}: {vname} is an array; {what} needs a scalar")
+            if real and v.type != real_type:
+                raise BadValue(f"FMU {name}: {vname} is a{'n' if v.type[0] in 'AEIOU' else ''} {v.type}; {what} "
+                               f"needs a{'n' if real_type[0] in 'AEIOU' else ''} {real_type}")
             return v
 
         self.inputs = []              # (vr, index in [spool x3, load x3], SI -> FMU factor)
         for role, vname in spec.inputs.items():
             v = var(f"input {role}", vname, ("input",))
-            check_unit(name, "input", v, role, INPUT_ROLES[role], spec)
+            check_unit(name, "input", v, role, INPUT_ROLES[role], spec, md)
             joint, _, kind = role.partition(".")
             self.inputs.append((v.valueReference, JOINTS.index(joint) + (3 if kind == "load" else 0),
                                 1.0 / spec.factor(role)))
@@ -148,12 +227,12 @@ class Mapping:
         for role, vname in spec.outputs.items():
             v = var(f"output {role}", vname, ("output",))
             si, field, i = OUTPUT_ROLES[role]
-            check_unit(name, "output", v, role, si, spec)
+            check_unit(name, "output", v, role, si, spec, md)
             self.outputs.append((v.valueReference, _LAYOUT[field] + (i or 0), spec.factor(role), vname))
         self.start = []               # (vr, joint index, SI -> FMU factor)
         for role, vname in spec.start.items():
             v = var(f"start {role}", vname, ("parameter",))
-            check_unit(name, "start parameter", v, role, START_ROLES[role], spec)
+            check_unit(name, "start parameter", v, role, START_ROLES[role], spec, md)
             self.start.append((v.valueReference, JOINTS.index(role.partition(".")[0]), 1.0 / spec.factor(role)))
         self.parameters = []          # (vr, type, value)
         for pname, value in {**spec.parameters, **(parameters or {})}.items():
@@ -165,7 +244,7 @@ class Mapping:
 def _typed(name: str, v, value):
     if v.type in ("Real", "Float64", "Float32"):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise BadValue(f"FMU {name}: parameter {v.name} is a Real; {value!r} is not a finite number")
+            raise BadValue(f"FMU {name}: parameter {v.name} is a {v.type}; {value!r} is not a finite number")
         return float(value)
     if v.type in ("Integer", "Enumeration") or v.type.startswith(("Int", "UInt")):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
@@ -203,13 +282,21 @@ def _remove_extracted() -> None:
 
 # ---------------------------------------------------------------------------- the plant
 class FmuPlant(PlantModel):
-    """An FMI 2.0 co-simulation FMU behind the bench's sensor and valve nodes."""
+    """An FMI co-simulation FMU behind the bench's sensor and valve nodes. `FmuPlant(spec, ...)` gives
+    the implementation for the FMU's version: Fmi2Plant or Fmi3Plant, which differ only in their calls."""
+
+    fmi_version = 0
+    #: the calls of the period and of set-up, by role (messages, `exhil fmu check`, `exhil bench`)
+    calls: dict = {}
+    STATUS: tuple = STATUS
+
+    def __new__(cls, spec: FmuPlantSpec, **kw):
+        if cls is FmuPlant:
+            cls = Fmi3Plant if describe_fmu(spec.fmu).fmiVersion.startswith("3.") else Fmi2Plant
+        return super().__new__(cls)
 
     def __init__(self, spec: FmuPlantSpec, *, sensors, parameters: dict | None = None, strokes=None):
-        from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
-        from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
-        import fmpy
-
+        self.fmu = None
         self.spec = spec
         self.name = spec.name
         self.description = f"FMU {spec.name}"
@@ -219,37 +306,8 @@ class FmuPlant(PlantModel):
         self.map = Mapping(spec, self.md, parameters)
         self.can_vary_step = bool(self.md.coSimulation.canHandleVariableCommunicationStepSize)
         self.messages: list[str] = []        # the FMU's log messages of status warning or worse (the last few)
-
-        def logger(component, instance, status, category, message):
-            if status >= 1:
-                text = message.decode("utf-8", "replace") if message else ""
-                del self.messages[:-9]
-                self.messages.append(f"{_status(status)}: {' '.join(text.split())}")
-
-        self._callbacks = fmi2CallbackFunctions()
-        self._logger = fmi2CallbackLoggerTYPE(logger)           # kept: C holds the pointer
-        self._callbacks.logger = self._logger
-        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(fmpy.calloc)
-        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy.free)
-        try:
-            from fmpy.logging import addLoggerProxy    # formats the FMU's printf-style messages in C
-            addLoggerProxy(byref(self._callbacks))
-        except (ImportError, OSError, AttributeError):
-            pass
-        unzipped = _extracted(spec.fmu)
-        cs = self.md.coSimulation
-        try:
-            self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=unzipped, modelIdentifier=cs.modelIdentifier,
-                                 instanceName="plant")
-        except Exception as exc:  # noqa: BLE001 - fmpy: a library that does not load
-            raise BadValue(f"FMU {self.name}: its library does not load: {' '.join(str(exc).split())}") from None
         self._instantiated = False
         self._initialised = False
-        lib = self.fmu.dll
-        self._c_set = _setReal(("fmi2SetReal", lib))
-        self._c_get = _getReal(("fmi2GetReal", lib))
-        self._c_step = _doStep(("fmi2DoStep", lib))
-        self._c_reset = ctypes.CFUNCTYPE(c_int, c_void_p)(("fmi2Reset", lib))
         # the period's buffers, made once
         m = self.map
         n_in, n_out = len(m.inputs), len(m.outputs)
@@ -266,9 +324,11 @@ class FmuPlant(PlantModel):
         self._template = np.full(_N_STATE, math.nan)     # what the FMU does not give stays NaN
         self._u6 = [0.0] * 6
         self._dt = -1.0
+        self._t_base = 0.0
         self._steps = 0
         self._time = 0.0
         self.state = None
+        self._load(_extracted(spec.fmu))
         self._instantiate()
 
     @property
@@ -279,78 +339,97 @@ class FmuPlant(PlantModel):
     def time(self) -> float:
         return self._time
 
-    # ---------------------------------------------------------------------------- set-up
-    def _fail(self, call: str, code: int | None = None, exc: Exception | None = None) -> BadValue:
-        said = f" returned {_status(code)}" if code is not None else (f" failed: {' '.join(str(exc).split())}"
-                                                                       if exc is not None else " failed")
-        last = f" ({self.messages[-1]})" if self.messages else ""
-        return BadValue(f"FMU {self.name}: {call}{said}{last}")
+    # ---------------------------------------------------------------------------- what each version does
+    def _load(self, unzipped: str) -> None:
+        """fmpy's slave on the extracted FMU, the logger, the period's prototypes bound to its library."""
+        raise NotImplementedError
 
     def _instantiate(self) -> None:
-        try:
-            self.fmu.instantiate(callbacks=self._callbacks, loggingOn=False)
-        except Exception as exc:  # noqa: BLE001 - fmpy raises a plain Exception when the FMU returns NULL
-            raise self._fail("fmi2Instantiate", exc=exc) from None
-        self._instantiated = True
+        raise NotImplementedError
+
+    def _initialise(self) -> None:
+        """From instantiated (parameters and start values set) to stepping at t = 0."""
+        raise NotImplementedError
+
+    def _set_floats(self, vr, n: int, values) -> int:
+        raise NotImplementedError
+
+    def _get_floats(self, vr, n: int, values) -> int:
+        raise NotImplementedError
+
+    def _free_instance(self) -> None:
+        raise NotImplementedError
+
+    # ---------------------------------------------------------------------------- set-up
+    def _log(self, status: int, message) -> None:
+        """The FMU's log: messages of status warning or worse kept (the last ten), to quote on failure."""
+        if status >= 1:
+            text = message.decode("utf-8", "replace") if message else ""
+            del self.messages[:-9]
+            self.messages.append(f"{_status(status, self.STATUS)}: {' '.join(text.split())}")
+
+    def _fail(self, call: str, code: int | None = None, exc: Exception | None = None) -> BadValue:
+        said = (f" returned {_status(code, self.STATUS)}" if code is not None else
+                (f" failed: {' '.join(str(exc).split())}" if exc is not None else " failed"))
+        last = f" ({self.messages[-1]})" if self.messages else ""
+        return BadValue(f"FMU {self.name}: {call}{said}{last}")
 
     def _call(self, call: str, code) -> None:
         code = int(code) if code is not None else 0
         if code > 1:
             raise self._fail(call, code)
 
+    def _new_library_error(self, exc: Exception) -> BadValue:
+        return BadValue(f"FMU {self.name}: its library does not load: {' '.join(str(exc).split())}")
+
     def reset(self, positions) -> PlantState:
         """Initialised at t = 0 with [plant.parameters] and the [plant.start] parameters at `positions`
         (m), inputs at 0 (valves centred, no load): the state the FMU gives at t = 0."""
         from fmpy.fmi1 import FMICallException
         y = np.asarray(positions, dtype=float).reshape(3)
-        fmu = self.fmu
         try:
             if self._initialised:
-                code = self._c_reset(fmu.component)     # back to instantiated (FMI 2.0 5.1.3)
-                if code > 1:                            # it cannot: a new instance
-                    fmu.fmi2FreeInstance(fmu.component)
+                code = self._c_reset(self.fmu.component)    # back to instantiated (FMI 2.0 5.1.3, FMI 3.0 fmi3Reset)
+                if code > 1:                                # it cannot: a new instance
+                    self._free_instance()
                     self._instantiated = False
                     self._instantiate()
                 self._initialised = False
-            fmu.setupExperiment(startTime=0.0)
             self._set_parameters(y)                     # parameters and inputs: before initialisation
-            fmu.enterInitializationMode()
-            fmu.exitInitializationMode()
+            self._initialise()
         except FMICallException as exc:
             raise self._fail(exc.function, exc.status) from None
         self._initialised = True
         self._steps = 0
         self._time = 0.0
+        self._t_base = 0.0
+        self._dt = -1.0
         self.state = self._read(0.0, "the initialisation")
         return self.state
 
     def _set_parameters(self, y: np.ndarray) -> None:
-        fmu = self.fmu
         for vr, kind, value in self.map.parameters:
-            if kind in ("Real", "Float64", "Float32"):
-                fmu.setReal([vr], [value])
-            elif kind == "Boolean":
-                fmu.setBoolean([vr], [value])
-            elif kind == "String":
-                fmu.setString([vr], [value])
-            else:
-                fmu.setInteger([vr], [value])
-        for vr, joint, f in self.map.start:
-            fmu.setReal([vr], [float(y[joint]) * f])
+            setter = self._setters.get(kind)
+            if setter is None:
+                raise BadValue(f"FMU {self.name}: a parameter of type {kind} cannot be set from [plant.parameters]")
+            setter([vr], [value])
+        if self.map.start:
+            vrs = (c_uint * len(self.map.start))(*[vr for vr, _, _ in self.map.start])
+            vals = (c_double * len(self.map.start))(*[float(y[j]) * f for _, j, f in self.map.start])
+            self._call(f"{self.calls['set']} (the start parameters)", self._set_floats(vrs, len(vrs), vals))
         if self._n_in:
             for k in range(self._n_in):
                 self._in_val[k] = 0.0
-            self._call("fmi2SetReal (inputs)", self._c_set(fmu.component, self._in_vr, self._n_in, self._in_val))
+            self._call(f"{self.calls['set']} (inputs)", self._set_floats(self._in_vr, self._n_in, self._in_val))
 
-    # ---------------------------------------------------------------------------- the period
-    def step(self, dt: float, spool_commands, external_forces=None) -> PlantState:
-        """fmi2SetReal the inputs, fmi2DoStep(t, dt), fmi2GetReal the outputs: one communication step."""
-        if dt != self._dt:
-            if self._dt > 0.0 and not self.can_vary_step:
-                raise PlantModelFailed(f"FMU {self.name}: a step of {dt} s after steps of {self._dt} s, and its "
-                                       f"canHandleVariableCommunicationStepSize is false", self._time)
-            self._dt = dt
-            self._t_base, self._steps = self._time, 0
+    def _new_step_size(self, dt: float) -> None:
+        if self._dt > 0.0 and not self.can_vary_step:
+            raise PlantModelFailed(f"FMU {self.name}: a step of {dt} s after steps of {self._dt} s, and its "
+                                   f"canHandleVariableCommunicationStepSize is false", self._time)
+        self._dt = dt
+        self._t_base, self._steps = self._time, 0
+
+    def _stage_inputs(self, spool_commands, external_forces) -> None:
         u = self._u6
         u[0], u[1], u[2] = spool_commands
         if external_forces is None:
@@ -360,55 +439,22 @@ class FmuPlant(PlantModel):
         vals = self._in_val
         for k, src, f in self._in_src:
             vals[k] = u[src] * f
-        c = self.fmu.component
-        t = self._time
-        code = self._c_set(c, self._in_vr, self._n_in, vals)
-        if code > 1:
-            raise self._step_failed("fmi2SetReal", code, t)
-        code = self._c_step(c, t, dt, 1)
-        if code > 1:
-            raise self._step_failed("fmi2DoStep", code, t)
-        self._steps += 1
-        self._time = self._t_base + self._steps * dt       # as ExcavatorPlant: no drift from summing dt
-        st = self._read(self._time, None)
-        self.state = st
-        return st
-
-    def dostep_alone(self, dt: float, spool_commands, external_forces) -> tuple[int, int]:
-        """The benchmark's baselines (exhil/fmu/cost.py): the FMU's own fmi2DoStep, ctypes call included,
-        and its fmi2SetReal + fmi2GetReal calls (what the FMU itself takes to be told and asked: a Python
-        FMU's getters, say), each timed alone; ns. The rest of `step` is the adapter's own work."""
-        import time
-        u = self._u6
-        u[0], u[1], u[2] = spool_commands
-        u[3], u[4], u[5] = external_forces
-        for k, src, f in self._in_src:
-            self._in_val[k] = u[src] * f
-        c = self.fmu.component
-        clock = time.perf_counter_ns
-        t0 = clock()
-        self._c_set(c, self._in_vr, self._n_in, self._in_val)
-        t1 = clock()
-        code = self._c_step(c, self._time, dt, 1)
-        t2 = clock()
-        self._c_get(c, self._out_vr, self._n_out, self._out_val)
-        t3 = clock()
-        if code > 1:
-            raise self._step_failed("fmi2DoStep", code, self._time)
-        self._time += dt
-        return t2 - t1, (t1 - t0) + (t3 - t2)
 
     def _step_failed(self, call: str, code: int, t: float) -> PlantModelFailed:
         last = f" ({self.messages[-1]})" if self.messages else ""
         return PlantModelFailed(f"FMU {self.name}: {call} at t = {t:.6f} s (simulated) returned "
-                                f"{_status(code)}{last}", t)
+                                f"{_status(code, self.STATUS)}{last}", t)
 
-    def _read(self, t: float, where: str | None):
-        code = self._c_get(self.fmu.component, self._out_vr, self._n_out, self._out_val)
+    def _read(self, t: float, where: str):
+        """The outputs got after set-up (`where`: what they follow), as a PlantState."""
+        code = self._get_floats(self._out_vr, self._n_out, self._out_val)
         if code > 1:
-            if where is not None:
-                raise self._fail(f"fmi2GetReal after {where}", code)
-            raise self._step_failed("fmi2GetReal", code, t)
+            raise self._fail(f"{self.calls['get']} after {where}", code)
+        return self._outputs(t, where)
+
+    def _outputs(self, t: float, where: str | None) -> PlantState:
+        """The output buffer as a PlantState (SI, NaN where not given); a NaN or infinite output fails:
+        a BadValue after set-up (`where`), PlantModelFailed during the run."""
         out = self._out_np
         if not math.isfinite(out.sum()):
             bad = [f"{name} = {v}" for (_, _, _, name), v in zip(self.map.outputs, out.tolist()) if not math.isfinite(v)]
@@ -425,15 +471,15 @@ class FmuPlant(PlantModel):
         fmu = getattr(self, "fmu", None)
         if fmu is None:
             return
-        self.fmu = None
         try:
             if self._initialised:
-                fmu.fmi2Terminate(fmu.component)
+                self._terminate()
             if self._instantiated:
-                fmu.fmi2FreeInstance(fmu.component)
+                self._free_instance()
         except Exception:  # noqa: BLE001 - an FMU that fails to terminate is freed all the same
             pass
         finally:
+            self.fmu = None
             try:
                 fmu.freeLibrary()
             except Exception:  # noqa: BLE001
@@ -444,3 +490,278 @@ class FmuPlant(PlantModel):
             self.close()
         except Exception:  # noqa: BLE001
             pass
+
+
+class Fmi2Plant(FmuPlant):
+    """An FMI 2.0 co-simulation FMU: fmi2SetReal, fmi2DoStep, fmi2GetReal each period."""
+
+    fmi_version = 2
+    calls = {"set": "fmi2SetReal", "get": "fmi2GetReal", "dostep": "fmi2DoStep", "instantiate": "fmi2Instantiate"}
+
+    def _load(self, unzipped: str) -> None:
+        from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+        from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+        import fmpy
+
+        def logger(component, instance, status, category, message):
+            self._log(status, message)
+
+        self._callbacks = fmi2CallbackFunctions()
+        self._logger = fmi2CallbackLoggerTYPE(logger)           # kept: C holds the pointer
+        self._callbacks.logger = self._logger
+        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(fmpy.calloc)
+        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy.free)
+        try:
+            from fmpy.logging import addLoggerProxy    # formats the FMU's printf-style messages in C
+            addLoggerProxy(byref(self._callbacks))
+        except (ImportError, OSError, AttributeError):
+            pass
+        cs = self.md.coSimulation
+        try:
+            self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=unzipped, modelIdentifier=cs.modelIdentifier,
+                                 instanceName="plant")
+        except Exception as exc:  # noqa: BLE001 - fmpy: a library that does not load
+            raise self._new_library_error(exc) from None
+        lib = self.fmu.dll
+        self._c_set = _setReal(("fmi2SetReal", lib))
+        self._c_get = _getReal(("fmi2GetReal", lib))
+        self._c_step = _doStep(("fmi2DoStep", lib))
+        self._c_reset = _reset(("fmi2Reset", lib))
+        f = self.fmu
+        self._setters = {"Real": f.setReal, "Integer": f.setInteger, "Enumeration": f.setInteger,
+                         "Boolean": f.setBoolean, "String": f.setString}
+
+    def _instantiate(self) -> None:
+        try:
+            self.fmu.instantiate(callbacks=self._callbacks, loggingOn=False)
+        except Exception as exc:  # noqa: BLE001 - fmpy raises a plain Exception when the FMU returns NULL
+            raise self._fail("fmi2Instantiate", exc=exc) from None
+        self._instantiated = True
+
+    def _set_parameters(self, y: np.ndarray) -> None:
+        self.fmu.setupExperiment(startTime=0.0)
+        super()._set_parameters(y)
+
+    def _initialise(self) -> None:
+        self.fmu.enterInitializationMode()
+        self.fmu.exitInitializationMode()
+
+    def _set_floats(self, vr, n: int, values) -> int:
+        return self._c_set(self.fmu.component, vr, n, values)
+
+    def _get_floats(self, vr, n: int, values) -> int:
+        return self._c_get(self.fmu.component, vr, n, values)
+
+    def _terminate(self) -> None:
+        self.fmu.fmi2Terminate(self.fmu.component)
+
+    def _free_instance(self) -> None:
+        self.fmu.fmi2FreeInstance(self.fmu.component)
+
+    # ---------------------------------------------------------------------------- the period
+    def step(self, dt: float, spool_commands, external_forces=None) -> PlantState:
+        """fmi2SetReal the inputs, fmi2DoStep(t, dt), fmi2GetReal the outputs: one communication step."""
+        if dt != self._dt:
+            self._new_step_size(dt)
+        self._stage_inputs(spool_commands, external_forces)
+        c = self.fmu.component
+        t = self._time
+        code = self._c_set(c, self._in_vr, self._n_in, self._in_val)
+        if code > 1:
+            raise self._step_failed("fmi2SetReal", code, t)
+        code = self._c_step(c, t, dt, 1)
+        if code > 1:
+            raise self._step_failed("fmi2DoStep", code, t)
+        self._steps += 1
+        self._time = t = self._t_base + self._steps * dt      # as ExcavatorPlant: no drift from summing dt
+        code = self._c_get(c, self._out_vr, self._n_out, self._out_val)
+        if code > 1:
+            raise self._step_failed("fmi2GetReal", code, t)
+        st = self._outputs(t, None)
+        self.state = st
+        return st
+
+    def dostep_alone(self, dt: float, spool_commands, external_forces) -> tuple[int, int]:
+        """The benchmark's baselines (exhil/fmu/cost.py): the FMU's own fmi2DoStep, ctypes call included,
+        and its fmi2SetReal + fmi2GetReal calls (what the FMU itself takes to be told and asked: a Python
+        FMU's getters, say), each timed alone; ns. The rest of `step` is the adapter's own work."""
+        import time
+        self._stage_inputs(spool_commands, external_forces)
+        c = self.fmu.component
+        clock = time.perf_counter_ns
+        t0 = clock()
+        self._c_set(c, self._in_vr, self._n_in, self._in_val)
+        t1 = clock()
+        code = self._c_step(c, self._time, dt, 1)
+        t2 = clock()
+        self._c_get(c, self._out_vr, self._n_out, self._out_val)
+        t3 = clock()
+        if code > 1:
+            raise self._step_failed("fmi2DoStep", code, self._time)
+        self._time += dt
+        return t2 - t1, (t1 - t0) + (t3 - t2)
+
+
+class Fmi3Plant(FmuPlant):
+    """An FMI 3.0 co-simulation FMU: fmi3SetFloat64, fmi3DoStep, fmi3GetFloat64 each period.
+
+    It is instantiated without Event Mode (eventModeUsed false: the bench has no events to give it) and
+    with early returns allowed only where its modelDescription says mightReturnEarlyFromDoStep. Its log
+    is on (FMI 3.0 gives no message at all otherwise), restricted to the logStatus* categories where it
+    declares them. fmi3DoStep's flags are three bytes of one word, read as one: the period pays one
+    attribute read for them; what they say is looked at only when one is set."""
+
+    fmi_version = 3
+    STATUS = STATUS3
+    calls = {"set": "fmi3SetFloat64", "get": "fmi3GetFloat64", "dostep": "fmi3DoStep",
+             "instantiate": "fmi3InstantiateCoSimulation"}
+    #: early returns in a row the bench follows within one period before it calls the FMU stuck
+    MAX_EARLY_RETURNS = 1000
+
+    def _load(self, unzipped: str) -> None:
+        from fmpy.fmi3 import FMU3Slave
+        cs = self.md.coSimulation
+        self.early_return_allowed = bool(cs.mightReturnEarlyFromDoStep)
+        self.early_returns = 0               # how many times it returned early (each finished by the bench)
+        try:
+            self.fmu = FMU3Slave(guid=self.md.guid, unzipDirectory=unzipped, modelIdentifier=cs.modelIdentifier,
+                                 instanceName="plant")
+        except Exception as exc:  # noqa: BLE001 - fmpy: a library that does not load
+            raise self._new_library_error(exc) from None
+        lib = self.fmu.dll
+        self._c_set = _setFloat64(("fmi3SetFloat64", lib))
+        self._c_get = _getFloat64(("fmi3GetFloat64", lib))
+        self._c_step = _doStep3(("fmi3DoStep", lib))
+        self._c_reset = _reset(("fmi3Reset", lib))
+        # eventHandlingNeeded, terminateSimulation, earlyReturn: bytes 0-2 of one 32-bit word
+        self._flags = (c_bool * 4)()
+        self._flag_word = c_uint32.from_buffer(self._flags)
+        base = ctypes.addressof(self._flags)
+        self._p_event, self._p_terminate, self._p_early = (ctypes.cast(base + k, POINTER(c_bool)) for k in range(3))
+        self._last_time = c_double()
+        self._p_last = ctypes.pointer(self._last_time)
+        f = self.fmu
+        self._setters = {"Float64": f.setFloat64, "Float32": f.setFloat32, "Int8": f.setInt8, "UInt8": f.setUInt8,
+                         "Int16": f.setInt16, "UInt16": f.setUInt16, "Int32": f.setInt32, "UInt32": f.setUInt32,
+                         "Int64": f.setInt64, "UInt64": f.setUInt64, "Enumeration": f.setInt64,
+                         "Boolean": f.setBoolean, "String": f.setString}
+
+    def _instantiate(self) -> None:
+        try:
+            self.fmu.instantiate(visible=False, loggingOn=True, eventModeUsed=False,
+                                 earlyReturnAllowed=self.early_return_allowed,
+                                 logMessage=lambda env, status, category, message: self._log(status, message))
+        except Exception as exc:  # noqa: BLE001 - fmpy raises a plain Exception when the FMU returns NULL
+            raise self._fail("fmi3InstantiateCoSimulation", exc=exc) from None
+        self._instantiated = True
+        wanted = ("logStatusWarning", "logStatusDiscard", "logStatusError", "logStatusFatal")
+        categories = [c.name for c in self.md.logCategories if c.name in wanted]
+        if categories:                       # its errors, not its debug messages, through Python
+            try:
+                self.fmu.setDebugLogging(True, categories)
+            except Exception:  # noqa: BLE001 - an FMU that cannot narrow its log keeps its default set
+                pass
+
+    def _initialise(self) -> None:
+        self.fmu.enterInitializationMode(startTime=0.0)
+        self.fmu.exitInitializationMode()     # eventModeUsed false: straight into Step Mode
+
+    def _set_floats(self, vr, n: int, values) -> int:
+        return self._c_set(self.fmu.component, vr, n, values, n)
+
+    def _get_floats(self, vr, n: int, values) -> int:
+        return self._c_get(self.fmu.component, vr, n, values, n)
+
+    def _terminate(self) -> None:
+        self.fmu.fmi3Terminate(self.fmu.component)
+
+    def _free_instance(self) -> None:
+        self.fmu.fmi3FreeInstance(self.fmu.component)
+
+    # ---------------------------------------------------------------------------- the period
+    def step(self, dt: float, spool_commands, external_forces=None) -> PlantState:
+        """fmi3SetFloat64 the inputs, fmi3DoStep(t, dt), fmi3GetFloat64 the outputs: one communication step."""
+        if dt != self._dt:
+            self._new_step_size(dt)
+        self._stage_inputs(spool_commands, external_forces)
+        c = self.fmu.component
+        t = self._time
+        n = self._n_in
+        code = self._c_set(c, self._in_vr, n, self._in_val, n)
+        if code > 1:
+            raise self._step_failed("fmi3SetFloat64", code, t)
+        code = self._c_step(c, t, dt, True, self._p_event, self._p_terminate, self._p_early, self._p_last)
+        if code > 1:
+            raise self._step_failed("fmi3DoStep", code, t)
+        if self._flag_word.value:
+            self._flagged(c, t, t + dt)
+        self._steps += 1
+        self._time = t = self._t_base + self._steps * dt      # as ExcavatorPlant: no drift from summing dt
+        n = self._n_out
+        code = self._c_get(c, self._out_vr, n, self._out_val, n)
+        if code > 1:
+            raise self._step_failed("fmi3GetFloat64", code, t)
+        st = self._outputs(t, None)
+        self.state = st
+        return st
+
+    def _flagged(self, c, t: float, t_end: float) -> None:
+        """fmi3DoStep from t set a flag. terminateSimulation: the FMU asks to stop, so the plant fails;
+        eventHandlingNeeded: the standard forbids it without Event Mode, so it fails too; earlyReturn
+        where allowed: the period is finished by DoSteps from its lastSuccessfulTime to t_end."""
+        for _ in range(self.MAX_EARLY_RETURNS):
+            event, terminate, early = self._flags[0], self._flags[1], self._flags[2]
+            self._flag_word.value = 0
+            reached = self._last_time.value
+            last = f" ({self.messages[-1]})" if self.messages else ""
+            at = f"fmi3DoStep at t = {t:.6f} s (simulated)"
+            if terminate:
+                raise PlantModelFailed(f"FMU {self.name}: {at} asked to stop the simulation "
+                                       f"(terminateSimulation){last}", t)
+            if event:
+                raise PlantModelFailed(f"FMU {self.name}: {at} asked for event handling (eventHandlingNeeded), "
+                                       f"which it must not without Event Mode (the bench instantiates it with "
+                                       f"eventModeUsed = false){last}", t)
+            if not early:
+                return
+            if not self.early_return_allowed:
+                raise PlantModelFailed(f"FMU {self.name}: {at} returned early, at t = {reached:.6f} s, which the "
+                                       f"bench did not allow (its modelDescription does not say "
+                                       f"mightReturnEarlyFromDoStep){last}", t)
+            if not t <= reached <= t_end:
+                raise PlantModelFailed(f"FMU {self.name}: {at} returned early at t = {reached!r} s, outside its "
+                                       f"step [{t!r}, {t_end!r}] s", t)
+            self.early_returns += 1
+            rest = t_end - reached
+            if rest <= 1e-9 * (t_end - t):
+                return                       # (an early return at the end of the step: the step is done)
+            t = reached
+            code = self._c_step(c, t, rest, True, self._p_event, self._p_terminate, self._p_early, self._p_last)
+            if code > 1:
+                raise self._step_failed("fmi3DoStep (the rest of the period, after an early return)", code, t)
+            if not self._flag_word.value:
+                return
+        raise PlantModelFailed(f"FMU {self.name}: fmi3DoStep returned early {self.MAX_EARLY_RETURNS} times in one "
+                               f"period, at t = {t:.6f} s (simulated): it does not advance", t)
+
+    def dostep_alone(self, dt: float, spool_commands, external_forces) -> tuple[int, int]:
+        """The benchmark's baselines (exhil/fmu/cost.py): the FMU's own fmi3DoStep, ctypes call included,
+        and its fmi3SetFloat64 + fmi3GetFloat64 calls, each timed alone; ns."""
+        import time
+        self._stage_inputs(spool_commands, external_forces)
+        c = self.fmu.component
+        n_in, n_out = self._n_in, self._n_out
+        clock = time.perf_counter_ns
+        t0 = clock()
+        self._c_set(c, self._in_vr, n_in, self._in_val, n_in)
+        t1 = clock()
+        code = self._c_step(c, self._time, dt, True, self._p_event, self._p_terminate, self._p_early, self._p_last)
+        t2 = clock()
+        self._c_get(c, self._out_vr, n_out, self._out_val, n_out)
+        t3 = clock()
+        if code > 1:
+            raise self._step_failed("fmi3DoStep", code, self._time)
+        if self._flag_word.value:
+            self._flagged(c, self._time, self._time + dt)
+        self._time += dt
+        return t2 - t1, (t1 - t0) + (t3 - t2)
