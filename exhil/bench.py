@@ -267,7 +267,7 @@ def realtime_repetition(rt_cfg, rt_profile, duration: float, work: Path) -> dict
 def plant_step_costs(profile, steps: int = 3000) -> dict:
     """One period of the plant model on the same valve commands (exhil/fmu/cost.py): the built-in model
     of the profile's machine, and, for a profile whose [plant] is an FMU, the FMU's step, its own
-    fmi2DoStep and what the adapter adds."""
+    DoStep (fmi2DoStep or fmi3DoStep) and what the adapter adds."""
     import dataclasses
     from exhil.fmu.cost import replay_commands, step_costs
     from exhil.run import build_cycle
@@ -319,10 +319,11 @@ def main(args) -> int:
     out["plant_step_us"] = plant_step_costs(profile)
     for name, c in out["plant_step_us"].items():
         if name == "fmu":
+            calls = c["calls"]
             print(f"plant step, FMU {profile.plant.name}: p50 {c['step_us']['p50']:.1f} us, p99 {c['step_us']['p99']:.1f} "
-                  f"us; its fmi2DoStep alone p50 {c['dostep_us']['p50']:.1f} us: the adapter adds "
-                  f"{c['overhead_us']:.1f} us ({c['set_get_us']['p50']:.1f} of them the FMU's fmi2SetReal and "
-                  f"fmi2GetReal, {c['adapter_python_us']:.1f} its own Python)", flush=True)
+                  f"us; its {calls['dostep']} alone p50 {c['dostep_us']['p50']:.1f} us: the adapter adds "
+                  f"{c['overhead_us']:.1f} us ({c['set_get_us']['p50']:.1f} of them the FMU's {calls['set']} and "
+                  f"{calls['get']}, {c['adapter_python_us']:.1f} its own Python)", flush=True)
         else:
             print(f"plant step, built-in model of {profile.machine}: p50 {c['step_us']['p50']:.1f} us, "
                   f"p99 {c['step_us']['p99']:.1f} us", flush=True)

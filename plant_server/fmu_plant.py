@@ -37,6 +37,7 @@ import zipfile
 from ctypes import POINTER, byref, c_bool, c_double, c_int, c_size_t, c_uint, c_uint32, c_void_p
 from functools import lru_cache
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 
@@ -93,12 +94,14 @@ def _describe(path: str, mtime_ns: int, size: int, platform: bool):
     with zipfile.ZipFile(path) as zf:
         if "modelDescription.xml" not in zf.namelist():
             raise BadValue(f"FMU {name}: not an FMU (the zip archive has no modelDescription.xml)")
-    try:
-        md = read_model_description(path, validate=False)
+        text = zf.read("modelDescription.xml")
+    try:                                 # the version first: fmpy reads FMI 1.0 otherwise, or fails on it
+        version = ElementTree.fromstring(text).get("fmiVersion")
+        md = read_model_description(path, validate=False) if _steppable_version(version) else None
     except Exception as exc:  # noqa: BLE001 - fmpy raises plain Exceptions on a malformed description
         raise BadValue(f"FMU {name}: its modelDescription.xml cannot be read: {' '.join(str(exc).split())}") from None
-    if md.fmiVersion not in ("2.0",) and not str(md.fmiVersion).startswith("3."):
-        raise BadValue(f"FMU {name}: FMI {md.fmiVersion}; the bench steps FMI 2.0 and 3.0 co-simulation FMUs "
+    if md is None:
+        raise BadValue(f"FMU {name}: FMI {version}; the bench steps FMI 2.0 and 3.0 co-simulation FMUs "
                        f"(docs/fmu.md, what is not supported)")
     if md.coSimulation is None:
         have = [k for k, i in (("model exchange", md.modelExchange),
@@ -112,6 +115,10 @@ def _describe(path: str, mtime_ns: int, size: int, platform: bool):
             have = fmu_platforms(path, md)
             raise BadValue(f"FMU {name}: no binary for this platform ({here}); it has {', '.join(have) or 'none'}")
     return md
+
+
+def _steppable_version(version) -> bool:
+    return version == "2.0" or str(version).startswith("3.")
 
 
 def fmu_platforms(path, md) -> list[str]:

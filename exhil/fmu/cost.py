@@ -1,7 +1,8 @@
-"""What one period of a plant model costs: the adapter's whole `step` against the FMU's own fmi2DoStep
-(its ctypes call included), and the built-in model's step, on the same valve commands.
+"""What one period of a plant model costs: the adapter's whole `step` against the FMU's own DoStep
+(fmi2DoStep or fmi3DoStep, its ctypes call included), and the built-in model's step, on the same valve
+commands.
 
-    costs = step_costs(model, commands, loads, period, start)      # {"step_us", "dostep_us", "overhead_us"}
+    costs = step_costs(make, commands, loads, period, start)   # {"step_us", "dostep_us", "overhead_us", "calls", ...}
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ def step_costs(make, commands: np.ndarray, loads: np.ndarray, period: float, sta
     """make(): a new model. Two instances advance over the same commands, step by step: one through its
     whole `step` (timed), the other (an FMU) with its fmi2DoStep and its fmi2SetReal + fmi2GetReal timed
     alone, so that both see the same machine noise. overhead_us: step less DoStep (medians);
-    adapter_python_us: that less the set and get calls, the adapter's own Python."""
+    adapter_python_us: that less the set and get calls, the adapter's own Python; calls: the FMU's
+    names of them (fmi2DoStep, fmi3SetFloat64, ...)."""
     a = make()
     b = make()
     try:
@@ -54,6 +56,7 @@ def step_costs(make, commands: np.ndarray, loads: np.ndarray, period: float, sta
             out["set_get_us"] = _stats(io_ns)
             out["overhead_us"] = out["step_us"]["p50"] - out["dostep_us"]["p50"]
             out["adapter_python_us"] = out["overhead_us"] - out["set_get_us"]["p50"]
+            out["calls"] = dict(b.calls)
         return out
     finally:
         a.close()
