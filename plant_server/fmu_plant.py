@@ -34,7 +34,7 @@ import os
 import shutil
 import tempfile
 import zipfile
-from ctypes import POINTER, byref, c_bool, c_double, c_int, c_size_t, c_uint, c_uint32, c_void_p
+from ctypes import byref, c_bool, c_double, c_int, c_size_t, c_uint, c_uint32, c_void_p
 from functools import lru_cache
 from pathlib import Path
 from xml.etree import ElementTree
@@ -55,14 +55,15 @@ _LAYOUT = {"positions": 0, "velocities": 3, "joint_angles": 6, "cap_pressures": 
            "payload": 22, "digging_force": 23}
 _N_STATE = 24
 
-_setReal = ctypes.CFUNCTYPE(c_int, c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double))
-_getReal = ctypes.CFUNCTYPE(c_int, c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double))
+# The arrays and flags are passed as addresses (ints, taken once from buffers that live as long as the
+# plant): ctypes converts an int to void* faster than it checks an array or a pointer against POINTER(T)
+_setReal = ctypes.CFUNCTYPE(c_int, c_void_p, c_void_p, c_size_t, c_void_p)
+_getReal = ctypes.CFUNCTYPE(c_int, c_void_p, c_void_p, c_size_t, c_void_p)
 _doStep = ctypes.CFUNCTYPE(c_int, c_void_p, c_double, c_double, c_int)
 # FMI 3.0: the typed calls take the number of values too; fmi3DoStep gives three flags and a time back
-_setFloat64 = ctypes.CFUNCTYPE(c_int, c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double), c_size_t)
-_getFloat64 = ctypes.CFUNCTYPE(c_int, c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double), c_size_t)
-_doStep3 = ctypes.CFUNCTYPE(c_int, c_void_p, c_double, c_double, c_bool, POINTER(c_bool), POINTER(c_bool),
-                            POINTER(c_bool), POINTER(c_double))
+_setFloat64 = ctypes.CFUNCTYPE(c_int, c_void_p, c_void_p, c_size_t, c_void_p, c_size_t)
+_getFloat64 = ctypes.CFUNCTYPE(c_int, c_void_p, c_void_p, c_size_t, c_void_p, c_size_t)
+_doStep3 = ctypes.CFUNCTYPE(c_int, c_void_p, c_double, c_double, c_bool, c_void_p, c_void_p, c_void_p, c_void_p)
 _reset = ctypes.CFUNCTYPE(c_int, c_void_p)
 
 
@@ -325,6 +326,8 @@ class FmuPlant(PlantModel):
         self._out_val = (c_double * n_out)()
         self._out_np = np.ctypeslib.as_array(self._out_val)
         self._n_in, self._n_out = n_in, n_out
+        self._in_vr_at, self._in_val_at = ctypes.addressof(self._in_vr), ctypes.addressof(self._in_val)
+        self._out_vr_at, self._out_val_at = ctypes.addressof(self._out_vr), ctypes.addressof(self._out_val)
         self._dest = np.array([i for _, i, _, _ in m.outputs])
         self._scale = np.array([f for _, _, f, _ in m.outputs])
         self._unit_scale = bool(np.all(self._scale == 1.0))
@@ -554,10 +557,10 @@ class Fmi2Plant(FmuPlant):
         self.fmu.exitInitializationMode()
 
     def _set_floats(self, vr, n: int, values) -> int:
-        return self._c_set(self.fmu.component, vr, n, values)
+        return self._c_set(self.fmu.component, ctypes.addressof(vr), n, ctypes.addressof(values))
 
     def _get_floats(self, vr, n: int, values) -> int:
-        return self._c_get(self.fmu.component, vr, n, values)
+        return self._c_get(self.fmu.component, ctypes.addressof(vr), n, ctypes.addressof(values))
 
     def _terminate(self) -> None:
         self.fmu.fmi2Terminate(self.fmu.component)
@@ -573,7 +576,7 @@ class Fmi2Plant(FmuPlant):
         self._stage_inputs(spool_commands, external_forces)
         c = self.fmu.component
         t = self._time
-        code = self._c_set(c, self._in_vr, self._n_in, self._in_val)
+        code = self._c_set(c, self._in_vr_at, self._n_in, self._in_val_at)
         if code > 1:
             raise self._step_failed("fmi2SetReal", code, t)
         code = self._c_step(c, t, dt, 1)
@@ -581,7 +584,7 @@ class Fmi2Plant(FmuPlant):
             raise self._step_failed("fmi2DoStep", code, t)
         self._steps += 1
         self._time = t = self._t_base + self._steps * dt      # as ExcavatorPlant: no drift from summing dt
-        code = self._c_get(c, self._out_vr, self._n_out, self._out_val)
+        code = self._c_get(c, self._out_vr_at, self._n_out, self._out_val_at)
         if code > 1:
             raise self._step_failed("fmi2GetReal", code, t)
         st = self._outputs(t, None)
@@ -597,11 +600,11 @@ class Fmi2Plant(FmuPlant):
         c = self.fmu.component
         clock = time.perf_counter_ns
         t0 = clock()
-        self._c_set(c, self._in_vr, self._n_in, self._in_val)
+        self._c_set(c, self._in_vr_at, self._n_in, self._in_val_at)
         t1 = clock()
         code = self._c_step(c, self._time, dt, 1)
         t2 = clock()
-        self._c_get(c, self._out_vr, self._n_out, self._out_val)
+        self._c_get(c, self._out_vr_at, self._n_out, self._out_val_at)
         t3 = clock()
         if code > 1:
             raise self._step_failed("fmi2DoStep", code, self._time)
@@ -644,9 +647,9 @@ class Fmi3Plant(FmuPlant):
         self._flags = (c_bool * 4)()
         self._flag_word = c_uint32.from_buffer(self._flags)
         base = ctypes.addressof(self._flags)
-        self._p_event, self._p_terminate, self._p_early = (ctypes.cast(base + k, POINTER(c_bool)) for k in range(3))
+        self._p_event, self._p_terminate, self._p_early = base, base + 1, base + 2
         self._last_time = c_double()
-        self._p_last = ctypes.pointer(self._last_time)
+        self._p_last = ctypes.addressof(self._last_time)
         f = self.fmu
         self._setters = {"Float64": f.setFloat64, "Float32": f.setFloat32, "Int8": f.setInt8, "UInt8": f.setUInt8,
                          "Int16": f.setInt16, "UInt16": f.setUInt16, "Int32": f.setInt32, "UInt32": f.setUInt32,
@@ -674,10 +677,10 @@ class Fmi3Plant(FmuPlant):
         self.fmu.exitInitializationMode()     # eventModeUsed false: straight into Step Mode
 
     def _set_floats(self, vr, n: int, values) -> int:
-        return self._c_set(self.fmu.component, vr, n, values, n)
+        return self._c_set(self.fmu.component, ctypes.addressof(vr), n, ctypes.addressof(values), n)
 
     def _get_floats(self, vr, n: int, values) -> int:
-        return self._c_get(self.fmu.component, vr, n, values, n)
+        return self._c_get(self.fmu.component, ctypes.addressof(vr), n, ctypes.addressof(values), n)
 
     def _terminate(self) -> None:
         self.fmu.fmi3Terminate(self.fmu.component)
@@ -694,7 +697,7 @@ class Fmi3Plant(FmuPlant):
         c = self.fmu.component
         t = self._time
         n = self._n_in
-        code = self._c_set(c, self._in_vr, n, self._in_val, n)
+        code = self._c_set(c, self._in_vr_at, n, self._in_val_at, n)
         if code > 1:
             raise self._step_failed("fmi3SetFloat64", code, t)
         code = self._c_step(c, t, dt, True, self._p_event, self._p_terminate, self._p_early, self._p_last)
@@ -705,7 +708,7 @@ class Fmi3Plant(FmuPlant):
         self._steps += 1
         self._time = t = self._t_base + self._steps * dt      # as ExcavatorPlant: no drift from summing dt
         n = self._n_out
-        code = self._c_get(c, self._out_vr, n, self._out_val, n)
+        code = self._c_get(c, self._out_vr_at, n, self._out_val_at, n)
         if code > 1:
             raise self._step_failed("fmi3GetFloat64", code, t)
         st = self._outputs(t, None)
@@ -760,11 +763,11 @@ class Fmi3Plant(FmuPlant):
         n_in, n_out = self._n_in, self._n_out
         clock = time.perf_counter_ns
         t0 = clock()
-        self._c_set(c, self._in_vr, n_in, self._in_val, n_in)
+        self._c_set(c, self._in_vr_at, n_in, self._in_val_at, n_in)
         t1 = clock()
         code = self._c_step(c, self._time, dt, True, self._p_event, self._p_terminate, self._p_early, self._p_last)
         t2 = clock()
-        self._c_get(c, self._out_vr, n_out, self._out_val, n_out)
+        self._c_get(c, self._out_vr_at, n_out, self._out_val_at, n_out)
         t3 = clock()
         if code > 1:
             raise self._step_failed("fmi3DoStep", code, self._time)

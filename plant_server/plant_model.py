@@ -8,7 +8,7 @@ picks the implementation from the profile is plant_server/plant_factory.py.
 Two implementations:
 - `ExcavatorPlant` (plant_server/model.py): this project's nonlinear excavator, built from the machine
   description (`machine`, with the scenario's [plant] overrides);
-- `FmuPlant` (plant_server/fmu_plant.py): any FMI co-simulation FMU, through fmpy, mapped by the
+- `FmuPlant` (plant_server/fmu_plant.py): an FMI 2.0 or 3.0 co-simulation FMU, through fmpy, mapped by the
   profile's [plant] table (exhil_lib/plant_spec.py); one DoStep per call of `step`.
 
 A model gives a `PlantState` per step. A field it does not compute is NaN ("not given by the model":

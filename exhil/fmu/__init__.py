@@ -1,6 +1,7 @@
 """FMUs on the bench (docs/fmu.md): `exhil fmu info / check / export` (cli.py), the built-in plant
-exported (export.py, excavator_slave.py), the servo test FMU in C (servo.c, servo.py), what a step
-costs (cost.py). The adapter itself is the plant's: plant_server/fmu_plant.py."""
+exported (export.py, excavator_slave.py), the servo test FMU in C (servo_model.h, as FMI 2.0 in servo.c
+and as FMI 3.0 in servo3.c; servo.py builds them), what a step costs (cost.py). The adapter itself is
+the plant's: plant_server/fmu_plant.py."""
 
 from __future__ import annotations
 

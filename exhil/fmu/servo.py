@@ -223,7 +223,7 @@ def main(argv=None) -> int:
     print(f"wrote {out}")
     if a.profile:
         prof = Path(a.profile)
-        prof.write_text(servo_profile(os.path.relpath(out.resolve(), prof.resolve().parent)))
+        prof.write_text(servo_profile(os.path.relpath(out.resolve(), prof.resolve().parent), name=out.stem))
         print(f"wrote {prof}")
     return 0
 
