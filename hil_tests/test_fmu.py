@@ -1,7 +1,8 @@
 """An FMU as the plant (docs/fmu.md): the servo FMU in C (exhil/fmu/servo.c, compiled here with the
 machine's C compiler against fmpy's FMI headers, once per session) closing the loop over the bus, the
 built-in plant exported as an FMU and run back, every bad input of an FMU plant as one line and exit
-2, a failing or crashing FMU during a run, and a campaign over an FMU parameter.
+2, a failing or crashing FMU during a run, and a campaign over an FMU parameter. The FMI 3.0 servo
+(the same model code, exhil/fmu/servo3.c) is test_fmu3.py's.
 
 Costs (this 2-core VM, loaded): the fast tests here take about 40 s together (the FMU builds ~1 s,
 each bad input ~0.1-3 s, the runs that fail after 1 s ~3 s each); the slow ones: the servo over
