@@ -15,22 +15,25 @@ import time
 
 
 def add_parser(sub) -> None:
+    from exhil.cli_args import output_file, profile_arg
+    from exhil_lib.errors import number, positive
     c = sub.add_parser("canopen", help="CANopen machine: scan, bring-up, DBC, emulated devices")
     cs = c.add_subparsers(dest="canopen_command", required=True)
     s = cs.add_parser("scan", help="the profile's nodes on the bus (listens only; --read-identity adds SDO uploads)")
     _common(s)
-    s.add_argument("--duration", type=float, default=1.0)
+    s.add_argument("--duration", type=positive(float, 600.0), default=1.0, help="how long to listen, s")
     s.add_argument("--read-identity", action="store_true",
                    help="read 1000h and 1018h of each node over SDO (uploads only: nothing is written or started)")
     s.set_defaults(func=_scan)
     b = cs.add_parser("bringup", help="bring the devices up, hold them at neutral, shut them down")
     _common(b)
-    b.add_argument("--hold", type=float, default=1.0, help="s at neutral set points (with SYNC) before the shutdown")
-    b.add_argument("--json", help="write the bring-up report here")
+    b.add_argument("--hold", type=number(float, 0.0, 3600.0), default=1.0,
+                   help="s at neutral set points (with SYNC) before the shutdown")
+    b.add_argument("--json", type=output_file, help="write the bring-up report here")
     b.set_defaults(func=_bringup)
     d = cs.add_parser("dbc", help="the DBC of the profile's [canopen] table and EDS files")
-    d.add_argument("--profile", default="canopen")
-    d.add_argument("-o", "--output")
+    d.add_argument("--profile", default="canopen", type=profile_arg)
+    d.add_argument("-o", "--output", type=output_file)
     d.add_argument("--check", action="store_true")
     d.set_defaults(func=lambda a: __import__("dbc.canopen_map", fromlist=["main"]).main(
         ["--profile", a.profile] + (["-o", a.output] if a.output else []) + (["--check"] if a.check else [])))
@@ -38,12 +41,15 @@ def add_parser(sub) -> None:
 
 
 def _common(p) -> None:
-    p.add_argument("--profile", default="canopen")
-    p.add_argument("--bus", help="INTERFACE:CHANNEL (default: the profile's)")
+    from exhil.cli_args import bus_arg, profile_arg
+    p.add_argument("--profile", default="canopen", type=profile_arg)
+    p.add_argument("--bus", type=bus_arg, help="INTERFACE:CHANNEL (default: the profile's)")
 
 
 def _setup(args, listen_only: bool):
+    from exhil.cli_common import refuse_in_process_bus
     profile, cfg = _canopen_profile(args)
+    refuse_in_process_bus(profile, f"canopen {args.canopen_command}")
     from exhil_lib.busio import open_bus
     return profile, cfg, open_bus(profile.bus, listen_only=listen_only)
 
@@ -121,16 +127,34 @@ def inject_arg(text: str):
     kw = {}
     for item in (parts[2].split(",") if len(parts) == 3 and parts[2] else []):
         k, _, v = item.partition("=")
-        kw[k] = v if k == "to" else int(v, 0)
+        try:
+            kw[k] = v if k == "to" else int(v, 0)
+        except ValueError:
+            raise BadValue(f"--inject {text!r}: {k}={v!r} is not an integer") from None
     return parts[0], parts[1], kw
+
+
+def _positions(text: str) -> list[float]:
+    import argparse
+    import math
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: three positions in m, e.g. 0.3,0.4,0.2") from None
+    if len(values) != 3 or not all(math.isfinite(v) and 0.0 <= v <= 10.0 for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: three finite positions within 0 .. 10 m (boom,arm,bucket)")
+    return values
 
 
 def add_device_arguments(d) -> None:
     """The options of `exhil canopen devices`."""
-    d.add_argument("--profile", default="canopen")
-    d.add_argument("--bus", help="INTERFACE:CHANNEL (default: the profile's)")
-    d.add_argument("--duration", type=float, help="stop after this long, s (default: until interrupted)")
-    d.add_argument("--positions", default="0.3,0.4,0.2", help="cylinder positions the sensors report, m")
+    from exhil.cli_args import bus_arg, profile_arg
+    from exhil_lib.errors import positive
+    d.add_argument("--profile", default="canopen", type=profile_arg)
+    d.add_argument("--bus", type=bus_arg, help="INTERFACE:CHANNEL (default: the profile's)")
+    d.add_argument("--duration", type=positive(float, 1e6), help="stop after this long, s (default: until interrupted)")
+    d.add_argument("--positions", default="0.3,0.4,0.2", type=_positions,
+                   help="cylinder positions the sensors report, m (boom,arm,bucket)")
     d.add_argument("--inject", action="append", default=[],
                    help="a fault before starting: NODE:ACTION[:KEY=VALUE,...] (e.g. arm_valve:wrong_identity:product=0x409)")
     d.set_defaults(func=run_devices)
@@ -142,8 +166,10 @@ def run_devices(args) -> int:
     from exhil_lib.busio import open_bus
     from exhil_lib.errors import BadValue
     from plant_server.canopen_devices import CanopenDevices
+    from exhil.cli_common import refuse_in_process_bus
     profile, cfg = _canopen_profile(args)
-    positions = [float(x) for x in args.positions.split(",")]
+    refuse_in_process_bus(profile, "canopen devices")
+    positions = args.positions
     devices = CanopenDevices(cfg)
     for node, action, kw in map(inject_arg, args.inject):
         if node not in devices.devices or not callable(getattr(devices[node], action, None)):

@@ -24,8 +24,11 @@ import sys
 import time
 from pathlib import Path
 
-from exhil.cli_common import _add_controller_args, _add_log_args, _add_node_args, _Parser, _run_config, run_command
-from exhil_lib.errors import BadValue, NotFound, positive
+from exhil.cli_common import (_add_controller_args, _add_log_args, _add_node_args, _Parser, _run_config,
+                              refuse_in_process_bus, run_command)
+from exhil_lib.errors import BadValue, NotFound, number, positive
+from exhil.cli_args import (bus_arg, controller_arg, dbc_arg, frame_log_arg, output_dir, output_file, profile_arg,
+                             scenario_arg)
 from exhil.node_commands import add_node_commands, live_view, print_result
 
 
@@ -35,9 +38,11 @@ def cmd_run(args) -> int:
     if args.sample:                          # a campaign's sample: its scenario, machine and controller
         from exhil.campaign.cli import sample_run_config
         cfg = sample_run_config(args.sample, cfg)
-    check_config(cfg)
-    print(f"exhil run: scenario {cfg.scenario}, controller {cfg.controller}, {cfg.mode}, "
-          f"bus {cfg.bus or 'profile default'}", flush=True)
+    profile = check_config(cfg)
+    print(f"exhil run: scenario {cfg.scenario}, controller {cfg.controller}, {cfg.mode}, profile {profile.name}, "
+          f"bus {profile.bus}" + ("" if cfg.bus else " (the profile's)"), flush=True)
+    from exhil.run import warm_up
+    warm_up(cfg, profile, lambda line: print(line, flush=True))
     from exhil_lib.rt import apply_realtime
     rt = apply_realtime(args.rt_priority, args.cpu, args.mlockall, args.gc_freeze)
     if rt.lines():
@@ -68,6 +73,9 @@ def cmd_run(args) -> int:
     print_result(result)
     if args.json:
         print(f"wrote {args.json}")
+    if args.strict and not result["valid"]:
+        print("exhil run: --strict: the result is not valid: " + "; ".join(result["invalid_because"]), file=sys.stderr)
+        return 1
     return 0
 
 
@@ -77,6 +85,7 @@ def cmd_preflight(args) -> int:
     from exhil.canopen_cli import preflight_lines
     from gateway.preflight import passed, preflight
     profile = load_profile(args.profile).with_bus(args.bus)
+    refuse_in_process_bus(profile, "preflight")
     bus = open_bus(profile.bus, listen_only=True)
     try:
         # a CANopen profile: the per-node scan first (its devices send PDOs only once a master started them)
@@ -95,7 +104,31 @@ def cmd_jog(args) -> int:
     from gateway.jog import JogRequest
     cfg = _run_config(args)
     profile = resolve_profile(cfg)
+    refuse_in_process_bus(profile, "jog")
+    where = f"--bus {profile.bus}" + (f" --profile {args.profile}" if args.profile else "")
     bus = open_node_bus(profile, GATEWAY_READS)
+    state = {"enabled": False, "said": -10.0}
+
+    def view(gw, t):
+        # while the ECU has not enabled the gateway: what it says, every 5 s; a live line while it jogs
+        if gw.jog.started is None and not state["enabled"]:
+            if t - state["said"] >= 5.0:
+                from dbc.codec import choice_table
+                modes = {v: k for k, v in choice_table(gw.contract, "ecu.mode").items()}
+                heard = gw.ecu_mode is not None and gw.ecu_mode in modes
+                print(f"  waiting for AUTO: " + (f"the ECU is in {modes[gw.ecu_mode]}" if heard else
+                                                 "no ECU heard on the bus yet")
+                      + f", {max(0.0, args.wait - t):.0f} s left", flush=True)
+                state["said"] = t
+            return
+        live_view(gw, t)
+
+    def stop():
+        if gw.jog.started is not None and not state["enabled"]:
+            state["enabled"] = True
+            print(f"ECU enabled: jogging {args.joint} at {gw.jog.value:+.3f}", flush=True)
+        return gw.supervisor.fault_code != 0           # a latched fault ends the jog at once
+
     try:
         gw = build_gateway(bus, profile, cfg)
         alive = None
@@ -103,17 +136,39 @@ def cmd_jog(args) -> int:
             alive = _deadman_keyboard(args.deadman)
             print(f"hold Enter (repeatedly) to keep jogging; let go for {args.deadman} s and it stops", flush=True)
         gw.jog = JogRequest(args.joint, args.command, args.duration, limit=args.limit, alive=alive)
+        print(f"jog {args.joint} {gw.jog.value:+.3f} for at most {gw.jog.duration:g} s: waiting up to {args.wait:g} s "
+              f"for the ECU's enable (AUTO). The ECU accepts AUTO only while it hears this gateway: switch it "
+              f"now, from a second terminal (`exhil ecu auto {where}` on a bench, the machine's AUTO switch on "
+              f"a machine)", flush=True)
         clock = RealTimeClock(profile.timing.period)
-        gw.run(clock, until_cycle_done=False, max_time=args.duration + args.wait, every=live_view, every_s=0.25)
+        gw.run(clock, until_cycle_done=False, max_time=args.duration + args.wait, stop=stop, every=view, every_s=0.25)
     except KeyboardInterrupt:
         pass
     finally:
         bus.shutdown()
-    j = gw.jog
-    if j.started is None:
-        print("jog did not run: no ECU enable (AUTO), or a fault: " + gw.supervisor.fault.name)
+    j, sup = gw.jog, gw.supervisor
+    if sup.fault_code:
+        print(f"jog stopped: fault {sup.fault.name} latched: {sup.fault_reason}. The valves are at neutral. Find the cause (`exhil preflight {where}`), "
+              f"then jog again: a new jog starts with no fault; a gateway that keeps running clears a latched "
+              f"fault only on an ECU reset (`exhil ecu reset {where}`)")
         return 1
-    print(f"jog {args.joint} at {j.value:+.3f} stopped: {j.why}")
+    if j.started is None:
+        print(f"jog did not run: no enable from the ECU within {args.wait:g} s (is it in AUTO? `exhil ecu status "
+              f"{where}`; switch it with `exhil ecu auto {where}` while the jog waits)")
+        return 1
+    summary = (f"jog {args.joint} at {j.value:+.3f} stopped: {j.why}; it drove {j.elapsed:.2f} s and the "
+               f"{args.joint} cylinder moved {j.moved * 1000:+.2f} mm ({j.start_position * 1000:.2f} -> "
+               f"{j.position * 1000:.2f} mm)")
+    print(summary)
+    d = profile.valves[args.joint].deadband
+    if d > 0:
+        from gateway.feedforward import ValveOutputStage
+        u = [0.0, 0.0, 0.0]
+        u[j.index] = j.value
+        on_bus = float(ValveOutputStage(profile.valves).apply(u, [0.0, 0.0, 0.0])[j.index])
+        print(f"on the bus the command was {on_bus:+.3f}, not {j.value:+.3f}: the valve stage adds its dead-band "
+              f"compensation, (1 - d) u + d tanh(u / (d / 4)) with d = {d:g} (deadband in [valves.{args.joint}] "
+              f"of profile {profile.name}), so that the spool opens as far as a valve without a dead zone would")
     return 0
 
 
@@ -203,9 +258,31 @@ def cmd_replay(args) -> int:
     return replay_main(args)
 
 
+LOG_LEVELS = ("debug", "info", "warning", "error")
+MAX_BITRATE = 20_000_000        # bit/s: beyond any CAN FD data phase
+MAX_WORKERS = 1024
+
+
+def controller_list(text: str) -> list[str]:
+    """--controllers A,B: registered laws, each once."""
+    from gateway.controllers.base import controller_class
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("no controller named (A,B, e.g. fo-astsmc,pid)")
+    for n in names:
+        try:
+            controller_class(n)
+        except NotFound as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"{text!r} names a controller twice")
+    return names
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="exhil", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--log-level", default="warning", help="debug, info, warning (default), error")
+    p.add_argument("--log-level", default="warning", type=str.lower, choices=LOG_LEVELS,
+                   help="debug, info, warning (default), error")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     r = sub.add_parser("run", help="plant + ECU + gateway for one scenario and controller")
@@ -214,10 +291,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--processes", choices=["auto", "single", "multi"], default="auto",
                    help="single: one process (virtual bus); multi: plant and ECU as child processes "
                         "(auto: multi for any bus but virtual)")
-    r.add_argument("--json", help="write the results as JSON to this file")
+    r.add_argument("--json", type=output_file, help="write the results as JSON to this file")
     r.add_argument("--sample", metavar="CAMPAIGN:K", help="run sample K of a campaign (exhil campaign): its "
                                                          "scenario, machine tolerances and controller")
     _add_log_args(r)
+    r.add_argument("--strict", action="store_true",
+                   help="exit status 1 when the result is not valid: a real-time loop that missed more than 1 %% "
+                        "of its deadlines (the JSON's valid and invalid_because say it either way)")
     from exhil_lib.rt import add_realtime_args
     add_realtime_args(r)
     r.set_defaults(func=cmd_run)
@@ -225,35 +305,36 @@ def build_parser() -> argparse.ArgumentParser:
     add_node_commands(sub)
 
     b = sub.add_parser("busload", help="worst-case bus load of the DBC")
-    b.add_argument("--bitrate", type=positive(int), default=1_000_000)
-    b.add_argument("--dbc", help="a DBC file (default: the profile's)")
-    b.add_argument("--profile")
+    b.add_argument("--bitrate", type=positive(int, MAX_BITRATE), default=1_000_000)
+    b.add_argument("--dbc", type=dbc_arg, help="a DBC file (default: the profile's)")
+    b.add_argument("--profile", type=profile_arg)
     b.set_defaults(func=cmd_busload)
 
     be = sub.add_parser("bench", help="compute time, real-time jitter against the floor, lockstep speed")
-    be.add_argument("--json", help="write the figures as JSON")
-    be.add_argument("--bus", help="bus for the real-time part (default: socketcan:vcan0 if present, "
+    be.add_argument("--json", type=output_file, help="write the figures as JSON")
+    be.add_argument("--bus", type=bus_arg, help="bus for the real-time part (default: socketcan:vcan0 if present, "
                                   "else udp_multicast)")
-    be.add_argument("--duration", type=positive(float), default=22.0, help="real-time run length, s (default: one 22 s cycle)")
-    be.add_argument("--repeat", type=positive(int), default=3,
+    be.add_argument("--duration", type=positive(float, 3600.0), default=22.0, help="real-time run length, s (default: one 22 s cycle)")
+    be.add_argument("--repeat", type=positive(int, 100), default=3,
                     help="repetitions of the lockstep and real-time parts (default 3); the JSON's figures are "
                          "the median repetition's, `repetitions` has each")
-    be.add_argument("--profile")
+    be.add_argument("--profile", type=profile_arg)
     be.set_defaults(func=cmd_bench)
 
     f = sub.add_parser("faults", help="the fault matrix: inject each fault over the bus, time the reaction")
-    f.add_argument("--json", help="write the matrix as JSON (and Markdown next to it)")
-    f.add_argument("--bus", help="one bus for every case (default: a udp_multicast group per case)")
-    f.add_argument("--profile")
+    f.add_argument("--json", type=output_file, help="write the matrix as JSON (and Markdown next to it)")
+    f.add_argument("--bus", type=bus_arg, help="one bus for every case (default: a udp_multicast group per case)")
+    f.add_argument("--profile", type=profile_arg)
     f.add_argument("--only", action="append", help="run only the cases whose name contains this text")
     f.add_argument("--lifecycle", action="store_true",
                    help="the operator and restart sequences instead (exhil/lifecycle.py, docs/operation.md)")
     f.set_defaults(func=cmd_faults)
 
     pf = sub.add_parser("preflight", help="the pre-flight check before AUTO: sensors, valves, ECU on the bus")
-    pf.add_argument("--profile")
-    pf.add_argument("--bus")
-    pf.add_argument("--duration", type=positive(float), default=1.0, help="how long to listen, s")
+    pf.add_argument("--profile", type=profile_arg)
+    pf.add_argument("--bus", type=bus_arg, help="INTERFACE:CHANNEL of a bus the machine's nodes are on (not the "
+                                                "embedded bus, which lives inside one process)")
+    pf.add_argument("--duration", type=positive(float, 600.0), default=1.0, help="how long to listen, s")
     pf.set_defaults(func=cmd_preflight)
 
     from exhil.canopen_cli import add_parser as add_canopen_parser
@@ -264,46 +345,52 @@ def build_parser() -> argparse.ArgumentParser:
     jg.set_defaults(scenario="s1", mode="realtime")
     _add_controller_args(jg)
     jg.add_argument("--joint", required=True, choices=["boom", "arm", "bucket"])
-    jg.add_argument("--command", type=float, required=True, help="spool command, normalised (clamped to --limit)")
-    jg.add_argument("--duration", type=positive(float), default=1.0, help="at most this long, s (never more than 5)")
-    jg.add_argument("--limit", type=positive(float), default=0.2, help="largest |command| a jog may use")
-    jg.add_argument("--deadman", type=positive(float), default=0.3, help="on a terminal: stop when Enter was not pressed for this long, s")
-    jg.add_argument("--wait", type=positive(float), default=5.0, help="how long to wait for the ECU's enable first, s")
+    jg.add_argument("--command", type=number(float, -1.0, 1.0), required=True,
+                    help="spool command, normalised -1..1 (clamped to --limit); the valve stage adds its "
+                         "dead-band compensation to what leaves on the bus")
+    jg.add_argument("--duration", type=positive(float, 5.0), default=1.0, help="at most this long, s (at most 5)")
+    jg.add_argument("--limit", type=positive(float, 1.0), default=0.2, help="largest |command| a jog may use")
+    jg.add_argument("--deadman", type=positive(float, 10.0), default=0.3, help="on a terminal: stop when Enter was not pressed for this long, s")
+    jg.add_argument("--wait", type=positive(float, 3600.0), default=30.0,
+                    help="how long to wait for the ECU's enable (AUTO) first, s (default 30)")
     jg.set_defaults(func=cmd_jog)
 
     tn = sub.add_parser("tune", help="tune a controller's gains on S1 (the same budget for every controller)")
-    tn.add_argument("--controller", required=True)
-    tn.add_argument("--budget", type=positive(int), default=200, help="closed-loop evaluations (default 200)")
-    tn.add_argument("--workers", type=positive(int), default=2, help="parallel runs on an embedded Dask cluster "
+    tn.add_argument("--controller", type=controller_arg, required=True)
+    tn.add_argument("--budget", type=positive(int, 1_000_000), default=200, help="closed-loop evaluations (default 200)")
+    tn.add_argument("--workers", type=positive(int, MAX_WORKERS), default=2, help="parallel runs on an embedded Dask cluster "
                                                                     "(default 2; also sets the CMA-ES population's rounding)")
     tn.add_argument("--scheduler", metavar="tcp://HOST:8786", help="send the runs to this Dask scheduler")
-    tn.add_argument("--seed", type=int, default=1)
-    tn.add_argument("--scenario", default="s1")
-    tn.add_argument("--horizon", type=positive(float), help="tune on the first HORIZON s only (quick looks)")
-    tn.add_argument("--profile", help="tune on this profile's machine (default bench: the paper's); "
+    tn.add_argument("--seed", type=number(int, 0, 2**32 - 1), default=1)
+    tn.add_argument("--scenario", type=scenario_arg, default="s1")
+    tn.add_argument("--horizon", type=positive(float, 3600.0), help="tune on the first HORIZON s only (quick looks)")
+    tn.add_argument("--profile", type=profile_arg, help="tune on this profile's machine (default bench: the paper's); "
                                       "a profile's gains/<folder>/ is what run and compare read on it")
     tn.add_argument("--feedforward", choices=["velocity", "none"], default="velocity",
                     help="tune with the shared feedforward (default) or without (gains/no-feedforward/ "
                          "is what run and compare read with --feedforward none)")
-    tn.add_argument("--output", help="gain file to write (default ./<controller>-tuned.toml; "
+    tn.add_argument("--output", type=output_file, help="gain file to write (default ./<controller>-tuned.toml; "
                                      "gains/<controller>.toml is what run and compare read)")
     tn.set_defaults(func=cmd_tune)
 
     cp = sub.add_parser("compare", help="the paper's comparison over the CAN path: every controller on S1 and S2")
-    cp.add_argument("--json", help="write the results as JSON (and Markdown next to it)")
-    cp.add_argument("--plots", metavar="DIR", help="write the paper's figures 6-11 as PNG")
+    cp.add_argument("--json", type=output_file, help="write the results as JSON (and Markdown next to it)")
+    cp.add_argument("--plots", metavar="DIR", type=output_dir, help="write the paper's figures 6-11 as PNG")
     cp.add_argument("--alpha-sweep", action="store_true", help="also Table 3: FO-ASTSMC at alpha 0.1-0.95")
-    cp.add_argument("--horizon", type=positive(float), help="only the first HORIZON s of the cycle (quick checks)")
-    cp.add_argument("--workers", type=positive(int), help="parallel runs (default: 2)")
-    cp.add_argument("--profile")
+    cp.add_argument("--horizon", type=positive(float, 3600.0),
+                    help="only the first HORIZON s of the cycle (quick checks: no verdict, figures not the paper's)")
+    cp.add_argument("--workers", type=positive(int, MAX_WORKERS), help="parallel runs (default: 2)")
+    cp.add_argument("--controllers", metavar="A,B", type=controller_list,
+                    help="the laws to compare, by name (default: every registered law)")
+    cp.add_argument("--profile", type=profile_arg)
     cp.add_argument("--feedforward", choices=["velocity", "none"], default="velocity",
                     help="with the shared feedforward (default), or without it: every law on its gains "
                          "tuned without it (gains/no-feedforward/)")
     cp.set_defaults(func=cmd_compare)
 
     rp = sub.add_parser("replay", help="feed a recorded gateway log back through the gateway, offline")
-    rp.add_argument("log", help="a log written with --log (.log, .asc or .blf; its FILE.json next to it)")
-    rp.add_argument("--json", help="write the comparison as JSON")
+    rp.add_argument("log", type=frame_log_arg, help="a log written with --log (.log, .asc or .blf; its FILE.json next to it)")
+    rp.add_argument("--json", type=output_file, help="write the comparison as JSON")
     rp.set_defaults(func=cmd_replay)
 
     from exhil.telemetry.cli import add_commands

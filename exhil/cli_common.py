@@ -44,7 +44,33 @@ def _timing_overrides(items: list[str] | None) -> dict:
         if out[key] < 0 or (out[key] == 0 and key not in _MAY_BE_ZERO):
             raise BadValue(f"--timing {key}={value}: must be positive"
                            + (" or zero" if key in _MAY_BE_ZERO else ""))
+        lo, hi = _TIMING_BOUNDS.get(key, (None, None))
+        if (lo is not None and out[key] < lo) or (hi is not None and out[key] > hi):
+            raise BadValue(f"--timing {key}={value}: must be within {lo:g} .. {hi:g}")
     return out
+
+
+def _timing_bounds() -> dict:
+    from exhil_lib.profile import MAX_PERIOD, MAX_TIMEOUT, MIN_PERIOD
+    return {"period": (MIN_PERIOD, MAX_PERIOD), "sensor_timeout": (0, MAX_TIMEOUT), "valve_timeout": (0, MAX_TIMEOUT),
+            "heartbeat_timeout": (0, MAX_TIMEOUT), "max_counter_delta": (1, 15), "overrun_streak": (1, 10**9),
+            "wake_early": (0, MAX_PERIOD), "plant_lead": (0, MAX_PERIOD)}
+
+
+_TIMING_BOUNDS = _timing_bounds()
+
+
+def timing_item(text: str) -> str:
+    """--timing KEY=VALUE, checked alone while the command line is parsed (a value against the others and
+    the profile's, e.g. a timeout shorter than the period, when the profile is known)."""
+    try:
+        _timing_overrides([text])
+    except BadValue as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+timing_item.kind = "timing"
 
 
 def _gain_overrides(items: list[str] | None) -> dict:
@@ -69,29 +95,36 @@ def _number(text: str, kind, what: str):
 
 
 def _add_node_args(p: argparse.ArgumentParser, *, scenario: bool = True) -> None:
-    p.add_argument("--profile", help="hardware profile: a name in profiles/ or a TOML path (default: bench)")
-    p.add_argument("--bus", help="INTERFACE:CHANNEL, e.g. socketcan:vcan0, udp_multicast:239.74.163.2 "
-                                 "(default: the profile's bus; bench: python-can virtual, one process)")
+    from exhil.cli_args import bus_arg, profile_arg, scenario_arg
+    p.add_argument("--profile", type=profile_arg,
+                   help="hardware profile: a name in profiles/ or a TOML path (default: bench)")
+    p.add_argument("--bus", type=bus_arg, help="INTERFACE:CHANNEL, e.g. socketcan:vcan0, udp_multicast:239.74.163.2 "
+                                 "(default: the profile's bus; bench: embedded:exhil, this project's in-process "
+                                 "bus, one process)")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep: simulated time advanced by the plant's tick (deterministic); "
                         "realtime: the wall clock (default: lockstep)")
-    p.add_argument("--timing", action="append", metavar="KEY=VALUE",
+    p.add_argument("--timing", action="append", metavar="KEY=VALUE", type=timing_item,
                    help="override a [timing] value of the profile, e.g. sensor_timeout=0.01")
     if scenario:
-        p.add_argument("--scenario", default="s1", help="scenario name in scenarios/ or a TOML path (default: s1)")
+        p.add_argument("--scenario", default="s1", type=scenario_arg,
+                       help="scenario name in scenarios/ or a TOML path (default: s1)")
     from exhil.telemetry.cli import add_node_arguments
     add_node_arguments(p)
 
 
 def _add_log_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--log", action="append", metavar="FILE",
+    from exhil.cli_args import output_file
+    p.add_argument("--log", action="append", metavar="FILE", type=output_file,
                    help="log every frame the gateway handles and sends: .log (candump -L), .asc or .blf, "
                         "read by can-utils, cantools and Vector tools; `exhil replay FILE` replays it")
 
 
 def _add_controller_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--controller", default="fo-astsmc", help="control law by name (default: fo-astsmc)")
-    p.add_argument("--gains", help="gain file name in gains/ or a TOML path (default: gains/<controller>.toml)")
+    from exhil.cli_args import controller_arg, gains_arg
+    p.add_argument("--controller", default="fo-astsmc", type=controller_arg, help="control law by name (default: fo-astsmc)")
+    p.add_argument("--gains", type=gains_arg,
+                   help="gain file name in gains/ or a TOML path (default: gains/<controller>.toml)")
     p.add_argument("--gain", action="append", metavar="[JOINT.]NAME=VALUE", help="override one gain")
     p.add_argument("--feedforward", choices=["velocity", "none"], default="velocity",
                    help="shared reference-velocity feedforward, the same for every controller (default: velocity)")
@@ -109,6 +142,17 @@ def _run_config(args):
                                    "dry-run" if getattr(args, "dry_run", False) else "normal"))
 
 
+
+
+def refuse_in_process_bus(profile, command: str) -> None:
+    """A node command, a request or a check in a process of its own needs a bus that crosses processes:
+    the embedded (or virtual) bus lives inside one process (exhil run's), where nothing else is."""
+    from exhil_lib.busio import IN_PROCESS
+    if profile.bus.interface in IN_PROCESS:
+        raise BadValue(f"the {profile.bus} bus lives inside one process (exhil run's): `exhil {command}` in a "
+                       f"process of its own would be alone on it; give the bus the other nodes are on, e.g. "
+                       f"--bus udp_multicast:239.74.163.2 (no root) or socketcan:vcan0 "
+                       f"(docs/bench-in-three-terminals.md)")
 
 
 def _stop_flag():

@@ -170,12 +170,58 @@ def _plain(o):
     raise TypeError(type(o).__name__)
 
 
+# what python-can's LogReader reads, by suffix
+READABLE_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc")
+SIDECAR_KEYS = ("profile", "timing", "scenario", "controller", "gains", "feedforward")
+
+
+def read_sidecar(path, *, for_replay: bool = False) -> dict:
+    """A log's FILE.json (what the replay needs: the gateway's settings); {} if there is none.
+    for_replay: it must hold the gateway's settings (a log written by `exhil run --log`)."""
+    meta_path = Path(str(path) + ".json")
+    if not meta_path.exists():
+        return {}
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise BadValue(f"{meta_path}: not the log's sidecar (JSON): {exc}") from None
+    if not isinstance(meta, dict):
+        raise BadValue(f"{meta_path}: not the log's sidecar (a JSON object)")
+    missing = [k for k in SIDECAR_KEYS if k not in meta] if for_replay else []
+    if missing:
+        raise BadValue(f"{meta_path}: not a frame log's sidecar: no {', '.join(missing)}")
+    return meta
+
+
+def _frames(path: Path, limit: int | None = None) -> list[can.Message]:
+    if path.suffix.lower() not in READABLE_SUFFIXES:
+        raise BadValue(f"{path}: python-can reads logs ending in {', '.join(READABLE_SUFFIXES)}")
+    out = []
+    try:
+        with can.LogReader(str(path)) as reader:
+            for msg in reader:
+                out.append(msg)
+                if limit is not None and len(out) >= limit:
+                    break
+    except Exception as exc:  # noqa: BLE001 - whatever python-can's reader says of a file not of its format
+        raise BadValue(f"{path}: not a {path.suffix} log python-can can read: "
+                       f"{' '.join(str(exc).split())[:200] or type(exc).__name__}") from None
+    return out
+
+
+def check_log_file(path) -> None:
+    """A log `exhil replay` can use: python-can reads its first frames, and its sidecar is there."""
+    path = Path(path)
+    if not read_sidecar(path, for_replay=True):
+        raise NotFound(f"{path}.json (the log's sidecar) is missing: replay needs the gateway's settings")
+    if not _frames(path, limit=16):
+        raise BadValue(f"{path}: no frame in it")
+
+
 def read_log(path) -> tuple[list[can.Message], dict]:
     """The frames of a log (any format python-can reads) and its sidecar metadata."""
     path = Path(path)
     if not path.is_file():
         raise NotFound(f"no log file {str(path)!r}")
-    meta_path = Path(str(path) + ".json")
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    frames = list(can.LogReader(str(path)))
-    return frames, meta
+    meta = read_sidecar(path)
+    return _frames(path), meta

@@ -12,8 +12,9 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from exhil.cli_common import (_add_controller_args, _add_log_args, _add_node_args, _number, _Parser, _run_config,
-                              _stop_flag, _timing_overrides, run_command)
+                              _stop_flag, _timing_overrides, refuse_in_process_bus, run_command)
 from exhil_lib.errors import positive
+from exhil.cli_args import output_file
 
 
 def cmd_gateway(args) -> int:
@@ -22,6 +23,7 @@ def cmd_gateway(args) -> int:
                            open_node_bus, resolve_profile, result_dict, write_json)
     cfg = _run_config(args)
     profile = resolve_profile(cfg)
+    refuse_in_process_bus(profile, "gateway")
     listen_only = cfg.gateway_mode == "listen-only"
     bus = open_bus(profile.bus, listen_only=listen_only) if listen_only else open_node_bus(profile, GATEWAY_READS)
     if args.preflight:
@@ -70,6 +72,9 @@ def cmd_gateway(args) -> int:
         print(f"gateway stopped{' by Ctrl-C' if interrupted else ''}: no result: {result['why']}")
         return 130 if interrupted else (1 if gw.cycle_aborted or gw.supervisor.fault_code else 0)
     print_result(result)
+    if args.strict and not result["valid"]:
+        print("gateway: --strict: the result is not valid: " + "; ".join(result["invalid_because"]))
+        return 1
     return 0
 
 
@@ -91,14 +96,25 @@ def print_result(result: dict) -> None:
     print(format_table(result, f"{result['scenario'].upper()} with {result['controller']} over "
                                f"{result['bus']['interface']}:{result['bus']['channel']} ({result['mode']}, "
                                f"{result['processes']} process{'es' if result['processes'] == 'multi' else ''})"))
+    if not result.get("valid", True):
+        print("NOT VALID: " + "; ".join(result["invalid_because"]) + ". These figures measure this computer's "
+              "stalls as much as the controller: see `exhil bench` for its floor, or run --mode lockstep")
     print()
     c = loop["compute_us"]
-    line = (f"loop: {loop['ticks']} ticks, compute p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, "
-            f"overruns {loop['overruns']}, frames in {loop['frames_in']} / out {loop['frames_out']}")
-    print(line)
+    frames = f"frames in {loop['frames_in']} / out {loop['frames_out']}"
+    if result["mode"] == "lockstep":
+        # simulated time: a tick waits for the plant, not for a deadline; nothing here can overrun
+        print(f"loop: {loop['ticks']} ticks in simulated time (lockstep: no deadline, so no overrun; the compute "
+              f"times are this computer's, not real-time figures): compute p50 {c['p50']:.1f} us, "
+              f"p99 {c['p99']:.1f} us, {frames}")
+    else:
+        print(f"loop: {loop['ticks']} ticks on the wall clock, compute p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, "
+              f"overruns {loop['overruns']} ({100 * loop['overruns'] / max(loop['ticks'], 1):.2f} % of the ticks), "
+              f"skipped deadlines {loop['skipped_deadlines']}, {frames}")
     if "jitter_us" in loop:
         j = loop["jitter_us"]
-        print(f"period jitter |T - 1 ms|: p50 {j['p50']:.0f} us, p99 {j['p99']:.0f} us, p99.9 {j['p999']:.0f} us")
+        print(f"period jitter |T - {loop['period_s'] * 1000:g} ms|: p50 {j['p50']:.0f} us, p99 {j['p99']:.0f} us, "
+              f"p99.9 {j['p999']:.0f} us")
     faults = loop.get("faults", {})
     if faults.get("latched", "NONE") != "NONE":
         print(f"fault latched: {faults['latched']}: {faults['reason']}")
@@ -129,6 +145,7 @@ def _node_process(profile, reads, args):
 def cmd_plant(args) -> int:
     from exhil.run import PLANT_READS, build_plant, make_clock, resolve_profile, serve_devices_for_bring_up
     profile = resolve_profile(_run_config(args))
+    refuse_in_process_bus(profile, "plant")
     plant = None
     try:
         with _node_process(profile, PLANT_READS, args) as (bus, tel, stop):
@@ -150,6 +167,7 @@ def cmd_plant(args) -> int:
 def cmd_ecu(args) -> int:
     from exhil_lib.profile import load_profile
     profile = load_profile(args.profile).with_bus(args.bus)
+    refuse_in_process_bus(profile, f"ecu {args.action}")
     if args.action == "run":
         from exhil.run import ECU_READS, build_ecu, make_clock
         import dataclasses
@@ -180,37 +198,43 @@ def cmd_ecu(args) -> int:
         return 0 if ok.accepted else 1
 
 
+MAX_TIME = 1e6         # s of a node's run (11 days): beyond, a typo
+
+
 def add_node_commands(sub) -> None:
     """The gateway, plant and ecu sub-commands, on an argparse sub-parsers object."""
     g = sub.add_parser("gateway", help="the controller node alone, on a shared bus")
     _add_node_args(g)
     _add_controller_args(g)
-    g.add_argument("--json", help="write the results as JSON")
+    g.add_argument("--json", type=output_file, help="write the results as JSON")
     _add_log_args(g)
     g.add_argument("--forever", action="store_true", help="keep running after the dig cycle")
-    g.add_argument("--max-time", type=positive(float), help="stop after this much time, s")
-    g.add_argument("--report", help="on exit, write the supervisor's history and the loop figures as JSON")
+    g.add_argument("--max-time", type=positive(float, MAX_TIME), help="stop after this much time, s")
+    g.add_argument("--report", type=output_file, help="on exit, write the supervisor's history and the loop figures as JSON")
     g.add_argument("--listen-only", action="store_true", help="bring-up: decode and show the sensors, never transmit")
     g.add_argument("--dry-run", action="store_true", help="bring-up: compute the commands (as if enabled, through "
                                                          "the dig cycle) and publish them as telemetry; transmit nothing")
     g.add_argument("--preflight", action="store_true", help="run the pre-flight check first; do not start if it fails")
     g.add_argument("--verbose", action="store_true", help="a live line every second")
+    g.add_argument("--strict", action="store_true",
+                   help="exit status 1 when the result is not valid (a real-time loop that missed more than 1 %% of "
+                        "its deadlines)")
     from exhil_lib.rt import add_realtime_args
     add_realtime_args(g)
-    g.add_argument("--stall-timeout", type=positive(float), default=30.0, help="lockstep: give up after this many s")
+    g.add_argument("--stall-timeout", type=positive(float, 3600.0), default=30.0, help="lockstep: give up after this many s")
     g.set_defaults(func=cmd_gateway)
 
     pl = sub.add_parser("plant", help="the simulated excavator alone, on a shared bus")
     _add_node_args(pl)
-    pl.add_argument("--max-time", type=positive(float), help="stop after this much (simulated) time, s")
+    pl.add_argument("--max-time", type=positive(float, MAX_TIME), help="stop after this much (simulated) time, s")
     pl.add_argument("--fault", action="append", metavar="SPEC",
                     help="inject a sensor-side fault, e.g. frozen:arm@5.0 or loss:boom@3+0.5,p=0.3 "
                          "(plant_server/faults.py lists them)")
-    pl.add_argument("--report", help="on exit, write what the plant saw (valve states, faults, trace) as JSON")
+    pl.add_argument("--report", type=output_file, help="on exit, write what the plant saw (valve states, faults, trace) as JSON")
     pl.add_argument("--await-start", action="store_true",
                     help="lockstep: tick 0 waits for the ECU's cycle start (an ECU run with --autostart), so "
                          "that the gateway sees it on the same tick in every layout")
-    pl.add_argument("--stall-timeout", type=positive(float), default=60.0, help="lockstep: give up after this many s")
+    pl.add_argument("--stall-timeout", type=positive(float, 3600.0), default=60.0, help="lockstep: give up after this many s")
     pl.set_defaults(func=cmd_plant)
 
     e = sub.add_parser("ecu", help="the simulated machine ECU, or a request to it")
@@ -219,17 +243,18 @@ def add_node_commands(sub) -> None:
                    help="run: the ECU node; status: print the ECU's status; others: send that request")
     _add_node_args(e, scenario=False)
     e.add_argument("--autostart", action="store_true", help="run: go to AUTO and start a dig cycle once the gateway is seen")
-    e.add_argument("--timeout", type=positive(float), default=1.0, help="requests: how long to wait for the ECU's answer, s")
+    e.add_argument("--timeout", type=positive(float, 3600.0), default=1.0, help="requests: how long to wait for the ECU's answer, s")
     e.add_argument("--mute", metavar="START+DURATION", help="run: fault injection, the heartbeat goes silent "
                                                             "over this window of the ECU's time, s")
-    e.add_argument("--stall-timeout", type=positive(float), default=60.0, help="lockstep: give up after this many s")
+    e.add_argument("--stall-timeout", type=positive(float, 3600.0), default=60.0, help="lockstep: give up after this many s")
     e.set_defaults(func=cmd_ecu)
 
 
 def main(argv: list[str] | None = None) -> int:
     """`gateway ...`, `plant ...` or `ecu ...`, as `exhil` takes them."""
     p = _Parser(prog="exhil", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--log-level", default="warning", help="debug, info, warning (default), error")
+    p.add_argument("--log-level", default="warning", type=str.lower, choices=("debug", "info", "warning", "error"),
+                   help="debug, info, warning (default), error")
     add_node_commands(p.add_subparsers(dest="command", required=True, parser_class=_Parser))
     return run_command(p.parse_args(list(sys.argv[1:] if argv is None else argv)))
 

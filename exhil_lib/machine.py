@@ -433,7 +433,13 @@ def _read_layers(path: Path, seen: tuple = ()) -> dict:
 def load_machine(name_or_path: str | Path | None = None) -> Machine:
     path = _machine_file(name_or_path or "mini_excavator")
     if path not in _CACHE:
-        _CACHE[path] = _parse(_read_layers(path), str(path))
+        try:
+            _CACHE[path] = _parse(_read_layers(path), str(path))
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+            if isinstance(exc, BadValue):
+                raise
+            what = f"no {exc.args[0]!r}" if isinstance(exc, KeyError) else str(exc)
+            raise BadValue(f"machine file {path.name}: not a usable machine description: {what}") from None
     return _CACHE[path]
 
 

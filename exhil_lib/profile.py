@@ -69,9 +69,55 @@ class Timing:
                                      # positions are in and its CPU free when the gateway ticks; 0: each node
                                      # keeps the phase it started with (a real machine's sensors do)
 
+    def __post_init__(self):
+        problems = timing_problems(self)
+        if problems:
+            raise BadValue("; ".join(problems))
+
     def overrides(self) -> dict:
         """Every field, as `exhil ... --timing KEY=VALUE` takes them (a child process gets the same)."""
         return dataclasses.asdict(self)
+
+
+# the shortest period the gateway may be given: 10 kHz. This DBC's frames need 46 % of a 1 Mbit/s bus at
+# 1 kHz (exhil busload); below 0.1 ms nothing could carry them, and the loop's arrays (a whole cycle of
+# ticks) would no longer fit in memory
+MIN_PERIOD = 1e-4
+MAX_PERIOD = 1.0
+MAX_TIMEOUT = 60.0
+
+
+def timing_problems(t: "Timing") -> list[str]:
+    """What is wrong with a [timing] table, each in a few words (empty: nothing). A timeout shorter than
+    the period could never be met: a sensor sends, and the gateway checks, once a period."""
+    import math
+    out = []
+    numbers = {"period": t.period, "sensor_timeout": t.sensor_timeout, "valve_timeout": t.valve_timeout,
+               "heartbeat_timeout": t.heartbeat_timeout, "wake_early": t.wake_early, "plant_lead": t.plant_lead}
+    for name, v in numbers.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            out.append(f"{name} = {v!r} is not a finite number of seconds")
+    for name, v, lo, hi in (("max_counter_delta", t.max_counter_delta, 1, 15),
+                            ("overrun_streak", t.overrun_streak, 1, 10**9)):
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            out.append(f"{name} = {v!r} must be a whole number from {lo} to {hi}"
+                       + (" (the E2E counter has 4 bits)" if name == "max_counter_delta" else ""))
+    if out:
+        return out
+    if not MIN_PERIOD <= t.period <= MAX_PERIOD:
+        out.append(f"period = {t.period:g} s must be within {MIN_PERIOD:g} .. {MAX_PERIOD:g} s")
+        return out
+    for name in ("sensor_timeout", "valve_timeout", "heartbeat_timeout"):
+        v = numbers[name]
+        if v < t.period:
+            out.append(f"{name} = {v:g} s is shorter than the period ({t.period:g} s): it could never be met")
+        elif v > MAX_TIMEOUT:
+            out.append(f"{name} = {v:g} s is longer than {MAX_TIMEOUT:g} s: it would never trip")
+    for name in ("wake_early", "plant_lead"):
+        v = numbers[name]
+        if not 0.0 <= v < t.period:
+            out.append(f"{name} = {v:g} s must be at least 0 and shorter than the period ({t.period:g} s)")
+    return out
 
 
 MACHINE_TIMING = Timing()            # a real machine's timeouts: what `exhil faults` judges at
@@ -85,6 +131,12 @@ class Calibration:
     scale: float = 1.0
     sign: int = 1
 
+    def __post_init__(self):
+        _check_sign(self.sign, "calibration")
+        _check_finite(self, ("offset", "scale"), "calibration")
+        if self.scale == 0:
+            raise BadValue("calibration: scale = 0 turns every position into 0")
+
     def to_position(self, raw: float) -> float:
         return self.sign * self.scale * (raw - self.offset)
 
@@ -97,6 +149,43 @@ class ValveOutput:
     deadband: float = 0.0     # the valve's dead zone as a share of the command range, compensated
     limit: float = 1.0        # |command| never exceeds this
     sign: int = 1
+
+    def __post_init__(self):
+        _check_sign(self.sign, "valves")
+        _check_finite(self, ("deadband", "limit"), "valves")
+        if not 0.0 <= self.deadband < 0.5:
+            raise BadValue(f"valves: deadband = {self.deadband:g} must be within 0 .. 0.5 (a share of the command range)")
+        if not 0.0 < self.limit <= 1.0:
+            raise BadValue(f"valves: limit = {self.limit:g} must be within 0 .. 1 (the command is normalised)")
+
+
+def _check_sign(sign, where: str) -> None:
+    if isinstance(sign, bool) or sign not in (1, -1):
+        raise BadValue(f"{where}: sign = {sign!r} must be 1 or -1")
+
+
+def _check_finite(obj, names, where: str) -> None:
+    import math
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise BadValue(f"{where}: {name} = {v!r} is not a finite number")
+
+
+def _table(cls, d, where: str):
+    """A dataclass from a profile's table: an unknown key or a wrong value is said with where it is."""
+    if not isinstance(d, dict):
+        raise BadValue(f"{where} must be a table, not {d!r}")
+    known = [f.name for f in dataclasses.fields(cls)]
+    for k in d:
+        if k not in known:
+            raise BadValue(f"{where}: unknown key {k!r} (one of {', '.join(known)})")
+    try:
+        return cls(**d)
+    except BadValue as exc:
+        msg = str(exc)
+        msg = msg.split(": ", 1)[1] if msg.startswith(("calibration: ", "valves: ")) else msg
+        raise BadValue(f"{where}: {msg}") from None
 
 
 @dataclass(frozen=True)
@@ -149,6 +238,23 @@ def _merge(base: dict, over: dict) -> dict:
 def load_profile(name_or_path: str | Path | None = None) -> Profile:
     path = find_resource("profile", name_or_path or "bench", "exhil_lib.profiles").resolve()
     d = _read_profile(path)
+    try:
+        return _parse_profile(d, path)
+    except BadValue as exc:
+        raise BadValue(f"profile {path.name}: {exc}") from None
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        # what a file that is not a profile (or half of one) gives
+        what = f"no {exc.args[0]!r} (a profile has [bus], [dbc] file, [signals], ...)" if isinstance(exc, KeyError) \
+            else str(exc)
+        raise BadValue(f"profile {path.name}: not a usable profile: {what}") from None
+
+
+def _parse_profile(d: dict, path: Path) -> Profile:
+    for table in ("bus", "dbc", "timing", "e2e", "signals", "calibration", "valves", "supervision"):
+        if table in d and not isinstance(d[table], dict):
+            raise BadValue(f"[{table}] must be a table")
+    if "dbc" not in d or not isinstance(d["dbc"].get("file"), str):
+        raise BadValue("no [dbc] file = \"...\" (a profile names its DBC; see profiles/bench.toml)")
     dbc_file = Path(d["dbc"]["file"])
     if not dbc_file.is_absolute():
         local = path.parent / dbc_file
@@ -161,13 +267,16 @@ def load_profile(name_or_path: str | Path | None = None) -> Profile:
     spec = BusSpec(interface=bus.get("interface", "virtual"), channel=str(bus.get("channel", "exhil")),
                    bitrate=int(bus.get("bitrate", 1_000_000)), fd=bool(bus.get("fd", False)),
                    options={k: v for k, v in bus.items() if k not in known_bus})
-    cal = {j: Calibration(**d.get("calibration", {}).get(j, {})) for j in JOINTS}
-    valves = {j: ValveOutput(**d.get("valves", {}).get(j, {})) for j in JOINTS}
+    cal = {j: _table(Calibration, d.get("calibration", {}).get(j, {}), f"[calibration.{j}]") for j in JOINTS}
+    valves = {j: _table(ValveOutput, d.get("valves", {}).get(j, {}), f"[valves.{j}]") for j in JOINTS}
+    timing = _table(Timing, d.get("timing", {}), "[timing]")
+    if not isinstance(spec.bitrate, int) or spec.bitrate <= 0:
+        raise BadValue(f"[bus] bitrate = {spec.bitrate!r} must be a positive number of bit/s")
     known = {"name", "description", "machine", "gains", "supervision", "bus", "dbc", "timing", "e2e", "signals", "calibration", "valves"}
     return Profile(
         name=d.get("name", path.stem), description=d.get("description", ""),
         machine=d.get("machine", "mini_excavator"), bus=spec, dbc_path=dbc_file,
-        timing=Timing(**d.get("timing", {})), e2e=d.get("e2e", {}), signals=d.get("signals", {}),
+        timing=timing, e2e=d.get("e2e", {}), signals=d.get("signals", {}),
         calibration=cal, valves=valves, source=path,
         extra={k: v for k, v in d.items() if k not in known}, gains=d.get("gains"),
         supervision=dict(d.get("supervision", {})),

@@ -61,3 +61,7 @@ def read_toml(path: str | Path) -> dict:
         raise BadValue(f"{path}: malformed TOML: {exc}") from None
     except FileNotFoundError:
         raise NotFound(f"no file {str(path)!r}") from None
+    except UnicodeDecodeError:
+        raise BadValue(f"{path}: not a TOML file (not text)") from None
+    except OSError as exc:                       # a directory, a file this user may not read
+        raise BadValue(f"{path}: cannot read it: {exc.strerror or exc}") from None

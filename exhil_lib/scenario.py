@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from exhil_lib.errors import BadValue
 from exhil_lib.machine import JOINTS
 from exhil_lib.resources import find_resource, read_toml
 
@@ -42,7 +43,7 @@ def load_scenario(name_or_path: str | Path, _seen: tuple = ()) -> dict:
     """Read a scenario, resolve its `base` chain, check its loads."""
     path = find_resource("scenario", name_or_path, "exhil_lib.scenarios").resolve()
     if path in _seen:
-        raise ValueError(f"scenario base cycle: {' -> '.join(map(str, _seen + (path,)))}")
+        raise BadValue(f"scenario base cycle: {' -> '.join(map(str, _seen + (path,)))}")
     own = read_toml(path)
     base_name = own.get("base")
     if base_name:
@@ -54,21 +55,73 @@ def load_scenario(name_or_path: str | Path, _seen: tuple = ()) -> dict:
         d = own
     d.setdefault("loads", [])
     d["source"] = str(path)
+    _check_cycle(d, path)
+    if not isinstance(d["loads"], list):
+        raise BadValue(f"{path}: loads must be an array of tables ([[loads]])")
     for entry in d["loads"]:
         _check_load(entry, path)
+    if "plant" in d and not isinstance(d["plant"], dict):
+        raise BadValue(f"{path}: [plant] must be a table")
     return d
 
 
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _check_pose(pose, where: str, path) -> None:
+    if not isinstance(pose, dict):
+        raise BadValue(f"{path}: {where} must be a table with t and joints_deg")
+    angles = pose.get("joints_deg")
+    if not (isinstance(angles, list) and len(angles) == 3 and all(_finite(a) for a in angles)):
+        raise BadValue(f"{path}: {where}: joints_deg must be three finite angles (boom, arm, bucket), "
+                       f"got {angles!r}")
+    if "t" in pose and not _finite(pose["t"]):
+        raise BadValue(f"{path}: {where}: t = {pose['t']!r} is not a finite time")
+
+
+def _check_cycle(d: dict, path) -> None:
+    """The dig cycle's shape (a file that is not a scenario, or half of one, is said here, not in the
+    plant's first tick): a start pose, phases of waypoints at increasing times."""
+    if "start" not in d or "phases" not in d:
+        raise BadValue(f"{path}: not a scenario: it needs [start] and [[phases]] (see scenarios/s1.toml)")
+    _check_pose(d["start"], "[start]", path)
+    if not isinstance(d["phases"], list) or not d["phases"]:
+        raise BadValue(f"{path}: [[phases]] must be a non-empty array of tables")
+    last = float(d["start"].get("t", 0.0))
+    for k, ph in enumerate(d["phases"]):
+        if not isinstance(ph, dict) or not isinstance(ph.get("waypoints"), list) or not ph["waypoints"]:
+            raise BadValue(f"{path}: phase {k + 1} needs a name and a non-empty waypoints array")
+        for wp in ph["waypoints"]:
+            _check_pose(wp, f"phase {ph.get('name', k + 1)!s} waypoint", path)
+            if "t" not in wp or not float(wp["t"]) > last:
+                raise BadValue(f"{path}: phase {ph.get('name', k + 1)!s}: waypoint times must increase "
+                               f"(t = {wp.get('t')!r} after {last:g})")
+            last = float(wp["t"])
+    if d.get("via_velocities", "zero") not in ("zero", "smooth"):
+        raise BadValue(f"{path}: via_velocities = {d['via_velocities']!r} must be \"zero\" or \"smooth\"")
+    duration = d.get("duration")
+    if duration is not None and (not _finite(duration) or abs(float(duration) - (last - float(d["start"].get("t", 0.0)))) > 1e-9):
+        raise BadValue(f"{path}: duration = {duration!r} s but the last waypoint is at {last:g} s")
+
+
 def _check_load(entry: dict, path) -> None:
+    if not isinstance(entry, dict):
+        raise BadValue(f"{path}: a [[loads]] entry must be a table, got {entry!r}")
     if entry.get("joint") not in JOINTS:
-        raise ValueError(f"{path}: load joint must be one of {JOINTS}, got {entry.get('joint')!r}")
+        raise BadValue(f"{path}: load joint must be one of {JOINTS}, got {entry.get('joint')!r}")
+    for key in ("start", "end", "force"):
+        if not _finite(entry.get(key)):
+            raise BadValue(f"{path}: load on {entry['joint']}: {key} = {entry.get(key)!r} is not a finite number")
     start, end = float(entry["start"]), float(entry["end"])
-    rise = float(entry.get("rise_time", DEFAULT_RISE_TIME))
+    rise = entry.get("rise_time", DEFAULT_RISE_TIME)
+    if not _finite(rise):
+        raise BadValue(f"{path}: load rise_time = {rise!r} is not a finite number")
+    rise = float(rise)
     if not end > start:
-        raise ValueError(f"{path}: load on {entry['joint']} ends ({end}) before it starts ({start})")
+        raise BadValue(f"{path}: load on {entry['joint']} ends ({end}) before it starts ({start})")
     if rise < 0.0 or 2.0 * rise > end - start:
-        raise ValueError(f"{path}: load rise_time {rise} s must be >= 0 and fit twice in [{start}, {end}]")
-    float(entry["force"])
+        raise BadValue(f"{path}: load rise_time {rise} s must be >= 0 and fit twice in [{start}, {end}]")
 
 
 class LoadSchedule:

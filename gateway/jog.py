@@ -29,16 +29,27 @@ class JogRequest:
         self.started: float | None = None
         self.done = False
         self.why = ""
+        self.start_position = float("nan")      # m: the cylinder where the jog began
+        self.position = float("nan")            # m: at its last tick
+        self.elapsed = 0.0                      # s the jog drove
         self._out = np.zeros(3)
+
+    @property
+    def moved(self) -> float:
+        """m the cylinder moved since the jog began (+: extended)."""
+        return self.position - self.start_position
 
     def command(self, t: float, positions: np.ndarray, strokes: np.ndarray) -> np.ndarray:
         out = self._out
         out[:] = 0.0
         if self.done:
             return out
+        y, stroke = positions[self.index], strokes[self.index]
         if self.started is None:
             self.started = t
-        y, stroke = positions[self.index], strokes[self.index]
+            self.start_position = float(y)
+        self.position = float(y)
+        self.elapsed = t - self.started
         if t - self.started >= self.duration:
             self.done, self.why = True, f"{self.duration:.2f} s elapsed"
         elif self.alive is not None and not self.alive():

@@ -68,7 +68,7 @@ CASES = [
     (["preflight", "--profile", "nope"], "no profile 'nope'"),
     (["preflight", "--bus", "nonsense:x"], "nonsense"),
     (["jog", "--joint", "stick", "--command", "0.05"], "invalid choice"),
-    (["jog", "--joint", "arm", "--command", "much"], "invalid float value"),
+    (["jog", "--joint", "arm", "--command", "much"], "is not a number"),
     (["jog", "--joint", "arm", "--command", "0.05", "--profile", "nope"], "no profile 'nope'"),
     (["report", "/nonexistent.mcap"], "/nonexistent.mcap"),
     (["record", "/nonexistent-dir/x.mcap", "--max-time", "0.1"], "/nonexistent-dir"),

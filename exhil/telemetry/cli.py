@@ -17,7 +17,7 @@ import contextlib
 import os
 import sys
 
-from exhil_lib.errors import positive
+from exhil_lib.errors import number, positive
 
 from exhil.telemetry.config import DEFAULT_RENDEZVOUS, settings_from_args
 
@@ -26,7 +26,8 @@ def _add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("Zenoh (telemetry transport; see docs/telemetry.md)")
     g.add_argument("--machine", default=os.environ.get("EXHIL_MACHINE", "bench"),
                    help="machine name in the key expressions excavator/<machine>/... (default: bench)")
-    g.add_argument("--zenoh-config", metavar="FILE",
+    from exhil.cli_args import zenoh_config_arg
+    g.add_argument("--zenoh-config", metavar="FILE", type=zenoh_config_arg,
                    help="a Zenoh JSON5 configuration (mode, endpoints, TLS, user/password, access control); "
                         "examples in zenoh/")
     g.add_argument("--connect", action="append", metavar="ENDPOINT", default=None,
@@ -72,10 +73,10 @@ def add_commands(sub) -> None:
                        description="Live terminal view of a machine's telemetry: per joint reference, position, "
                                    "error and command; loop time and jitter; ECU mode; faults.")
     _add_zenoh_arguments(m)
-    m.add_argument("--rate", type=positive(float), default=10.0, help="screen refreshes per second (default 10)")
+    m.add_argument("--rate", type=positive(float, 1000.0), default=10.0, help="screen refreshes per second (default 10)")
     m.add_argument("--once", action="store_true", help="print one snapshot once data has arrived, and exit")
-    m.add_argument("--frames", type=positive(int), help="print this many snapshots (plain text, no screen control), then exit")
-    m.add_argument("--timeout", type=positive(float), default=10.0,
+    m.add_argument("--frames", type=positive(int, 10**6), help="print this many snapshots (plain text, no screen control), then exit")
+    m.add_argument("--timeout", type=positive(float, 86400.0), default=10.0,
                    help="--once/--frames: give up after this many s without data (exit status 1)")
     m.add_argument("--plain", action="store_true", help="no ANSI screen control (one snapshot after another)")
     m.add_argument("--schema", action="store_true", help="print the telemetry schema (JSON) and exit")
@@ -84,12 +85,13 @@ def add_commands(sub) -> None:
     r = sub.add_parser("record", help="record a run's telemetry to a file (MCAP: Foxglove, exhil report)",
                        description="Record all telemetry of a machine to an MCAP file, until the run it watches "
                                    "ends (its gateway ends its stream or disappears), or Ctrl-C.")
-    r.add_argument("file", help="output file (.mcap)")
+    from exhil.cli_args import mcap_arg, output_dir, output_file
+    r.add_argument("file", type=output_file, help="output file (.mcap)")
     _add_zenoh_arguments(r)
-    r.add_argument("--wait", type=positive(float), default=None,
+    r.add_argument("--wait", type=positive(float, 86400.0), default=None,
                    help="give up if no gateway appears within this many s (default: wait forever)")
-    r.add_argument("--max-time", type=positive(float), default=None, help="stop after this many s of recording")
-    r.add_argument("--grace", type=positive(float), default=1.0,
+    r.add_argument("--max-time", type=positive(float, 1e6), default=None, help="stop after this many s of recording")
+    r.add_argument("--grace", type=positive(float, 3600.0), default=1.0,
                    help="after the gateway ends: wait this long for the other nodes' last samples (s)")
     r.add_argument("--ready-file", help=argparse.SUPPRESS)
     r.set_defaults(func=_cmd_record)
@@ -97,11 +99,11 @@ def add_commands(sub) -> None:
     p = sub.add_parser("report", help="RMSE, MAXE, loop figures and plots from a recording",
                        description="Recompute RMSE and MAXE per cylinder, the loop statistics and the plots "
                                    "from a recording made by `exhil record`.")
-    p.add_argument("file", help="a recording (.mcap)")
-    p.add_argument("--json", help="write the figures as JSON (the keys of `exhil run --json`)")
-    p.add_argument("--plots", metavar="DIR", help="directory for the plots (default: next to FILE)")
+    p.add_argument("file", type=mcap_arg, help="a recording (.mcap)")
+    p.add_argument("--json", type=output_file, help="write the figures as JSON (the keys of `exhil run --json`)")
+    p.add_argument("--plots", metavar="DIR", type=output_dir, help="directory for the plots (default: next to FILE)")
     p.add_argument("--no-plots", action="store_true", help="no plots")
-    p.add_argument("--cycle", type=int, default=-1, help="which dig cycle of the recording (default: the last)")
+    p.add_argument("--cycle", type=number(int, -10**6, 10**6), default=-1, help="which dig cycle of the recording (default: the last)")
     p.set_defaults(func=_cmd_report)
 
 
