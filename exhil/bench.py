@@ -111,14 +111,18 @@ def floor_ticks(profile, duration: float) -> dict:
         idle = lambda deadline: inbox.read_until(deadline, wall, now, poll)  # noqa: E731
         ticks = np.empty(n)
         pc, send = time.perf_counter, bus.send
+        failed = 0
         with frozen_heap():
             clock.start()
             for k in range(n):
                 clock.wait(idle)
                 deadline = clock.deadline_perf()
-                send(frame, 0.001)
+                try:
+                    send(frame, 0.001)
+                except can.CanOperationError:     # a send that timed out (a full socket): counted, as the gateway does
+                    failed += 1
                 ticks[k] = pc() - deadline
-        return {**percentiles_us(ticks[100:]), "overruns": clock.overruns}
+        return {**percentiles_us(ticks[100:]), "overruns": clock.overruns, "send_failures": failed}
     finally:
         bus.shutdown()
 
@@ -217,9 +221,20 @@ class Listener:
             time.sleep(0.02)
 
     def result(self) -> dict:
-        self.proc.send_signal(signal.SIGTERM)
-        self.proc.wait(timeout=30)
-        d = np.load(self.out)
+        """Its figures; a listener that died (or wrote nothing) gives none, and says why."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        try:
+            d = np.load(self.out)
+        except (OSError, ValueError) as exc:
+            return {"latency_us": None, "bus_latency_us": None, "latency_samples": 0,
+                    "latency_why": f"the listener process ended with code {self.proc.returncode} and left no "
+                                   f"figures ({type(exc).__name__})"}
         lat = sensor_to_valve(d["times"], d["kinds"])
         return {"latency_us": percentiles_us(lat), "bus_latency_us": percentiles_us(d["probe"]),
                 "latency_samples": int(lat.size)}
@@ -227,7 +242,10 @@ class Listener:
 
 # ---------------------------------------------------------------------------- one repetition
 def realtime_repetition(rt_cfg, rt_profile, duration: float, work: Path) -> dict:
-    from exhil.run import run_multiprocess
+    """One repetition's figures. One that cannot finish (a peer process that died, a fault the gateway
+    latched) says so (`completed` False, `why`) with whatever it measured; it never raises."""
+    import can
+    from exhil.run import PeerFailed, run_multiprocess, validity
     period = rt_profile.timing.period
     half = max(duration / 2.0, 1.0)
     floors: list[np.ndarray] = []
@@ -247,20 +265,38 @@ def realtime_repetition(rt_cfg, rt_profile, duration: float, work: Path) -> dict
         floors.append(periods)
         floor_overruns[0] += overruns
 
-    gateway, clock, wall, info = run_multiprocess(rt_cfg, rt_profile, before_gateway=before, after_gateway=after,
-                                                  until_cycle_done=True)
+    try:
+        gateway, clock, wall, info = run_multiprocess(rt_cfg, rt_profile, before_gateway=before,
+                                                      after_gateway=after, until_cycle_done=True)
+    except (PeerFailed, RuntimeError, OSError, can.CanError) as exc:
+        for lst in listener:
+            lst.result()
+        return {"completed": False, "why": f"did not finish: {' '.join(str(exc).split())}", "valid": False}
     loop = gateway.loop_summary(clock)
     rep = {"jitter_us": loop.get("jitter_us"), "overruns": loop["overruns"],
            "skipped_deadlines": loop["skipped_deadlines"], "gateway_tick_us": loop["tick_us"],
            "gateway_compute_us": loop["compute_us"],
-           "floor_jitter_us": jitter_stats_us(np.concatenate(floors), period), "floor_overruns": floor_overruns[0],
-           "floor_tick_us": floor_tick[0],
+           "floor_jitter_us": jitter_stats_us(np.concatenate(floors), period) if floors else None,
+           "floor_overruns": floor_overruns[0], "floor_tick_us": floor_tick[0] if floor_tick else None,
            "realtime_faults": loop.get("faults", {}).get("counts", {})}
-    rep.update(listener[0].result())
-    rep["realtime_tracking"] = gateway.metrics()["average"] if gateway.why_no_result() is None \
-        else f"no result: {gateway.why_no_result()}"
+    rep.update(listener[0].result() if listener else {"latency_us": None, "bus_latency_us": None,
+                                                      "latency_samples": 0, "latency_why": "no listener"})
+    why = gateway.why_no_result()
+    rep["completed"] = why is None
+    if why is None:
+        metrics = gateway.metrics()
+        rep["realtime_tracking"] = metrics["average"]
+        rep["realtime_tracking_joints"] = metrics["joints"]
+    else:
+        rep["why"] = f"did not finish: {why}"
+        rep["realtime_tracking"] = f"no result: {why}"
     fj, gj = rep["floor_jitter_us"], rep["jitter_us"]
-    rep["jitter_p99_ratio"] = gj["p99"] / fj["p99"] if fj["p99"] else None
+    rep["jitter_p99_ratio"] = gj["p99"] / fj["p99"] if fj and gj and gj.get("p99") is not None and fj.get("p99") else None
+    ok, invalid = validity({"mode": "realtime", "loop": loop,
+                            "speed_x_realtime": loop["ticks"] * period / wall if wall > 0 else None}, period)
+    rep["valid"] = ok and rep["completed"]
+    if invalid:
+        rep["invalid_because"] = invalid
     return rep
 
 
@@ -349,37 +385,66 @@ def main(args) -> int:
             work.mkdir()
             rep = realtime_repetition(rt_cfg, rt_profile, args.duration, work)
             reps.append(rep)
-            _print_repetition(rep)
+            _print_repetition(rep, n + 1, repeat)
     out["repetitions"] = reps
-    ratios = [r["jitter_p99_ratio"] if r["jitter_p99_ratio"] is not None else float("inf") for r in reps]
-    median_rep = reps[int(np.argsort(ratios)[len(ratios) // 2])]
+    measured = [r for r in reps if r.get("jitter_p99_ratio") is not None]
+    unfinished = [k + 1 for k, r in enumerate(reps) if not r["completed"]]
+    out["unfinished_repetitions"] = unfinished
+    if not measured:
+        print(f"no repetition gave real-time figures ({len(unfinished)} of {repeat} did not finish): see above",
+              flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+            print(f"wrote {args.json}")
+        return 1
+    ratios = [r["jitter_p99_ratio"] for r in measured]
+    median_rep = measured[int(np.argsort(ratios)[len(ratios) // 2])]
     for key in ("jitter_us", "floor_jitter_us", "overruns", "floor_overruns", "skipped_deadlines", "gateway_tick_us",
                 "floor_tick_us",
                 "gateway_compute_us", "latency_us", "bus_latency_us", "realtime_tracking", "realtime_faults",
-                "jitter_p99_ratio"):
-        out[key] = median_rep[key]
+                "jitter_p99_ratio", "valid"):
+        out[key] = median_rep.get(key)
     out["jitter_p99_ratio_median"] = float(np.median(ratios))
-    print(f"median repetition: gateway p99 / floor p99 = {out['jitter_p99_ratio']:.2f}; every repetition: "
-          + ", ".join(f"{r:.2f}" for r in ratios), flush=True)
+    print(f"median repetition: gateway p99 / floor p99 = {out['jitter_p99_ratio']:.2f}; every repetition with "
+          f"figures: " + ", ".join(f"{r:.2f}" for r in ratios)
+          + (f"; repetition {', '.join(map(str, unfinished))} did not finish" if unfinished else ""), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0
 
 
-def _print_repetition(rep: dict) -> None:
+def _print_repetition(rep: dict, n: int = 1, of: int = 1) -> None:
+    def us(d, key):
+        return f"{d[key]:.0f}" if d and d.get(key) is not None else "-"
+    if not rep["completed"]:
+        print(f"  repetition {n}/{of} {rep['why']}", flush=True)
+    if "jitter_us" not in rep:                  # nothing measured at all (a peer that died at the start)
+        return
     gj, fj, tick, lat = rep["jitter_us"], rep["floor_jitter_us"], rep["gateway_tick_us"], rep["latency_us"]
     ft = rep["floor_tick_us"]
-    print(f"  gateway: tick (deadline to valve frame) p50 {tick['p50']:.0f} us, p99 {tick['p99']:.0f} us; jitter "
-          f"p50 {gj['p50']:.0f} us, p99 {gj['p99']:.0f} us, p99.9 {gj['p999']:.0f} us; overruns {rep['overruns']}",
+    print(f"  gateway: tick (deadline to valve frame) p50 {us(tick, 'p50')} us, p99 {us(tick, 'p99')} us; jitter "
+          f"p50 {us(gj, 'p50')} us, p99 {us(gj, 'p99')} us, p99.9 {us(gj, 'p999')} us; overruns {rep['overruns']}",
           flush=True)
-    print(f"  least tick (a frame built beforehand, sent at the deadline): p50 {ft['p50']:.0f} us, p99 "
-          f"{ft['p99']:.0f} us", flush=True)
-    print(f"  floor:   jitter p50 {fj['p50']:.0f} us, p99 {fj['p99']:.0f} us, p99.9 {fj['p999']:.0f} us; "
+    print(f"  least tick (a frame built beforehand, sent at the deadline): p50 {us(ft, 'p50')} us, p99 "
+          f"{us(ft, 'p99')} us" + (f", {ft['send_failures']} sends timed out" if ft and ft.get("send_failures") else ""),
+          flush=True)
+    print(f"  floor:   jitter p50 {us(fj, 'p50')} us, p99 {us(fj, 'p99')} us, p99.9 {us(fj, 'p999')} us; "
           f"overruns {rep['floor_overruns']}", flush=True)
-    print(f"  sensor to valve on the bus: p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us (the bus itself: "
-          f"p50 {rep['bus_latency_us']['p50']:.0f} us); tracking {rep['realtime_tracking']}", flush=True)
-    print(f"  gateway p99 / floor p99 = {rep['jitter_p99_ratio']:.2f}", flush=True)
+    if lat:
+        print(f"  sensor to valve on the bus: p50 {us(lat, 'p50')} us, p99 {us(lat, 'p99')} us (the bus itself: "
+              f"p50 {us(rep['bus_latency_us'], 'p50')} us)", flush=True)
+    else:
+        print(f"  sensor to valve on the bus: not measured: {rep.get('latency_why', '?')}", flush=True)
+    if rep["completed"]:
+        from exhil_lib.metrics import format_table
+        table = format_table({"joints": rep["realtime_tracking_joints"], "average": rep["realtime_tracking"]},
+                             "  tracking in real time:")
+        print("\n".join("  " + line if k else line for k, line in enumerate(table.splitlines())), flush=True)
+    if not rep.get("valid", True) and rep.get("invalid_because"):
+        print("  NOT VALID: " + "; ".join(rep["invalid_because"]), flush=True)
+    if rep.get("jitter_p99_ratio") is not None:
+        print(f"  gateway p99 / floor p99 = {rep['jitter_p99_ratio']:.2f}", flush=True)
 
 
 if __name__ == "__main__":

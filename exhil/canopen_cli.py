@@ -146,6 +146,10 @@ def _positions(text: str) -> list[float]:
     return values
 
 
+_positions.hostile = [("0.3,0.4", "two positions"), ("a,b,c", "not numbers"), ("nan,0.4,0.2", "NaN"),
+                      ("100,0.4,0.2", "beyond 10 m"), ("-1,0.4,0.2", "negative")]
+
+
 def add_device_arguments(d) -> None:
     """The options of `exhil canopen devices`."""
     from exhil.cli_args import bus_arg, profile_arg

@@ -39,6 +39,8 @@ def cmd_run(args) -> int:
         from exhil.campaign.cli import sample_run_config
         cfg = sample_run_config(args.sample, cfg)
     profile = check_config(cfg)
+    from exhil.telemetry.cli import telemetry_from_args
+    telemetry = telemetry_from_args(args)         # its Zenoh settings checked before anything starts
     print(f"exhil run: scenario {cfg.scenario}, controller {cfg.controller}, {cfg.mode}, profile {profile.name}, "
           f"bus {profile.bus}" + ("" if cfg.bus else " (the profile's)"), flush=True)
     from exhil.run import warm_up
@@ -48,9 +50,8 @@ def cmd_run(args) -> int:
     if rt.lines():
         print("\n".join(rt.lines()), file=sys.stderr, flush=True)
     from exhil.run import PeerFailed
-    from exhil.telemetry.cli import telemetry_from_args
     try:
-        with telemetry_from_args(args) as tel:
+        with telemetry as tel:
             result = run(cfg, telemetry=tel)
     except PeerFailed as exc:
         print(f"exhil run: {exc}", file=sys.stderr)
@@ -83,7 +84,7 @@ def cmd_preflight(args) -> int:
     from exhil_lib.busio import open_bus
     from exhil_lib.profile import load_profile
     from exhil.canopen_cli import preflight_lines
-    from gateway.preflight import passed, preflight
+    from gateway.preflight import passed, preflight, verdict
     profile = load_profile(args.profile).with_bus(args.bus)
     refuse_in_process_bus(profile, "preflight")
     bus = open_bus(profile.bus, listen_only=True)
@@ -94,16 +95,16 @@ def cmd_preflight(args) -> int:
         bus.shutdown()
     print("\n".join(str(c) for c in checks))
     ok = passed(checks)
-    print("pre-flight: " + ("all checks passed" if ok else "FAILED"))
+    print("pre-flight: " + verdict(checks))
     return 0 if ok else 1
 
 
 def cmd_jog(args) -> int:
     from exhil_lib.clock import RealTimeClock
-    from exhil.run import GATEWAY_READS, build_gateway, open_node_bus, resolve_profile
+    from exhil.run import GATEWAY_READS, build_gateway, check_config, open_node_bus
     from gateway.jog import JogRequest
     cfg = _run_config(args)
-    profile = resolve_profile(cfg)
+    profile = check_config(cfg, bus=False)
     refuse_in_process_bus(profile, "jog")
     where = f"--bus {profile.bus}" + (f" --profile {args.profile}" if args.profile else "")
     bus = open_node_bus(profile, GATEWAY_READS)
@@ -199,8 +200,11 @@ def cmd_busload(args) -> int:
     if not Path(path).is_file():
         raise NotFound(f"no DBC file {path!r}")
     db = cantools.database.load_file(path)
+    percent, loads = bus_load(db, args.bitrate)
+    if not any(f.interval_ms for f in loads):
+        raise BadValue(f"{path}: none of its {len(db.messages)} frames has a cycle time (GenMsgCycleTime): there is "
+                       f"no load to compute (a DBC cut short loses its attributes, which come last)")
     print(report(db, args.bitrate, path))
-    percent, _ = bus_load(db, args.bitrate)
     if percent > 100.0:
         print(f"this layout cannot run at {args.bitrate} bit/s: its frames need {percent:.1f} % of the bus "
               f"(a bus carries at most 100 %); use a higher bitrate or fewer, shorter or slower frames")
@@ -277,6 +281,9 @@ def controller_list(text: str) -> list[str]:
     if len(set(names)) != len(names):
         raise argparse.ArgumentTypeError(f"{text!r} names a controller twice")
     return names
+
+
+controller_list.hostile = [("no-such-law", "an unknown law"), ("pid,pid", "a law twice"), (",", "no law")]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -408,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["uml"]:
         from exhil import uml
-        return uml.main(argv[1:])
+        return uml.main(argv[1:], prog="exhil uml")
     return run_command(build_parser().parse_args(argv))
 
 

@@ -67,6 +67,12 @@ def _gains(text: str) -> None:
     import math
     from gateway.controllers.base import load_gains
     gains = load_gains(text)
+    stray = [k for k, v in gains.items() if k not in ("common", "boom", "arm", "bucket") and isinstance(v, (dict, list))]
+    if stray:
+        raise UserError(f"gain file {text}: not a gain file: its tables are [common], [boom], [arm], [bucket], not "
+                        f"{', '.join(stray)}")
+    if not any(gains.get(s) for s in ("common", "boom", "arm", "bucket")):
+        raise UserError(f"gain file {text}: no gain in it ([common], [boom], [arm], [bucket] are empty)")
     for section, table in gains.items():
         if section in ("common", "boom", "arm", "bucket"):
             if not isinstance(table, dict):
@@ -94,9 +100,11 @@ def _dbc(text: str) -> None:
     _readable_file(path, "DBC file")
     import cantools
     try:
-        cantools.database.load_file(str(path), database_format="dbc" if path.suffix.lower() == ".dbc" else None)
+        db = cantools.database.load_file(str(path), database_format="dbc" if path.suffix.lower() == ".dbc" else None)
     except Exception as exc:  # noqa: BLE001 - whatever cantools says of a file that is not a DBC
         raise UserError(f"{text}: not a DBC cantools can read: {_one_line(exc)[:200]}") from None
+    if not db.messages:
+        raise UserError(f"{text}: a DBC with no frame in it")
 
 
 def _zenoh_config(text: str) -> None:

@@ -73,12 +73,27 @@ def timing_item(text: str) -> str:
 timing_item.kind = "timing"
 
 
+def gain_item(text: str) -> str:
+    """--gain [JOINT.]NAME=VALUE, its form and number checked while the command line is parsed (the name,
+    against the law's gains, once the law is known)."""
+    try:
+        _gain_overrides([text])
+    except BadValue as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+gain_item.kind = "gain"
+
+
 def _gain_overrides(items: list[str] | None) -> dict:
     out = {}
     for item in items or []:
         key, sep, value = (x.strip() for x in item.partition("="))
-        if not sep or not key:
-            raise BadValue(f"--gain {item!r}: expected [JOINT.]NAME=VALUE, e.g. boom.lambda0=12")
+        section, _, name = key.rpartition(".")
+        if not sep or not name or section not in ("", "common", "boom", "arm", "bucket"):
+            raise BadValue(f"--gain {item!r}: expected [JOINT.]NAME=VALUE with JOINT one of common, boom, arm, "
+                           f"bucket, e.g. boom.lambda0=12")
         out[key] = _number(value, float, f"--gain {key}")
     return out
 
@@ -125,7 +140,7 @@ def _add_controller_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="fo-astsmc", type=controller_arg, help="control law by name (default: fo-astsmc)")
     p.add_argument("--gains", type=gains_arg,
                    help="gain file name in gains/ or a TOML path (default: gains/<controller>.toml)")
-    p.add_argument("--gain", action="append", metavar="[JOINT.]NAME=VALUE", help="override one gain")
+    p.add_argument("--gain", action="append", metavar="[JOINT.]NAME=VALUE", type=gain_item, help="override one gain")
     p.add_argument("--feedforward", choices=["velocity", "none"], default="velocity",
                    help="shared reference-velocity feedforward, the same for every controller (default: velocity)")
 
@@ -176,8 +191,21 @@ def _stop_flag():
     return flag
 
 
+def _finite_float(text: str) -> float:
+    import math
+    value = float(text)                      # ValueError: argparse says "invalid float value"
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse, answering a wrong argument in one line (not the whole usage) and exit code 2."""
+    """argparse, answering a wrong argument in one line (not the whole usage) and exit code 2; an option
+    of type float takes finite numbers only (NaN and inf are never a setting)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.register("type", float, _finite_float)
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")

@@ -4,7 +4,8 @@ Every number comes from a closed-loop run in lockstep on the embedded bus. The p
 gateway exchange real frames through the DBC: encoding, quantisation, E2E and the one-period delay are
 all included. What it runs:
 
-- FO-ASTSMC, TSMC, AFSMC and PID on S1 and on S2. The gains come from `gains/<controller>.toml`,
+- Every registered law (FO-ASTSMC, TSMC, AFSMC and PID, and any law added as docs/controllers.md says;
+  `--controllers A,B` picks some) on S1 and on S2. The gains come from `gains/<controller>.toml`,
   tuned on S1 only. Every controller gets the same feedforward.
 - Beyond the paper, S3: S2 on a machine that is not the model. Its valve flow gains are off by a few
   percent and its sensors are noisy; the feedforward and the gains still assume the nominal machine.
@@ -18,6 +19,8 @@ all included. What it runs:
 - `--alpha-sweep`: Table 3, FO-ASTSMC on S1 at alpha = 0.1, 0.5, 0.7, 0.9, then a fine sweep over
   0.7-0.95 (only alpha changes).
 - `--plots DIR`: the paper's figures 6-11 as PNG.
+- `--horizon H`: only the first H s of the 22 s cycle, for quick checks. Its figures are not the paper's
+  (which are of the whole cycle): the tables say so beside them, and no verdict is drawn.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ import numpy as np
 
 from exhil_lib.machine import JOINTS
 
-CONTROLLERS = ["fo-astsmc", "tsmc", "afsmc", "pid"]
+CONTROLLERS = ["fo-astsmc", "tsmc", "afsmc", "pid"]     # the paper's (and its order in the tables)
 SCENARIOS = ["s1", "s2", "s3"]     # s3: beyond the paper, S2 on a machine that is not the model
 ALPHAS_TABLE3 = [0.1, 0.5, 0.7, 0.9]
 ALPHAS_FINE = [0.70, 0.75, 0.80, 0.85, 0.90, 0.95]
@@ -126,7 +129,7 @@ def run_compare(*, alpha_sweep: bool = False, horizon: float | None = None, work
                 controllers=None, scenarios=None, progress=print, profile: str | None = None,
                 feedforward: str = "velocity") -> dict:
     from exhil_lib.machine import load_machine
-    controllers = controllers or CONTROLLERS
+    controllers = list(controllers or every_law())
     scenarios = scenarios or SCENARIOS
     jobs = [Job(s, c, horizon=horizon, profile=profile, feedforward=feedforward) for s in scenarios for c in controllers]
     if alpha_sweep:
@@ -159,7 +162,8 @@ def run_compare(*, alpha_sweep: bool = False, horizon: float | None = None, work
                                 "gains/no-feedforward/<controller>.toml") + ", tuned on S1 only (exhil tune)",
                       "chattering_index": "total variation of the valve command per second (1/s); "
                                           "power above 20 Hz as a share of the command's power",
-                      "horizon_s": horizon}}
+                      "horizon_s": horizon},
+           "controllers": controllers}
     for s in scenarios:
         out["results"][s], out["chattering"][s], out["tip"][s] = {}, {}, {}
         for c in controllers:
@@ -174,7 +178,7 @@ def run_compare(*, alpha_sweep: bool = False, horizon: float | None = None, work
         fo = out["results"][s].get("fo-astsmc", {}).get("average")
         if fo:
             out["improvement"][s] = {}
-            for other in ("afsmc", "tsmc", "pid"):
+            for other in (c for c in controllers if c != "fo-astsmc"):
                 oa = out["results"][s].get(other, {}).get("average")
                 if oa:
                     out["improvement"][s][other] = {"rmse_pct": improvement(fo["rmse_mm"], oa["rmse_mm"]),
@@ -193,15 +197,51 @@ def run_compare(*, alpha_sweep: bool = False, horizon: float | None = None, work
     return out
 
 
+def every_law() -> list[str]:
+    """Every registered control law: the paper's first, in its order, then any other by name."""
+    from gateway.controllers.base import list_controllers
+    laws = list_controllers()
+    return [c for c in CONTROLLERS if c in laws] + [c for c in laws if c not in CONTROLLERS]
+
+
+def first_load(scenario: str) -> float | None:
+    """When the scenario's first external load starts, s (None: it has none)."""
+    from exhil_lib.scenario import load_scenario
+    starts = [float(entry["start"]) for entry in load_scenario(scenario).get("loads", [])]
+    return min(starts) if starts else None
+
+
+def horizon_caveats(out: dict) -> list[str]:
+    """What a run cut short does not show: the paper's figures are of the whole cycle, and a scenario
+    whose loads come later is, up to them, its base."""
+    horizon = out["method"].get("horizon_s")
+    if horizon is None:
+        return []
+    lines = [f"Only the first {horizon:g} s of the 22 s cycle were run (--horizon): these figures are not "
+             f"comparable with the paper's, which are of the whole cycle, and no verdict is drawn from them."]
+    from exhil_lib.scenario import load_scenario
+    for s in out["results"]:
+        t, sc = first_load(s), load_scenario(s)
+        if t is not None and horizon <= t and sc.get("base") and not sc.get("plant"):
+            lines.append(f"{s.upper()} equals {sc['base'].upper()} here: its first sudden load starts at {t:g} s, "
+                         f"after the horizon, and until then it is {sc['base'].upper()}'s cycle on the same machine")
+    return lines
+
+
 def verdict(out: dict) -> list[str]:
-    """Plain sentences: does FO-ASTSMC beat the others on this plant, as the paper claims?"""
+    """Plain sentences: does FO-ASTSMC beat the others on this plant, as the paper claims? (None on a
+    horizon: the claim is about the whole cycle.)"""
+    horizon = out["method"].get("horizon_s")
+    if horizon is not None:
+        return [f"no verdict: only the first {horizon:g} s of the cycle were run; the paper's claim is about "
+                f"the whole 22 s cycle (run without --horizon)"]
     lines = []
     for s, res in out["results"].items():
         ranking = res.get("ranking_by_rmse", [])
         if "fo-astsmc" not in ranking:
             continue
         fo = res["fo-astsmc"]["average"]
-        for other in ("tsmc", "afsmc", "pid"):
+        for other in (c for c in out.get("controllers", CONTROLLERS) if c != "fo-astsmc"):
             if other not in ranking:
                 continue
             oa = res[other]["average"]
@@ -227,15 +267,23 @@ def markdown(out: dict) -> str:
                "each law supplies the whole valve command, with gains tuned that way on S1 only",
                "(gains/no-feedforward/, the same budget and seed for every law). Errors in mm; the paper's figures",
                "(AMESim-Simulink) beside ours."]
-    L = ["# FO-ASTSMC against TSMC, AFSMC and PID, over the CAN path", "", *how, ""]
+    caveats = horizon_caveats(out)
+    laws = out.get("controllers", CONTROLLERS)
+    others = [c.upper() for c in laws if c != "fo-astsmc"]
+    title = ("FO-ASTSMC against " + (", ".join(others[:-1]) + " and " + others[-1] if len(others) > 1 else
+                                     "".join(others)) if "fo-astsmc" in laws and others else ", ".join(c.upper() for c in laws))
+    L = [f"# {title}, over the CAN path", "", *how, ""]
+    if caveats:
+        L += [f"**{caveats[0]}**", ""] + [f"- {c}" for c in caveats[1:]] + ([""] if caveats[1:] else [])
+    paper_head = "paper average (whole cycle)" if caveats else "paper average"
     titles = {"s1": "S1: nominal", "s2": "S2: sudden loads (7-10 s, 18-21 s)",
               "s3": "S3 (beyond the paper): S2 on a mismatched machine: valve flow gains -8/+8/-5 %, "
                     "3 um sensor noise, the controllers and the feedforward unaware"}
     for s, res in out["results"].items():
         L += [f"## {titles.get(s, s.upper())}", "",
-              "| controller | boom RMSE / MAXE | arm RMSE / MAXE | bucket RMSE / MAXE | average RMSE / MAXE | paper average | tip RMSE / MAXE | chattering TV/s (boom, arm, bucket) |",
+              f"| controller | boom RMSE / MAXE | arm RMSE / MAXE | bucket RMSE / MAXE | average RMSE / MAXE | {paper_head} | tip RMSE / MAXE | chattering TV/s (boom, arm, bucket) |",
               "|---|---|---|---|---|---|---|---|"]
-        for c in [x for x in CONTROLLERS if x in res]:
+        for c in [x for x in laws if x in res]:
             r = res[c]
             if "average" not in r:
                 L.append(f"| {c} | aborted: {r.get('aborted')} | | | | | | |")
@@ -281,7 +329,8 @@ def main(args) -> int:
     from exhil_lib.profile import load_profile
     load_profile(args.profile)              # a profile that does not exist is said before any run starts
     out = run_compare(alpha_sweep=args.alpha_sweep, horizon=args.horizon, workers=args.workers,
-                      profile=args.profile, feedforward=getattr(args, "feedforward", "velocity"))
+                      profile=args.profile, feedforward=getattr(args, "feedforward", "velocity"),
+                      controllers=getattr(args, "controllers", None))
     md = markdown(out)
     print()
     print(md)
@@ -289,8 +338,11 @@ def main(args) -> int:
     if args.plots:
         out["_runs"] = runs
         paths = plots(out, Path(args.plots))
-        out.pop("_runs")
+        from exhil.compare_plots import skipped
         print(f"wrote {len(paths)} figures to {args.plots}")
+        for name, why in skipped(out).items():
+            print(f"  {name} not written: {why}")
+        out.pop("_runs")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
         Path(args.json).with_suffix(".md").write_text(md + "\n")

@@ -28,12 +28,38 @@ def _runs(out: dict, scenario: str) -> dict:
     return {c: r for (s, c, a), r in out["_runs"].items() if s == scenario and a is None and "metrics" in r}
 
 
-def _label(c: str, r: dict) -> str:
-    a = r["metrics"]["average"]
-    return f"{c.upper()} (RMSE {a['rmse_mm']:.3f} mm)"
+def _label(c: str, r: dict, joint: str) -> str:
+    """A law's legend entry in a cylinder's panel: that cylinder's RMSE (not the average of the three)."""
+    return f"{c.upper()} (RMSE {r['metrics']['joints'][joint]['rmse_mm']:.3f} mm)"
+
+
+WINDOWS = {"fig10_control_digging.png": (7.0, 10.0), "fig11_control_unloading.png": (18.0, 21.0)}
+
+
+def _last_time(out: dict) -> float:
+    return max((float(r["t"][-1]) for r in out["_runs"].values() if "metrics" in r and len(r["t"])), default=0.0)
+
+
+def skipped(out: dict) -> dict[str, str]:
+    """The figures of a time window the runs did not reach (a --horizon), and why they were not written."""
+    horizon = out["method"].get("horizon_s")
+    if horizon is None:
+        return {}
+    reached = _last_time(out) if out.get("_runs") else horizon
+    return {name: f"its window ({a:g}-{b:g} s) is beyond the {horizon:g} s horizon"
+            for name, (a, b) in WINDOWS.items() if reached <= a}
 
 
 def fig_tracking(out: dict, scenario: str, path: Path) -> Path | None:
+    fig = tracking_figure(out, scenario)
+    if fig is None:
+        return None
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def tracking_figure(out: dict, scenario: str):
     runs = _runs(out, scenario)
     if not runs:
         return None
@@ -46,7 +72,7 @@ def fig_tracking(out: dict, scenario: str, path: Path) -> Path | None:
         for c, r in runs.items():
             ax.plot(r["t"], r["position"][:, i] * 1000, color=COLORS.get(c), lw=0.9, label=c.upper())
             ex.plot(r["t"], (r["reference"][:, i] - r["position"][:, i]) * 1000, color=COLORS.get(c), lw=0.8,
-                    label=_label(c, r))
+                    label=_label(c, r, j))
         ax.set_title(f"({'abc'[i]}) {j} cylinder")
         ax.set_ylabel("position (mm)")
         ex.set_ylabel("error (mm)")
@@ -62,15 +88,13 @@ def fig_tracking(out: dict, scenario: str, path: Path) -> Path | None:
     fig.suptitle(f"Cylinder trajectory tracking under scenario {scenario.upper()} (over the CAN path)"
                  + (", sudden loads shaded" if scenario == "s2" else ""))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def fig_control(out: dict, scenarios: list[str], window: tuple[float, float] | None, title: str, path: Path):
     rows = [s for s in scenarios if _runs(out, s)]
-    if not rows:
-        return None
+    if not rows or (window is not None and _last_time(out) <= window[0]):
+        return None                          # nothing in the window: no empty figure
     fig, axes = plt.subplots(len(rows), 3, figsize=(16, 3.6 * len(rows)), squeeze=False)
     panel = iter("abcdef")
     for r_i, s in enumerate(rows):

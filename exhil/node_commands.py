@@ -13,16 +13,17 @@ from pathlib import Path
 
 from exhil.cli_common import (_add_controller_args, _add_log_args, _add_node_args, _number, _Parser, _run_config,
                               _stop_flag, _timing_overrides, refuse_in_process_bus, run_command)
+from exhil_lib.clock import LockstepStalled
 from exhil_lib.errors import positive
 from exhil.cli_args import output_file
 
 
 def cmd_gateway(args) -> int:
     from exhil_lib.busio import open_bus
-    from exhil.run import (GATEWAY_READS, bring_up_over_bus, build_gateway, close_gateway_log, make_clock,
-                           open_node_bus, resolve_profile, result_dict, write_json)
+    from exhil.run import (GATEWAY_READS, bring_up_over_bus, build_gateway, check_config, close_gateway_log,
+                           make_clock, open_node_bus, result_dict, write_json)
     cfg = _run_config(args)
-    profile = resolve_profile(cfg)
+    profile = check_config(cfg, bus=False)        # the bus opens below (listen-only where asked)
     refuse_in_process_bus(profile, "gateway")
     listen_only = cfg.gateway_mode == "listen-only"
     bus = open_bus(profile.bus, listen_only=listen_only) if listen_only else open_node_bus(profile, GATEWAY_READS)
@@ -39,6 +40,7 @@ def cmd_gateway(args) -> int:
     from exhil.telemetry.cli import open_telemetry
     tel = open_telemetry(args)
     interrupted = False
+    stalled = None
     try:
         gw = build_gateway(bus, profile, cfg, telemetry=tel)
         bring_up_over_bus(gw, args.stall_timeout)        # a CANopen machine's devices (not in listen-only, dry-run)
@@ -56,6 +58,8 @@ def cmd_gateway(args) -> int:
                    max_time=args.max_time, stop=lambda: stop[0], every=live_view if listen_only or args.verbose else None)
         except KeyboardInterrupt:
             interrupted = not stop[0]          # Ctrl-C (SIGTERM is a normal end)
+        except LockstepStalled as exc:
+            stalled = exc
         finally:
             rt.restore()
             close_gateway_log(gw)
@@ -68,6 +72,8 @@ def cmd_gateway(args) -> int:
             tel.close()
     if args.json:
         write_json(result, args.json)
+    if stalled is not None:
+        return _stalled("gateway", profile, stalled)
     if not result["completed"]:
         print(f"gateway stopped{' by Ctrl-C' if interrupted else ''}: no result: {result['why']}")
         return 130 if interrupted else (1 if gw.cycle_aborted or gw.supervisor.fault_code else 0)
@@ -121,6 +127,16 @@ def print_result(result: dict) -> None:
     print(f"wall time {result['wall_time_s']:.1f} s ({result['speed_x_realtime']:.1f}x real time)")
 
 
+def _stalled(command: str, profile, exc) -> int:
+    """A node alone in lockstep: it waited for its peer's frame until its stall timeout. One line, exit 1."""
+    peer = {"plant": "is `exhil gateway`", "ecu run": "is `exhil plant`",
+            "gateway": "are `exhil plant` and `exhil ecu run`"}.get(command, "are its peers")
+    print(f"exhil {command}: {exc}: in lockstep it advances only when its peers' frames arrive; {peer} "
+          f"running on {profile.bus} in lockstep? "
+          f"(docs/bench-in-three-terminals.md)", file=sys.stderr)
+    return 1
+
+
 @contextmanager
 def _node_process(profile, reads, args):
     """What a plant or ECU process holds while its node runs: its bus (with the node's filters), the
@@ -157,7 +173,10 @@ def cmd_plant(args) -> int:
             print(f"plant on {profile.bus} ({args.mode}), scenario {args.scenario}", flush=True)
             serve_devices_for_bring_up(plant, stop=lambda: stop[0])      # a CANopen machine's devices
             max_ticks = int(args.max_time / period) if args.max_time else None
-            plant.run(clock, stop=lambda: stop[0] or (max_ticks is not None and plant.ticks >= max_ticks))
+            try:
+                plant.run(clock, stop=lambda: stop[0] or (max_ticks is not None and plant.ticks >= max_ticks))
+            except LockstepStalled as exc:
+                return _stalled("plant", profile, exc)
     finally:                                   # what the plant saw is written even when it failed
         if args.report and plant is not None:
             Path(args.report).write_text(json.dumps(plant.report()))
@@ -173,16 +192,16 @@ def cmd_ecu(args) -> int:
         import dataclasses
         if args.timing:
             profile = dataclasses.replace(profile, timing=dataclasses.replace(profile.timing, **_timing_overrides(args.timing)))
-        mute = None
-        if args.mute:
-            a, _, b = args.mute.partition("+")
-            mute = (_number(a, float, "--mute START"), _number(b, float, "--mute DURATION") if b else float("inf"))
+        mute = args.mute
         with _node_process(profile, ECU_READS, args) as (bus, tel, stop):
             ecu = build_ecu(bus, profile, autostart=args.autostart, paced_by_plant=args.mode == "lockstep", mute=mute,
                             telemetry=tel)
             clock = make_clock(ecu, args.mode, stall_timeout=args.stall_timeout)
             print(f"ECU on {profile.bus} ({args.mode}){', autostart' if args.autostart else ''}", flush=True)
-            ecu.run(clock, stop=lambda: stop[0])
+            try:
+                ecu.run(clock, stop=lambda: stop[0])
+            except LockstepStalled as exc:
+                return _stalled("ecu run", profile, exc)
         return 0
     from ecu_sim.client import EcuClient
     with EcuClient(profile) as client:
@@ -199,6 +218,39 @@ def cmd_ecu(args) -> int:
 
 
 MAX_TIME = 1e6         # s of a node's run (11 days): beyond, a typo
+
+
+def fault_spec(text: str) -> str:
+    """--fault KIND[:JOINT][@START[+DURATION]][,PARAM=VALUE...], checked while the command line is parsed."""
+    from plant_server.faults import FaultSpec
+    from exhil_lib.errors import UserError
+    try:
+        FaultSpec.parse(text)
+    except UserError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+fault_spec.hostile = [("bogus:arm@1", "an unknown fault kind"), ("frozen:stick@1", "an unknown joint"),
+                      ("frozen:arm@nan", "a NaN start")]
+
+
+def mute_window(text: str) -> tuple[float, float]:
+    """--mute START+DURATION (s of the ECU's time; no +DURATION: for ever)."""
+    import math
+    a, _, b = text.partition("+")
+    try:
+        start = _number(a, float, "--mute START")
+        duration = _number(b, float, "--mute DURATION") if b else math.inf
+    except Exception as exc:  # noqa: BLE001 - BadValue: the user's
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if start < 0 or duration <= 0:
+        raise argparse.ArgumentTypeError(f"--mute {text!r}: START >= 0 and DURATION > 0, s")
+    return start, duration
+
+
+mute_window.hostile = [("soon", "not a number"), ("1+nan", "a NaN duration"), ("-1+2", "a negative start"),
+                       ("1+0", "a zero duration")]
 
 
 def add_node_commands(sub) -> None:
@@ -227,7 +279,7 @@ def add_node_commands(sub) -> None:
     pl = sub.add_parser("plant", help="the simulated excavator alone, on a shared bus")
     _add_node_args(pl)
     pl.add_argument("--max-time", type=positive(float, MAX_TIME), help="stop after this much (simulated) time, s")
-    pl.add_argument("--fault", action="append", metavar="SPEC",
+    pl.add_argument("--fault", action="append", metavar="SPEC", type=fault_spec,
                     help="inject a sensor-side fault, e.g. frozen:arm@5.0 or loss:boom@3+0.5,p=0.3 "
                          "(plant_server/faults.py lists them)")
     pl.add_argument("--report", type=output_file, help="on exit, write what the plant saw (valve states, faults, trace) as JSON")
@@ -244,7 +296,7 @@ def add_node_commands(sub) -> None:
     _add_node_args(e, scenario=False)
     e.add_argument("--autostart", action="store_true", help="run: go to AUTO and start a dig cycle once the gateway is seen")
     e.add_argument("--timeout", type=positive(float, 3600.0), default=1.0, help="requests: how long to wait for the ECU's answer, s")
-    e.add_argument("--mute", metavar="START+DURATION", help="run: fault injection, the heartbeat goes silent "
+    e.add_argument("--mute", metavar="START+DURATION", type=mute_window, help="run: fault injection, the heartbeat goes silent "
                                                             "over this window of the ECU's time, s")
     e.add_argument("--stall-timeout", type=positive(float, 3600.0), default=60.0, help="lockstep: give up after this many s")
     e.set_defaults(func=cmd_ecu)

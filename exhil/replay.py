@@ -19,8 +19,8 @@ from pathlib import Path
 
 import can
 
-from exhil_lib.errors import NotFound
-from exhil.framelog import read_log
+from exhil_lib.errors import BadValue, NotFound
+from exhil.framelog import read_log, read_sidecar
 
 
 @dataclass
@@ -57,6 +57,9 @@ def replay(path, *, limit_ticks: int | None = None) -> ReplayResult:
     frames, meta = read_log(path)
     if not meta:
         raise NotFound(f"{path}.json (the log's sidecar) is missing: replay needs the gateway's settings")
+    read_sidecar(path, for_replay=True)
+    if isinstance(meta.get("frames"), int) and len(frames) < meta["frames"]:
+        raise BadValue(f"{path}: cut short: it holds {len(frames)} of the {meta['frames']} frames its sidecar counts")
     profile = load_profile(meta["profile"])
     profile = dataclasses.replace(profile, timing=Timing(**meta["timing"]))
     profile = profile.with_bus(BusSpec.parse(f"virtual:replay-{uuid.uuid4().hex[:8]}"))
@@ -76,6 +79,9 @@ def replay(path, *, limit_ticks: int | None = None) -> ReplayResult:
         produced: list[can.Message] = []
         gw.send = lambda msg: produced.append(msg) or True    # nothing leaves: collect what would be sent
         valve_ids = {c.frame_id for c, _, _ in gw.outputs.valve_frames}
+        if not any(not m.is_rx and m.arbitration_id in valve_ids for m in frames):
+            raise BadValue(f"{path}: no tick of the gateway in it (no valve command frame it sent): not a log "
+                           f"written by `exhil run --log` or `exhil gateway --log`")
         overruns = {int(k): int(v) for k, v in meta.get("overrun_log", [])}
         mismatches, compared, ticks = [], 0, 0
         # the log's own count of ticks: what follows the last one is the gateway's goodbye (its last

@@ -78,9 +78,10 @@ def resolve_profile(cfg: RunConfig) -> Profile:
     return profile
 
 
-def check_config(cfg: RunConfig) -> Profile:
+def check_config(cfg: RunConfig, *, bus: bool = True) -> Profile:
     """Everything a run needs that the user named, checked before anything starts: the profile, the
-    scenario, the controller and its gains, and a bus that opens. Raises the user's error in one line."""
+    scenario, the controller and its gains, and (`bus`) a bus that opens. Raises the user's error in
+    one line."""
     profile = resolve_profile(cfg)
     Limits.from_profile(profile)                      # a [supervision] table the gateway cannot take
     machine = load_machine(profile.machine)
@@ -96,7 +97,7 @@ def check_config(cfg: RunConfig) -> Profile:
                           if cfg.gain_overrides else "") + f": {what}") from None
     scenario = load_scenario(cfg.scenario)
     with_plant_overrides(machine, scenario.get("plant"))    # its [plant] table names real parameters
-    if profile.bus.interface not in IN_PROCESS:
+    if bus and profile.bus.interface not in IN_PROCESS:
         open_bus(profile.bus).shutdown()
     return profile
 

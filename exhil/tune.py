@@ -167,7 +167,10 @@ def search_space(controller_name: str) -> SearchSpace:
     """The search space a controller declares (see the module docstring)."""
     module = sys.modules[controller_class(controller_name).__module__]
     if getattr(module, "SEARCH_SPACE", None) is None:
-        raise ValueError(f"controller {controller_name!r} declares no SEARCH_SPACE (see exhil/tune.py)")
+        from exhil_lib.errors import BadValue
+        raise BadValue(f"controller {controller_name!r} declares no SEARCH_SPACE, so it cannot be tuned: its module "
+                       f"({module.__name__}) needs one, e.g. SEARCH_SPACE = {{\"common.kp\": (1.0, 100.0, \"log\")}} "
+                       f"(docs/controllers.md, \"Adding a law\"; exhil/tune.py)")
     spec = {"space": module.SEARCH_SPACE, "fixed": getattr(module, "SEARCH_FIXED", None) or {},
             "start": getattr(module, "SEARCH_START", None) or {}}
     params = []

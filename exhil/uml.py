@@ -902,8 +902,51 @@ def _parse_env(items: Iterable[str]) -> dict[str, str]:
     return out
 
 
+def _env_item(text: str) -> str:
+    k, sep, _ = text.partition("=")
+    if not sep or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", k):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE")
+    return text
+
+
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= n <= 64:
+        raise argparse.ArgumentTypeError(f"{text!r} must be within 1 .. 64")
+    return n
+
+
+_count.bounds = (1, 64, False)
+_count.kind = int
+
+
+def _seconds(text: str) -> float:
+    import math
+    try:
+        s = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(s) and 0 < s <= 86400 * 7):
+        raise argparse.ArgumentTypeError(f"{text!r} must be above 0 and at most 604800 s")
+    return s
+
+
+_seconds.bounds = (0, 86400 * 7, True)
+_seconds.kind = float
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """A wrong argument in one line and exit code 2, as every exhil command answers."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(prog: str = "python -m exhil.uml") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _OneLineParser(
         prog=prog, description="Run a command on a user-mode-linux kernel with SocketCAN vcan up "
         "(for hosts, WSL2 and containers without vcan).",
         epilog="exit status: the command's; 124 timeout; 125 UML/vcan did not come up. "
@@ -912,12 +955,12 @@ def build_parser(prog: str = "python -m exhil.uml") -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="with --setup: ignore the cached kernel")
     p.add_argument("--check", action="store_true",
                    help="exit 0 if native vcan works, 2 if UML is needed and works, 1 if neither")
-    p.add_argument("--vcan", type=int, default=1, metavar="N", help="create vcan0..vcanN-1 (1)")
+    p.add_argument("--vcan", type=_count, default=1, metavar="N", help="create vcan0..vcanN-1 (1)")
     p.add_argument("--mem", default="1G", help="UML memory (1G)")
     p.add_argument("--cwd", default=None, metavar="DIR", help="working directory (current)")
-    p.add_argument("--timeout", type=float, default=None, metavar="S",
+    p.add_argument("--timeout", type=_seconds, default=None, metavar="S",
                    help="kill the command after S seconds (exit 124)")
-    p.add_argument("--env", action="append", default=[], metavar="K=V", help="set for the command")
+    p.add_argument("--env", action="append", default=[], metavar="K=V", type=_env_item, help="set for the command")
     p.add_argument("-v", "--verbose", action="store_true", help="show the kernel's console too")
     p.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND ARGS...")
     return p

@@ -5,8 +5,11 @@ It listens, without transmitting, for `duration` seconds and checks:
 - each position sensor: present, at its cycle time, E2E valid (CRC, counter), in range, status OK;
 - each valve: answering (its status frame, where the profile maps one), and its state;
 - the ECU: heartbeat present and fresh, its mode, enable and E-stop.
-The result is one line per check (PASS / FAIL / INFO and why). `exhil preflight` prints it and exits
-non-zero on any FAIL; `exhil gateway --preflight` refuses to start on one.
+The result is one line per check (PASS / WARN / FAIL / INFO and why). `exhil preflight` prints it and
+exits non-zero on any FAIL; `exhil gateway --preflight` refuses to start on one. A WARN passes but says
+that a rate or an age is outside what the profile expects: frames that come more than RATE_SLACK times
+their cycle time apart (at 3 times it is a FAIL), an ECU last heard more than AGE_CYCLES of its cycles
+ago.
 """
 
 from __future__ import annotations
@@ -22,10 +25,14 @@ from exhil_lib.machine import JOINTS, load_machine
 from exhil_lib import roles
 
 
+RATE_SLACK = 1.25      # median interval / cycle time beyond which a frame's rate is out of bounds (WARN)
+AGE_CYCLES = 3         # an ECU heard last more than this many of its cycles ago: WARN
+
+
 @dataclass
 class Check:
     name: str
-    status: str        # PASS, FAIL, INFO
+    status: str        # PASS, WARN, FAIL, INFO
     detail: str
 
     def __str__(self) -> str:
@@ -102,7 +109,12 @@ def preflight(bus, profile, duration: float = 1.0) -> list[Check]:
         if n > 1 and interval > 3 * period:
             problems.append(f"one frame every {interval * 1000:.1f} ms (expected {period * 1000:.0f} ms)")
         detail = f"{v[-1] * 1000:.2f} mm, {n} frames, every {interval * 1000:.2f} ms" if n > 1 else f"{v[-1] * 1000:.2f} mm"
-        checks.append(Check(f"{j} sensor", "FAIL" if problems else "PASS", "; ".join(problems) or detail))
+        slow = n > 1 and not problems and interval > RATE_SLACK * period
+        if slow:
+            detail += (f": slower than the profile's cycle of {period * 1000:g} ms (x{interval / period:.2f}; "
+                       f"the gateway would see a position {interval * 1000:.1f} ms old)")
+        checks.append(Check(f"{j} sensor", "FAIL" if problems else ("WARN" if slow else "PASS"),
+                            "; ".join(problems) or detail))
     names = {v: k for k, v in choice_table(contract, "boom.valve_state").items()} if vs_msg else {}
     for i, j in enumerate(JOINTS):
         if i not in valve_states:
@@ -121,11 +133,30 @@ def preflight(bus, profile, duration: float = 1.0) -> list[Check]:
         mode = modes.get(int(last["ecu.mode"]), str(last["ecu.mode"]))
         age = time.monotonic() - last["_t"]
         fresh = age <= max(profile.timing.heartbeat_timeout, 0.05)
+        cycle = contract.cycle_time("ecu.mode") or 0.01
+        gaps = np.diff([e["_t"] for e in ecu])
+        interval = float(np.median(gaps)) if gaps.size else float("nan")
         detail = (("" if fresh else "ECU heartbeat stale; ") + f"mode {mode}, enable {int(last.get('ecu.enable', 0))}, E-stop {int(last.get('ecu.estop', 0))}, "
                   f"heartbeat {len(ecu)} frames, last {age * 1000:.0f} ms ago")
-        checks.append(Check("ECU", "PASS" if fresh and not last.get("ecu.estop", 0) else "FAIL", detail))
+        late = []
+        if age > AGE_CYCLES * cycle:
+            late.append(f"last heard {age * 1000:.0f} ms ago, more than {AGE_CYCLES} of its {cycle * 1000:g} ms cycles")
+        if gaps.size and interval > RATE_SLACK * cycle:
+            late.append(f"one heartbeat every {interval * 1000:.1f} ms against its cycle of {cycle * 1000:g} ms")
+        status = "PASS" if fresh and not last.get("ecu.estop", 0) else "FAIL"
+        if status == "PASS" and late:
+            status, detail = "WARN", detail + ": " + "; ".join(late)
+        checks.append(Check("ECU", status, detail))
     return checks
 
 
 def passed(checks: list[Check]) -> bool:
     return all(c.status != "FAIL" for c in checks)
+
+
+def verdict(checks: list[Check]) -> str:
+    """The last line of a pre-flight: passed (and how many warnings), or FAILED."""
+    if not passed(checks):
+        return "FAILED"
+    warned = sum(c.status == "WARN" for c in checks)
+    return "all checks passed" + (f", {warned} warning{'s' if warned > 1 else ''} (WARN above)" if warned else "")

@@ -724,9 +724,11 @@ def test_the_closed_loop_over_udp_multicast_with_the_nodes_in_their_own_processe
 
 def test_gateway_preflight_on_a_canopen_profile_scans_the_nodes():
     """exhil gateway --preflight on a CANopen profile runs the per-node scan (preflight_lines): with no
-    device on its bus, each node is named as not seen, and the gateway does not start."""
-    p = subprocess.run([sys.executable, "-m", "exhil.cli", "gateway", "--profile", "canopen", "--preflight"],
-                       capture_output=True, text=True, timeout=120)
+    device on its bus, each node is named as not seen, and the gateway does not start. (On a bus that
+    crosses processes: on the profile's embedded one a gateway process alone is refused in one line.)"""
+    bus = f"udp_multicast:239.74.199.78:{47000 + (os.getpid() + 7) % 2000}"
+    p = subprocess.run([sys.executable, "-m", "exhil.cli", "gateway", "--profile", "canopen", "--bus", bus,
+                        "--preflight"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 1 and "Traceback" not in p.stdout + p.stderr
     for name, node_id in (("boom_sensor", 0x11), ("bucket_valve", 0x23)):
         assert any(line.startswith("FAIL") and f"{name} 0x{node_id:02X}" in line and "not seen" in line

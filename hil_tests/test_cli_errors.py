@@ -41,6 +41,18 @@ CASES = [
     (["run", "--mode", "fast"], "invalid choice"),
     (["run", "--feedforward", "model"], "invalid choice"),
     (["plant", "--scenario", "s9"], "no scenario 's9'"),
+    # issue 21: a period that would allocate a whole cycle of 1 ns ticks, a timeout no sensor can meet,
+    # a preflight (or any node) alone on the embedded bus, which lives inside one process
+    (["run", "--timing", "period=1e-9"], "period=1e-9: must be within 0.0001 .. 1"),
+    (["run", "--timing", "sensor_timeout=0.0005"], "sensor_timeout = 0.0005 s is shorter than the period"),
+    (["run", "--timing", "max_counter_delta=1.5"], "is not an integer"),
+    (["run", "--gain", "no_such_gain=1"], "unknown gain(s) ['no_such_gain']"),
+    (["preflight"], "lives inside one process"),
+    (["gateway", "--listen-only"], "lives inside one process"),
+    (["ecu", "status"], "lives inside one process"),
+    (["jog", "--joint", "arm", "--command", "0.05"], "lives inside one process"),
+    (["run", "--json", "/nonexistent-dir/r.json"], "no folder '/nonexistent-dir'"),
+    (["compare", "--controllers", "fo-astsmc,nope"], "unknown controller 'nope'"),
     (["plant", "--fault", "bogus:arm@1"], "unknown fault kind 'bogus'"),
     (["plant", "--fault", "frozen:stick@1"], "unknown joint 'stick'"),
     (["plant", "--bus", "nonsense:x"], "nonsense"),
@@ -168,3 +180,67 @@ def test_a_sigterm_that_lands_in_a_finalizer_stops_the_node_without_a_traceback(
     assert r.returncode == 0 and r.stdout.strip() == "stop flag True"
     assert "KeyboardInterrupt" not in r.stderr
     assert "ValueError: a bug in a finalizer" in r.stderr
+
+
+@pytest.mark.parametrize("table, said", [
+    ("[calibration.arm]\nsign = 3", "[calibration.arm]: sign = 3 must be 1 or -1"),
+    ("[valves.boom]\nsign = 0", "[valves.boom]: sign = 0 must be 1 or -1"),
+    ("[timing]\nmax_counter_delta = 1.5", "[timing]: max_counter_delta = 1.5 must be a whole number from 1 to 15"),
+    ("[timing]\nsensor_timeout = 0.0005", "sensor_timeout = 0.0005 s is shorter than the period"),
+    ("[timing]\nperiod = 1e-9", "period = 1e-09 s must be within 0.0001 .. 1 s"),
+    ("[timing]\nsensor_timout = 0.01", "[timing]: unknown key 'sensor_timout'"),
+    ("[valves.arm]\ndeadband = 0.7", "deadband = 0.7 must be within 0 .. 0.5"),
+])
+def test_a_profile_value_out_of_its_bounds_is_one_line(tmp_path, table, said):
+    """Issue 21: a profile's `sign = 3` or `max_counter_delta = 1.5` was taken silently (the command line
+    refused 1.5). The profile's own values are checked as --timing's are: one line, exit 2."""
+    path = tmp_path / "bad.toml"
+    path.write_text(f'extends = "bench"\nname = "bad"\n{table}\n')
+    r = _exhil(["run", "--profile", str(path)])
+    out = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(out) == 1 and said in out[0], out
+
+
+@pytest.mark.parametrize("content, said", [
+    ('{ mode: "peer", bogus', "not a Zenoh configuration"),
+    ('{ mode: "nonsense" }', "unknown variant `nonsense`"),
+])
+def test_a_broken_zenoh_configuration_is_one_line_before_the_run(tmp_path, content, said):
+    """Issue 21: a broken --zenoh-config printed a traceback, then the run went on without telemetry and
+    exited 0. Now: one line, exit 2, and no run (no header)."""
+    path = tmp_path / "broken.json5"
+    path.write_text(content)
+    r = _exhil(["run", "--telemetry", "--zenoh-config", str(path)])
+    out = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(out) == 1 and said in out[0] and "exhil run: scenario" not in r.stdout, out
+
+
+def test_a_zenoh_endpoint_zenoh_refuses_is_one_line_before_the_run():
+    r = _exhil(["run", "--telemetry", "--connect", "garbage"])
+    out = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(out) == 1 and "Endpoints must be of the form" in out[0], out
+
+
+def test_tune_on_a_law_without_a_search_space_is_one_line():
+    """Issue 21: a law added without SEARCH_SPACE (docs/controllers.md) ended `exhil tune` in a traceback,
+    exit 1. The law here is registered the way a new module registers one."""
+    code = ("import sys, numpy as np\n"
+            "from gateway.controllers.base import Controller, register\n"
+            "@register('no-search-space')\n"
+            "class NoSearch(Controller):\n"
+            "    def reset(self, error0): pass\n"
+            "    def update(self, error): return np.zeros(3)\n"
+            "import exhil.cli\n"
+            "sys.exit(exhil.cli.main(['tune', '--controller', 'no-search-space', '--budget', '4']))\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    out = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(out) == 1 and "declares no SEARCH_SPACE" in out[0], out
+
+
+def test_a_lone_plant_that_stalls_in_lockstep_ends_with_one_line():
+    """Issue 21: `exhil plant` alone in lockstep waited for a gateway, then ended in LockstepStalled."""
+    r = _exhil(["plant", "--bus", ABSENT_GROUP, "--stall-timeout", "1"])
+    lines = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    assert r.returncode == 1 and "Traceback" not in r.stdout + r.stderr
+    assert lines[0].startswith("plant on ") and len(lines) == 2, lines
+    assert "lockstep stalled: no valve command from the gateway" in lines[1] and "is `exhil gateway`" in lines[1]

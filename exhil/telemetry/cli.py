@@ -57,8 +57,10 @@ def telemetry_from_args(args):
     """A context manager giving the Telemetry these flags ask for, or None (telemetry off)."""
     if not getattr(args, "telemetry", False):
         return contextlib.nullcontext(None)
+    from exhil.telemetry.config import check_settings
     from exhil.telemetry.publisher import Telemetry
-    return Telemetry(args.machine, settings_from_args(args), commands=bool(getattr(args, "zenoh_commands", False)))
+    settings = check_settings(settings_from_args(args))      # a configuration Zenoh refuses: one line, now
+    return Telemetry(args.machine, settings, commands=bool(getattr(args, "zenoh_commands", False)))
 
 
 def open_telemetry(args):
@@ -108,12 +110,16 @@ def add_commands(sub) -> None:
 
 
 def _cmd_monitor(args) -> int:
+    from exhil.telemetry.config import check_settings
     from exhil.telemetry.monitor import main
+    check_settings(settings_from_args(args))
     return main(args)
 
 
 def _cmd_record(args) -> int:
+    from exhil.telemetry.config import check_settings
     from exhil.telemetry.record import main
+    check_settings(settings_from_args(args))
     return main(args)
 
 

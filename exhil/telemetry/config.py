@@ -144,6 +144,20 @@ def open_session(settings: ZenohSettings, *, retry_for: float = 0.0, on_wait=Non
             conf = build_config(settings)
 
 
+def check_settings(settings: ZenohSettings) -> ZenohSettings:
+    """The settings as Zenoh will take them: a configuration or an endpoint it refuses is the user's
+    to fix, said in one line before anything starts (exhil_lib.errors.BadValue)."""
+    import zenoh
+
+    from exhil_lib.errors import BadValue
+    try:
+        build_config(settings)
+    except zenoh.ZError as exc:
+        why = " ".join(str(exc).split()).split(" at /")[0]
+        raise BadValue(f"Zenoh ({settings.describe()}): {why[:300]}") from None
+    return settings
+
+
 def settings_from_args(args) -> ZenohSettings:
     """The Zenoh settings of a command's parsed --zenoh-* / --connect / --listen flags (exhil/telemetry/cli.py)."""
     return ZenohSettings(config_file=getattr(args, "zenoh_config", None), mode=getattr(args, "zenoh_mode", None),

@@ -29,9 +29,10 @@ class MonitorState:
         self.loop = None
         self.status: dict[str, dict] = {}
         self.info: dict[str, dict] = {}
-        self.events = collections.deque(maxlen=8)
+        self.events = collections.deque(maxlen=64)
         self.alive: set[str] = set()
         self.ended: set[str] = set()
+        self.final: dict[str, dict] = {}    # a node's `end` event: what it says of the node's end
         self.samples = 0
         self.last_data = None
 
@@ -64,9 +65,27 @@ class MonitorState:
                 self.events.append(d)
                 if d.get("kind") == "end":
                     self.ended.add(m.node)
+                    self.final[m.node] = d
 
     def has_data(self) -> bool:
         return self.joint is not None
+
+    def events_in_order(self) -> list[dict]:
+        """The events by when they happened, not by when they arrived (the nodes publish in batches, each
+        on its own schedule). Nodes of one process share the run's clock (t); nodes in their own
+        processes in real time each count t from their own start, so there the wall time of the event
+        is t plus the node's epoch."""
+        run = (self.info.get("gateway") or {}).get("run") or {}
+        shared_clock = run.get("mode") == "lockstep" or run.get("processes", "single") == "single"
+
+        def when(e):
+            t, epoch = e.get("t"), e.get("epoch_ns")
+            if isinstance(t, (int, float)) and t == t:
+                if shared_clock or not isinstance(epoch, (int, float)):
+                    return (0, float(t), e.get("seq", 0))
+                return (0, epoch * 1e-9 + float(t), e.get("seq", 0))
+            return (1, float(e.get("wall") or 0.0), e.get("seq", 0))
+        return sorted(self.events, key=when)
 
 
 def _f(x, fmt="{:+9.3f}", scale=1.0, none="        -"):
@@ -95,18 +114,31 @@ def render(st: MonitorState, client: TelemetryClient | None, where: str, width: 
         L.append(f"run: scenario {run.get('scenario', '?')}, controller {cfg.get('controller') or run.get('controller', '?')}, "
                  f"{run.get('mode', '?')}, bus {(cfg.get('bus') or {}).get('interface', '?')}:"
                  f"{(cfg.get('bus') or {}).get('channel', '?')}")
+    ended = "gateway" in st.ended
     if j is not None:
         phase = schema.PHASES[j["phase"]] if j["phase"] < len(schema.PHASES) else j["phase"]
         dur = (cfg.get("cycle") or {}).get("duration_s")
         ct = f"cycle {j['cycle_time']:7.3f}" + (f" / {dur:.3f} s" if dur else " s")
-        L.append(f"gateway: {gs.get('state', '?'):<8} phase {phase:<8} tick {j['tick']:>8}  t {j['t']:9.3f} s  "
-                 f"{ct}   valves {'DRIVEN' if j['drive'] else 'neutral'}")
+        if ended:
+            # its last row is from before it ended: as it ends the gateway sets the valves neutral
+            cycle = gs.get("cycle") or {}
+            how = ("cycle done" if cycle.get("done") else f"cycle aborted: {cycle['aborted']}" if cycle.get("aborted")
+                   else "no whole cycle")
+            L.append(f"gateway: ENDED    ({how}; last state {gs.get('state', '?')}, phase {phase}, tick {j['tick']}, "
+                     f"t {j['t']:.3f} s)   valves neutral")
+        else:
+            L.append(f"gateway: {gs.get('state', '?'):<8} phase {phase:<8} tick {j['tick']:>8}  t {j['t']:9.3f} s  "
+                     f"{ct}   valves {'DRIVEN' if j['drive'] else 'neutral'}")
     else:
-        L.append(f"gateway: {gs.get('state', 'no data yet')}")
+        L.append(f"gateway: {'ENDED' if ended else gs.get('state', 'no data yet')}")
     ecu_mode = es.get("mode") or (schema.ECU_MODES.get(j["ecu_mode"]) if j else None) or "?"
     L.append(f"ECU: {ecu_mode:<7} enable {'on' if es.get('enable') else 'off'}   cycle request {es.get('cycle_seq', '?')}"
              f"   gateway heartbeat {'ok' if es.get('gateway_alive') else ('lost' if es else '?')}")
     fault = gs.get("fault") or {}
+    latched = ((st.final.get("gateway") or {}).get("faults") or {}).get("latched") if ended else None
+    if ended and latched and latched != "NONE" and not fault.get("code"):
+        fault = {"code": -1, "name": latched, "joint": 0,
+                 "reason": ((st.final.get("gateway") or {}).get("faults") or {}).get("reason", "")}
     if fault.get("code"):
         L.append(f"FAULT: {fault.get('name')} ({JOINTS[fault['joint'] - 1] if fault.get('joint') else 'machine'}): "
                  f"{fault.get('reason')}")
@@ -145,7 +177,7 @@ def render(st: MonitorState, client: TelemetryClient | None, where: str, width: 
         L.append("received: " + ("; ".join(parts) if parts else "nothing yet"))
     L.append("")
     L.append("events:")
-    for e in list(st.events)[-6:]:
+    for e in st.events_in_order()[-6:]:
         t = e.get("t")
         what = {k: v for k, v in e.items() if k not in ("seq", "node", "machine", "kind", "t", "epoch_ns", "wall",
                                                         "telemetry", "loop", "faults", "info")}

@@ -122,6 +122,9 @@ def report(rec: Recording, cycle: int = -1) -> dict:
     cyc = cycles(g)
     if not cyc:
         raise ValueError(f"{rec.path}: the recording holds no tick of a dig cycle (phase = cycle)")
+    if not -len(cyc) <= cycle < len(cyc):
+        raise ValueError(f"{rec.path}: --cycle {cycle}: the recording holds {len(cyc)} dig cycle"
+                         f"{'s' if len(cyc) > 1 else ''} (0 .. {len(cyc) - 1}, or -1 for the last)")
     sel = cyc[cycle]
     metrics = tracking_metrics(g["reference"][sel], g["position"][sel])
     end = _end_event(rec, "gateway")
@@ -262,10 +265,15 @@ def plots(rec: Recording, out_dir: Path, stem: str, cycle: int = -1) -> list[Pat
 def main(args) -> int:
     try:
         rec = load(args.file)
+    except Exception as exc:  # noqa: BLE001 - whatever the MCAP reader says of a file it cannot read
+        print(f"exhil report: {args.file}: not a recording exhil report can read: "
+              f"{' '.join(str(exc).split())[:200] or type(exc).__name__}", file=sys.stderr)
+        return 2
+    try:
         result = report(rec, args.cycle)
-    except (OSError, ValueError) as exc:
-        print(f"exhil report: {exc}", file=sys.stderr)
-        return 1
+    except ValueError as exc:
+        print(f"exhil report: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
     print(format_table(result, f"{(result['scenario'] or '?').upper()} with {result['controller']} over "
                                f"{result['bus']['interface']}:{result['bus']['channel']} ({result['mode']}), "
                                f"from {args.file}"))
