@@ -379,18 +379,20 @@ def test_a_valve_that_timed_out_takes_a_restarted_gateways_first_frame():
 # ---------------------------------------------------------------------------- 7. endings
 @pytest.mark.slow
 def test_a_run_whose_cycle_never_starts_says_why_in_one_line_and_in_its_json(tmp_path):
-    """A fault before the cycle (here a sensor timeout that no frame from another process can meet): exit
-    code 1, one line that says why, the --json written with the fault and the reason. Before: a
-    traceback, no JSON."""
+    """A cycle that never starts (here a heartbeat timeout of one period: the gateway's heartbeat comes
+    every 10 ms, so the ECU never finds it fresh and never goes to AUTO): exit code 1, one line that says
+    why, the --json written with the reason. Before: a traceback, no JSON. (A timeout shorter than the
+    period, which this test used before, is now refused as the user's mistake.)"""
+    from exhil.tune import short_scenario
     out = tmp_path / "r.json"
     r = _exhil("run", "--mode", "realtime", "--bus", "udp_multicast:239.74.171.4:43714",
-               "--timing", "sensor_timeout=0.00001", "--json", str(out))
+               "--scenario", short_scenario("s1", 2.6, tmp_path),
+               "--timing", "heartbeat_timeout=0.001", "--json", str(out))
     assert r.returncode == 1 and "Traceback" not in r.stdout + r.stderr
-    assert "no result: the dig cycle never started: SENSOR_TIMEOUT" in r.stderr or \
-        "no result: the dig cycle was aborted: SENSOR_TIMEOUT" in r.stderr, r.stderr
+    assert "no result: the dig cycle never started" in r.stderr, r.stderr
     result = json.loads(out.read_text())
-    assert result["completed"] is False and result["fault"]["code"] == "SENSOR_TIMEOUT"
-    assert "average" not in result and result["why"]
+    assert result["completed"] is False and "never started" in result["why"]
+    assert "average" not in result
 
 
 @pytest.mark.slow
