@@ -306,7 +306,8 @@ def main(args) -> int:
     minimal_timer_slack()     # for this thread: the floor and the gateway's loop both run in it
     out: dict = {"machine": {"python": platform.python_version(), "platform": platform.platform(),
                              "cpus": os.cpu_count()}}
-    cfg = RunConfig(scenario="s1", controller="fo-astsmc", profile=args.profile)
+    scenario = getattr(args, "scenario", None) or "s1"
+    cfg = RunConfig(scenario=scenario, controller="fo-astsmc", profile=args.profile)
     profile = resolve_profile(cfg)
     if args.bus:                      # a bus that cannot open is said now, not after the lockstep part
         from exhil.run import check_config
@@ -314,7 +315,8 @@ def main(args) -> int:
     repeat = args.repeat
 
     # 1. lockstep speed, embedded bus (also gives a real error sequence for the compute benchmark)
-    print(f"lockstep: S1 on the embedded bus, {repeat} times ...", flush=True)
+    print(f"lockstep: {Path(scenario).stem.upper() if scenario.endswith('.toml') else scenario.upper()} on the "
+          f"embedded bus, {repeat} times ...", flush=True)
     speeds = []
     for _ in range(repeat):
         gateway, clock, wall, _ = run_embedded_lockstep(cfg, profile)
@@ -369,7 +371,7 @@ def main(args) -> int:
         bus = "socketcan:vcan0"
     else:
         bus = "udp_multicast:239.74.163.2"
-    rt_cfg = RunConfig(scenario="s1", controller="fo-astsmc", mode="realtime", profile=args.profile, bus=bus,
+    rt_cfg = RunConfig(scenario=scenario, controller="fo-astsmc", mode="realtime", profile=args.profile, bus=bus,
                        processes="multi",
                        # this shared VM stalls for several ms: do not let a stall end the measurement
                        timing_overrides={"sensor_timeout": 0.5, "valve_timeout": 0.5, "heartbeat_timeout": 1.0,

@@ -326,6 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="repetitions of the lockstep and real-time parts (default 3); the JSON's figures are "
                          "the median repetition's, `repetitions` has each")
     be.add_argument("--profile", type=profile_arg)
+    be.add_argument("--scenario", type=scenario_arg, default="s1",
+                    help="the cycle of the lockstep and real-time parts (default s1, the figures docs/ give)")
     be.set_defaults(func=cmd_bench)
 
     f = sub.add_parser("faults", help="the fault matrix: inject each fault over the bus, time the reaction")

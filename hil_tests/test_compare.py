@@ -72,13 +72,28 @@ def test_compare_on_a_short_horizon_over_the_bus(tmp_path):
                                                                            res[other]["average"]["rmse_mm"])
     md = markdown(out)
     assert "| fo-astsmc |" in md and "Improvement of FO-ASTSMC" in md and "## Verdict" in md
+    # a horizon's figures are not the paper's (whole-cycle) ones: said beside them, and no verdict; S2's
+    # loads start at 7 s, so up to 1.5 s it is S1, and its rows are S1's
+    assert "Only the first 1.5 s of the 22 s cycle were run (--horizon)" in md
+    assert "paper average (whole cycle)" in md and "S2 equals S1 here" in md
+    assert out["verdict"] == ["no verdict: only the first 1.5 s of the cycle were run; the paper's claim is about "
+                              "the whole 22 s cycle (run without --horizon)"] and " beats " not in md
+    assert out["results"]["s2"]["pid"]["average"] == out["results"]["s1"]["pid"]["average"]
     out["_runs"] = runs
     from exhil.compare import plots
+    from exhil.compare_plots import skipped, tracking_figure
     paths = plots(out, tmp_path / "figs")
-    assert {p.name for p in paths} >= {"fig7_tracking_s1.png", "fig8_control_s1.png", "fig9_tracking_s2.png",
-                                       "fig10_control_digging.png", "fig11_control_unloading.png"}
+    # the digging (7-10 s) and unloading (18-21 s) windows lie beyond 1.5 s: not written empty
+    assert {p.name for p in paths} == {"fig7_tracking_s1.png", "fig8_control_s1.png", "fig9_tracking_s2.png"}
+    assert set(skipped(out)) == {"fig10_control_digging.png", "fig11_control_unloading.png"}
     for p in paths:
         assert p.stat().st_size > 20_000 and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # each cylinder's error panel: every law's legend entry is that cylinder's RMSE, not the average
+    fig = tracking_figure(out, "s1")
+    for i, j in enumerate(JOINTS):
+        labels = [t.get_text() for t in fig.axes[3 + i].get_legend().get_texts()]
+        for c in CONTROLLERS:
+            assert f"{c.upper()} (RMSE {out['results']['s1'][c]['joints'][j]['rmse_mm']:.3f} mm)" in labels, labels
 
 
 @pytest.mark.slow
@@ -122,3 +137,50 @@ def test_compare_without_the_feedforward_on_a_short_horizon():
         assert r["samples"] == 1001 and math.isfinite(r["average"]["rmse_mm"])
     assert all(r["job"]["feedforward"] == "none" for r in runs.values())
     assert "WITHOUT the shared feedforward" in markdown(out)
+
+
+@pytest.mark.slow
+def test_compare_takes_the_laws_to_compare_by_name(tmp_path):
+    path = tmp_path / "cmp.json"
+    out = subprocess.run([sys.executable, "-m", "exhil.cli", "compare", "--horizon", "0.3", "--controllers", "pid,tsmc",
+                          "--json", str(path)], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    data = json.loads(path.read_text())
+    assert data["controllers"] == ["pid", "tsmc"]
+    assert all(set(data["results"][s]) == {"pid", "tsmc", "ranking_by_rmse"} for s in ("s1", "s2", "s3"))
+    assert "# PID, TSMC, over the CAN path" in out.stdout
+
+
+def _doc_blocks(kind: str) -> list[str]:
+    import textwrap
+    from pathlib import Path
+    text = (Path(__file__).resolve().parents[1] / "docs" / "controllers.md").read_text()
+    section = text[text.index("## Adding a law"):]
+    return [textwrap.dedent(b.split("```", 1)[0]) for b in section.split(f"```{kind}\n")[1:]]
+
+
+def test_a_law_added_as_the_docs_say_is_compared_with_no_list_edited(tmp_path):
+    """docs/controllers.md, "Adding a law": its module and its gain file, as written there (under a name of
+    this test's own), and `exhil compare`'s default (every registered law) runs it beside the others."""
+    import importlib.util
+    import uuid
+    from exhil.compare import every_law
+    from exhil_lib.resources import data_dir
+    name = f"doc-example-{uuid.uuid4().hex[:6]}"
+    module_text, = _doc_blocks("python")
+    gains_text, = _doc_blocks("toml")
+    module = tmp_path / "doc_example_law.py"
+    module.write_text(module_text.replace('register("pd")', f'register("{name}")'))
+    gain_file = data_dir("exhil_lib.gains") / f"{name}.toml"       # gains/<name>.toml, where a law's gains live
+    gain_file.write_text(gains_text.replace('controller = "pd"', f'controller = "{name}"'))
+    try:
+        spec = importlib.util.spec_from_file_location("doc_example_law", module)
+        spec.loader.exec_module(importlib.util.module_from_spec(spec))
+        assert name in every_law() and every_law()[:4] == CONTROLLERS
+        out = run_compare(horizon=0.3, workers=1, scenarios=["s1"], progress=lambda *_: None)
+    finally:
+        gain_file.unlink()
+    assert out["controllers"][-1] == name
+    r = out["results"]["s1"][name]
+    assert r["samples"] == 301 and r["average"]["rmse_mm"] < 1.0, r     # it tracks
+    assert name.upper() in markdown(out)

@@ -116,15 +116,22 @@ def _screen(cmd: list[str], seconds: float, cols: int = 150, rows: int = 50) -> 
     return [line.rstrip() for line in screen.display], p.returncode
 
 
+BENCH_GROUP = "239.74.199.91"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    """A running bench (plant, ECU, gateway in real time, each its own process) the tools watch."""
+    procs = _bench(BENCH_GROUP, PORT, gateway=True)
+    yield BENCH_GROUP
+    _stop(*procs)
+
+
 # ---------------------------------------------------------------------------- watching
-def test_cantools_monitor_shows_a_running_bench_decoded_with_the_project_s_dbc():
-    group = "239.74.199.91"
-    procs = _bench(group, PORT)
-    try:
-        lines, code = _screen(["cantools", "monitor", DBC, "-i", "udp_multicast", "-c", group,
-                               "--bus-kwargs", f"port={PORT}"], seconds=6.0)
-    finally:
-        _stop(*procs)
+@pytest.mark.slow
+def test_cantools_monitor_shows_a_running_bench_decoded_with_the_project_s_dbc(bench):
+    lines, code = _screen(["cantools", "monitor", DBC, "-i", "udp_multicast", "-c", bench,
+                           "--bus-kwargs", f"port={PORT}"], seconds=6.0)
     text = "\n".join(lines)
     assert code == 0, text
     m = re.search(r"Received: (\d+), Discarded: (\d+), Errors: (\d+)", text)
@@ -135,24 +142,21 @@ def test_cantools_monitor_shows_a_running_bench_decoded_with_the_project_s_dbc()
     assert all(0.0 < float(v) < 1.0 for _, v in position), position      # within the strokes, m
     assert re.search(r"(Boom|Arm|Bucket)PosStatus: OK", text), text
     assert "EcuMode: OFF" in text or "EcuMode: MANUAL" in text, text
-    assert re.search(r"(Boom|Arm|Bucket)VlvState: NEUTRAL_TIMEOUT", text), text   # no gateway: valves neutral
+    # the ECU not in AUTO: the gateway keeps the valves neutral, their enable off
+    assert re.search(r"(Boom|Arm|Bucket)VlvState: NEUTRAL_DISABLED", text), text
 
 
-def test_can_viewer_shows_the_bench_s_frames_at_their_cycle_times():
-    group = "239.74.199.92"
-    procs = _bench(group, PORT)
-    try:
-        lines, code = _screen([sys.executable, "-m", "can.viewer", "-i", "udp_multicast", "-c", group,
-                               "--bus-kwargs", f"port={PORT}"], seconds=5.0)
-    finally:
-        _stop(*procs)
+@pytest.mark.slow
+def test_can_viewer_shows_the_bench_s_frames_at_their_cycle_times(bench):
+    lines, code = _screen([sys.executable, "-m", "can.viewer", "-i", "udp_multicast", "-c", bench,
+                           "--bus-kwargs", f"port={PORT}"], seconds=5.0)
     assert code == 0, lines
     rows = {}
     for line in lines:
         parts = line.split()
         if len(parts) >= 5 and parts[3].startswith("0x"):
             rows[int(parts[3], 16)] = float(parts[2])                     # id -> dt, s
-    assert {0x101, 0x102, 0x103, 0x010, 0x201, 0x202, 0x203} <= set(rows), lines
+    assert {0x101, 0x102, 0x103, 0x010, 0x201, 0x202, 0x203, 0x080, 0x180} <= set(rows), lines
     assert all(0.0005 < rows[i] < 0.005 for i in (0x101, 0x102, 0x103)), rows   # 1 ms sensors
     assert 0.005 < rows[0x010] < 0.05, rows                                      # the ECU's 10 ms heartbeat
 
@@ -178,16 +182,12 @@ def _decoded(path: Path) -> dict:
     return out
 
 
-def test_can_logger_records_a_running_bench_that_the_dbc_decodes(tmp_path):
-    group = "239.74.199.93"
-    procs = _bench(group, PORT, gateway=True)
+@pytest.mark.slow
+def test_can_logger_records_a_running_bench_that_the_dbc_decodes(tmp_path, bench):
     path = tmp_path / "bench.log"
-    try:
-        log = _logger(group, PORT, path)
-        time.sleep(4.0)
-        _stop(log, sig=signal.SIGINT)                 # can.logger ends on Ctrl-C, its file closed
-    finally:
-        _stop(*procs)
+    log = _logger(bench, PORT, path)
+    time.sleep(4.0)
+    _stop(log, sig=signal.SIGINT)                     # can.logger ends on Ctrl-C, its file closed
     frames = _decoded(path)
     assert {"BOOM_POS", "ARM_POS", "BUCKET_POS", "ECU_STATUS", "GATEWAY_STATUS", "VALVE_CMD",
             "BOOM_VALVE_STATUS"} <= set(frames), sorted(frames)
@@ -255,22 +255,23 @@ def _positions(group: str, port: int, seconds: float) -> np.ndarray:
     return np.array(rows)
 
 
+@pytest.mark.slow
 def test_can_player_plays_a_log_of_valve_commands_that_the_plant_follows(tmp_path):
     """A log of VALVE_CMD frames (+0.3 on the arm for 1 s) played onto a bench with can.player: the
     plant's arm valve takes each frame as a gateway's (DBC, E2E) and its cylinder extends; the boom and
     the bucket, commanded neutral, stay where they are."""
-    group = "239.74.199.94"
+    group, port = "239.74.199.94", PORT + 2           # a bench of its own: no gateway there
     log = tmp_path / "arm-out.log"
     _valve_log(log, joint=1, command=0.3, seconds=1.0)
-    bus = f"udp_multicast:{group}:{PORT}"
+    bus = f"udp_multicast:{group}:{port}"
     plant = _node("plant", "--bus", bus, "--mode", "realtime")
     try:
-        assert _heard(group, PORT, 0x102)
-        before = _positions(group, PORT, 0.5)[-1]
+        assert _heard(group, port, 0x102)
+        before = _positions(group, port, 0.5)[-1]
         player = subprocess.run([sys.executable, "-m", "can.player", "-i", "udp_multicast", "-c", group,
-                                 "--bus-kwargs", f"port={PORT}", "--", str(log)], cwd=ROOT, capture_output=True,
+                                 "--bus-kwargs", f"port={port}", "--", str(log)], cwd=ROOT, capture_output=True,
                                 text=True, timeout=60, env=_env())
-        after = _positions(group, PORT, 0.5)[-1]
+        after = _positions(group, port, 0.5)[-1]
     finally:
         _stop(plant)
     assert player.returncode == 0, player.stderr
@@ -279,16 +280,17 @@ def test_can_player_plays_a_log_of_valve_commands_that_the_plant_follows(tmp_pat
     assert abs(moved[0]) < 2.0 and abs(moved[2]) < 2.0, moved
 
 
+@pytest.mark.slow
 def test_a_tool_outside_the_project_hears_every_group_of_its_port(tmp_path):
     """The limit docs/field-tools.md states: the project's buses turn IP_MULTICAST_ALL off, a tool of
     python-can's does not, so can.logger on group A hears a bench on group B of the same port; on a port of
     its own it hears nothing of it."""
-    bench_group, other_group = "239.74.199.95", "239.74.199.96"
-    bench = _node("plant", "--bus", f"udp_multicast:{bench_group}:{PORT}", "--mode", "realtime")
+    bench_group, other_group, port = "239.74.199.95", "239.74.199.96", PORT + 4
+    bench = _node("plant", "--bus", f"udp_multicast:{bench_group}:{port}", "--mode", "realtime")
     same_port, own_port = tmp_path / "same-port.log", tmp_path / "own-port.log"
     try:
-        assert _heard(bench_group, PORT, 0x101)
-        loggers = [_logger(other_group, PORT, same_port), _logger(other_group, PORT + 1, own_port)]
+        assert _heard(bench_group, port, 0x101)
+        loggers = [_logger(other_group, port, same_port), _logger(other_group, port + 1, own_port)]
         time.sleep(3.0)
         _stop(*loggers, sig=signal.SIGINT)
     finally:

@@ -181,7 +181,7 @@ def _children(marker: str) -> list[tuple[int, str]]:
 
 
 @pytest.mark.slow
-def test_a_bench_repetition_that_cannot_finish_is_reported_and_the_others_still_are(tmp_path):
+def test_a_bench_repetition_that_cannot_finish_is_reported_and_the_others_still_are(tmp_path, short_s1):
     """Issue 21: `exhil bench` ended in a TypeError after a fault latched in a repetition, and in a
     FileNotFoundError when its listener left no .npz. Here the listener of repetition 1 is killed (its
     latency is not measured, the rest is), and the plant of repetition 2 (the gateway latches
@@ -191,7 +191,7 @@ def test_a_bench_repetition_that_cannot_finish_is_reported_and_the_others_still_
     bus = f"udp_multicast:239.74.199.82:{PORT}"
     out = tmp_path / "bench.json"
     p = subprocess.Popen([sys.executable, "-m", "exhil.cli", "bench", "--repeat", "2", "--duration", "2", "--bus", bus,
-                          "--json", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          "--scenario", short_s1, "--json", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env=_env())
     seen, killed = [], []
 
@@ -215,7 +215,7 @@ def test_a_bench_repetition_that_cannot_finish_is_reported_and_the_others_still_
             if "repetition 2/2" in text and "plant" not in killed:
                 found = [pid for pid, cmd in _children(bus) if " plant " in cmd]
                 if found:
-                    time.sleep(8.0)           # the floor, the least tick, then the gateway's run
+                    time.sleep(5.0)           # the floor (1 s), the least tick (3 s), then the gateway's run
                     for pid in found:
                         os.kill(pid, signal.SIGKILL)
                     killed.append("plant")
