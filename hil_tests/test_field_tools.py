@@ -305,25 +305,25 @@ def test_a_tool_outside_the_project_hears_every_group_of_its_port(tmp_path):
 # ---------------------------------------------------------------------------- SocketCAN
 @pytest.mark.vcan
 def test_can_logger_and_can_player_on_socketcan(tmp_path):
-    """vcan0 (inside user-mode Linux): can.logger records a lockstep run over SocketCAN, every frame
-    decodes through the DBC; can.player plays the recording back onto vcan0, and a second can.logger
-    records the same frames in the same order."""
-    from exhil.tune import short_scenario
+    """vcan0 (inside user-mode Linux): can.logger records a plant's sensors and valves on SocketCAN, every
+    frame decodes through the DBC; can.player plays the recording back onto vcan0, and a second
+    can.logger records the same frames in the same order (at their recorded times: sent as fast as it
+    can, a SocketCAN reader falls behind and the kernel drops what its buffer cannot hold)."""
     first, second = tmp_path / "run.log", tmp_path / "replayed.log"
     log = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcan", "-c", "vcan0", "-f", str(first)],
                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_env(), start_new_session=True)
     time.sleep(2.0)
-    run = subprocess.run([sys.executable, "-m", "exhil.cli", "run", "--bus", "socketcan:vcan0", "--scenario",
-                          short_scenario("s1", 0.65, tmp_path)], cwd=ROOT, capture_output=True, text=True,
-                         timeout=600, env=_env())
+    run = subprocess.run([sys.executable, "-m", "exhil.cli", "plant", "--bus", "socketcan:vcan0", "--mode", "realtime",
+                          "--max-time", "1.0"], cwd=ROOT, capture_output=True, text=True, timeout=600, env=_env())
     _stop(log, sig=signal.SIGINT)
     assert run.returncode == 0, run.stdout + run.stderr
     frames = _decoded(first)
-    assert {"BOOM_POS", "VALVE_CMD", "ECU_STATUS", "GATEWAY_STATUS", "SIM_TICK"} <= set(frames), sorted(frames)
+    assert {"BOOM_POS", "ARM_POS", "BUCKET_POS", "BOOM_VALVE_STATUS"} <= set(frames), sorted(frames)
+    assert len(frames["BOOM_POS"]) > 200
     log = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcan", "-c", "vcan0", "-f", str(second)],
                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_env(), start_new_session=True)
     time.sleep(2.0)
-    player = subprocess.run([sys.executable, "-m", "can.player", "-i", "socketcan", "-c", "vcan0", "--ignore-timestamps",
+    player = subprocess.run([sys.executable, "-m", "can.player", "-i", "socketcan", "-c", "vcan0",
                              "--", str(first)], cwd=ROOT, capture_output=True, text=True, timeout=600, env=_env())
     time.sleep(2.0)
     _stop(log, sig=signal.SIGINT)

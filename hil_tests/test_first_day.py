@@ -175,7 +175,7 @@ def _children(marker: str) -> list[tuple[int, str]]:
                 cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
             except OSError:
                 continue
-            if marker in cmd and "pytest" not in cmd:
+            if marker in cmd and int(d.name) != os.getpid() and "-m exhil.cli bench" not in cmd:
                 out.append((int(d.name), cmd))
     return out
 
