@@ -423,6 +423,7 @@ def test_the_generator_reaches_every_command_and_its_options(files):
     assert len(all_cases) > 500
 
 
+@pytest.mark.beside_vcan          # answers, not timings: the vcan session's load beside it changes nothing
 def test_every_command_refuses_hostile_input_in_one_line_with_exit_2(files):
     t0 = time.perf_counter()
     all_cases = cases(files)

@@ -58,6 +58,7 @@ def short_s1(tmp_path_factory) -> str:
 
 # ---------------------------------------------------------------------------- the first run
 @pytest.mark.slow
+@pytest.mark.beside_vcan          # lockstep, judged by what it prints: the vcan session's load changes nothing
 def test_the_first_run_says_it_compiles_and_names_its_profile_and_bus(tmp_path, short_s1):
     """An empty numba cache: the first `exhil run` says it compiles (it printed nothing for 30-96 s), and
     how long it took; the next run, on the same cache, says nothing of it. The header names the profile
@@ -336,6 +337,7 @@ def _guide_commands(section: str) -> list[list[str]]:
 
 
 @pytest.mark.slow
+@pytest.mark.beside_vcan          # lockstep: the same numbers however loaded the host
 def test_the_three_terminal_guide_runs_as_written_and_gives_exhil_run_s_numbers(tmp_path, short_s1):
     """docs/bench-in-three-terminals.md, lockstep: its three commands (plant, ECU, gateway), in its order,
     on a bus of this test's own and a short cycle, give the gateway's table, equal to the embedded run's

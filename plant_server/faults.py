@@ -82,6 +82,12 @@ class FaultSpec:
             s, _, d = when.partition("+")
             start = float(s)
             duration = float(d) if d else None
+        import math
+        for name, v in (("start", start), ("duration", duration), *params.items()):
+            if v is not None and not math.isfinite(v):
+                raise BadValue(f"fault {text!r}: {name} = {v} is not a finite number")
+        if start < 0 or (duration is not None and duration < 0):
+            raise BadValue(f"fault {text!r}: a start and a duration are at least 0 s")
         if kind in ONE_SHOT and duration is None and kind not in ("range", "status"):
             duration = 0.0     # one frame
         return cls(kind, j, start, duration, params)
