@@ -178,7 +178,9 @@ def run_compare(*, alpha_sweep: bool = False, horizon: float | None = None, work
         fo = out["results"][s].get("fo-astsmc", {}).get("average")
         if fo:
             out["improvement"][s] = {}
-            for other in (c for c in controllers if c != "fo-astsmc"):
+            # the paper's Table 6 order (as docs/results-compare.md has it), then any other law
+            for other in [c for c in ("afsmc", "tsmc", "pid") if c in controllers] + \
+                         [c for c in controllers if c not in CONTROLLERS]:
                 oa = out["results"][s].get(other, {}).get("average")
                 if oa:
                     out["improvement"][s][other] = {"rmse_pct": improvement(fo["rmse_mm"], oa["rmse_mm"]),

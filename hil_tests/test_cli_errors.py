@@ -194,11 +194,16 @@ def test_a_sigterm_that_lands_in_a_finalizer_stops_the_node_without_a_traceback(
 def test_a_profile_value_out_of_its_bounds_is_one_line(tmp_path, table, said):
     """Issue 21: a profile's `sign = 3` or `max_counter_delta = 1.5` was taken silently (the command line
     refused 1.5). The profile's own values are checked as --timing's are: one line, exit 2."""
+    import contextlib
+    import io
+    from exhil.cli import build_parser
     path = tmp_path / "bad.toml"
     path.write_text(f'extends = "bench"\nname = "bad"\n{table}\n')
-    r = _exhil(["run", "--profile", str(path)])
-    out = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
-    assert r.returncode == 2 and len(out) == 1 and said in out[0], out
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), pytest.raises(SystemExit) as exit_:   # refused while parsing
+        build_parser().parse_args(["run", "--profile", str(path)])
+    out = [ln for ln in err.getvalue().splitlines() if ln.strip()]
+    assert exit_.value.code == 2 and len(out) == 1 and said in out[0], out
 
 
 @pytest.mark.parametrize("content, said", [

@@ -112,7 +112,7 @@ def test_the_validity_rule():
 def test_a_real_time_run_that_falls_behind_is_marked_not_valid(tmp_path, short_s1):
     """A real-time run whose process was stopped for 1.5 s of a 2.7 s cycle (what a loaded computer does
     to it, made certain): its table says NOT VALID and why, its JSON `valid: false` with the reasons, and
-    --strict makes the exit status 1. The same run left alone is valid."""
+    --strict makes the exit status 1. (Figures that pass the rule: test_the_validity_rule.)"""
     out = tmp_path / "rt.json"
     p = subprocess.Popen([sys.executable, "-m", "exhil.cli", "run", "--mode", "realtime", "--scenario", short_s1,
                           *RELAXED, "--json", str(out), "--strict"], cwd=ROOT, stdout=subprocess.PIPE,
@@ -130,11 +130,6 @@ def test_a_real_time_run_that_falls_behind_is_marked_not_valid(tmp_path, short_s
     result = json.loads(out.read_text())
     assert result["completed"] is True and result["valid"] is False
     assert any("deadlines were skipped" in w for w in result["invalid_because"]), result["invalid_because"]
-    alone = _exhil("run", "--mode", "realtime", "--scenario", short_s1, *RELAXED, "--json", str(out), "--strict")
-    result = json.loads(out.read_text())
-    if not result["valid"]:                   # this shared host stalled it for real: say so, do not hide it
-        pytest.skip(f"the undisturbed run was not valid either on this host now: {result['invalid_because']}")
-    assert alone.returncode == 0 and "NOT VALID" not in alone.stdout, alone.stdout
 
 
 @pytest.mark.slow
