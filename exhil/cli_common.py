@@ -171,22 +171,25 @@ def refuse_in_process_bus(profile, command: str) -> None:
 
 
 def _stop_flag():
-    """SIGTERM ends a node cleanly: it leaves its loop (even a lockstep wait) and writes its report."""
-    flag = [False]
+    """SIGTERM (and Ctrl-C) end a node cleanly: it leaves its loop (even a lockstep wait) and writes its
+    report. flag[0]: a stop was asked; flag[1]: by Ctrl-C (SIGINT), not SIGTERM."""
+    flag = [False, False]
 
     def handler(signum, frame):
         flag[0] = True
+        flag[1] = flag[1] or signum == signal.SIGINT
         raise KeyboardInterrupt
 
-    # A SIGTERM that lands in a finalizer (llvmlite's, while a node starts) has its KeyboardInterrupt
-    # swallowed by Python, which prints it as "Exception ignored" with a traceback. The flag still ends
-    # the node at its next check: nothing to print.
+    # A SIGTERM (or a Ctrl-C) that lands in a finalizer (llvmlite's, while a node starts) has its
+    # KeyboardInterrupt swallowed by Python, which prints it as "Exception ignored" with a traceback. The
+    # flag still ends the node at its next check: nothing to print.
     default_hook = sys.unraisablehook
 
     def unraisable(info):
         if not (flag[0] and info.exc_type is KeyboardInterrupt):
             default_hook(info)
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
     sys.unraisablehook = unraisable
     return flag
 

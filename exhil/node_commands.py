@@ -57,10 +57,11 @@ def cmd_gateway(args) -> int:
             gw.run(clock, until_cycle_done=not args.forever and args.max_time is None and not listen_only,
                    max_time=args.max_time, stop=lambda: stop[0], every=live_view if listen_only or args.verbose else None)
         except KeyboardInterrupt:
-            interrupted = not stop[0]          # Ctrl-C (SIGTERM is a normal end)
+            pass
         except LockstepStalled as exc:
             stalled = exc
         finally:
+            interrupted = stop[1]              # Ctrl-C (SIGTERM is a normal end), even one a finalizer swallowed
             rt.restore()
             close_gateway_log(gw)
             if args.report:

@@ -249,3 +249,22 @@ def test_a_lone_plant_that_stalls_in_lockstep_ends_with_one_line():
     assert r.returncode == 1 and "Traceback" not in r.stdout + r.stderr
     assert lines[0].startswith("plant on ") and len(lines) == 2, lines
     assert "lockstep stalled: no valve command from the gateway" in lines[1] and "is `exhil gateway`" in lines[1]
+
+
+def test_a_ctrl_c_that_lands_in_a_finalizer_still_stops_the_node_as_ctrl_c():
+    """A Ctrl-C swallowed by a finalizer (what made a gateway stopped with Ctrl-C on a loaded host run its
+    whole cycle and exit 0): the stop flag is set and says it was Ctrl-C, and nothing is printed."""
+    code = ("import os, signal\n"
+            "from exhil.cli_common import _stop_flag\n"
+            "flag = _stop_flag()\n"
+            "class Finalized:\n"
+            "    def __del__(self):\n"
+            "        os.kill(os.getpid(), signal.SIGINT)\n"
+            "        for _ in range(10000):\n"
+            "            pass\n"
+            "f = Finalized()\n"
+            "del f\n"
+            "print('stop', flag[0], 'ctrl-c', flag[1])\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "stop True ctrl-c True", (r.stdout, r.stderr)
+    assert "KeyboardInterrupt" not in r.stderr
