@@ -19,6 +19,17 @@ from exhil.cli_args import output_file
 
 
 def cmd_gateway(args) -> int:
+    # first: a Ctrl-C or a SIGTERM while the gateway starts ends it too (one that lands in a finalizer of
+    # numba's cache loading would be lost otherwise, and the gateway would run its whole cycle)
+    stop = _stop_flag()
+    try:
+        return _gateway(args, stop)
+    except KeyboardInterrupt:
+        print(f"gateway stopped{' by Ctrl-C' if stop[1] else ''} before its loop started")
+        return 130 if stop[1] else 0
+
+
+def _gateway(args, stop) -> int:
     from exhil_lib.busio import open_bus
     from exhil.run import (GATEWAY_READS, bring_up_over_bus, build_gateway, check_config, close_gateway_log,
                            make_clock, open_node_bus, result_dict, write_json)
@@ -46,7 +57,6 @@ def cmd_gateway(args) -> int:
         bring_up_over_bus(gw, args.stall_timeout)        # a CANopen machine's devices (not in listen-only, dry-run)
         clock = make_clock(gw, cfg.mode, capacity_s=gw.table.duration + 60, stall_timeout=args.stall_timeout)
         t0 = time.perf_counter()
-        stop = _stop_flag()
         if cfg.gateway_mode != "normal":
             print(f"gateway in {cfg.gateway_mode} mode on {profile.bus}: it transmits nothing", flush=True)
         from exhil_lib.rt import apply_realtime

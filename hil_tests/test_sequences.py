@@ -402,11 +402,17 @@ def test_a_gateway_stopped_with_ctrl_c_prints_no_result_for_a_partial_cycle(tmp_
     procs = [_spawn(tmp_path / "plant.log", "plant", *common),
              _spawn(tmp_path / "ecu.log", "ecu", "run", "--autostart", *common)]
     try:
-        gw = subprocess.Popen([sys.executable, "-m", "exhil.cli", "gateway", *common], cwd=ROOT, text=True,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        time.sleep(6.0)                               # set-up, then a few seconds of the 22 s cycle
+        gw = subprocess.Popen([sys.executable, "-m", "exhil.cli", "gateway", "--verbose", *common], cwd=ROOT,
+                              text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        seen = []
+        for line in gw.stdout:                        # its live line says when the cycle runs (a loaded host
+            seen.append(line)                         # takes longer than any fixed delay to start it)
+            if " ACTIVE " in line:
+                break
+        time.sleep(2.0)                               # a few seconds of the 22 s cycle
         gw.send_signal(signal.SIGINT)
         out, err = gw.communicate(timeout=30)
+        out = "".join(seen) + out
     finally:
         _stop(*procs)
     assert gw.returncode == 130 and "Traceback" not in out + err
