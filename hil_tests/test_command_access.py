@@ -362,7 +362,7 @@ def test_the_default_peer_refuses_commands_unless_told_it_is_a_loopback_bench(tm
     from exhil.cli import main
     for argv, why in (([*common, "--zenoh-commands-unauthenticated-loopback", "--listen", "tcp/0.0.0.0:0"],
                        "tcp/0.0.0.0:0 is not a loopback endpoint"),
-                      (["ecu", "run", "--zenoh-commands"], "--zenoh-commands needs --telemetry")):
+                      (["ecu", "run", "--bus", common[3], "--zenoh-commands"], "--zenoh-commands needs --telemetry")):
         capsys.readouterr()
         assert main(argv) == 2
         err = capsys.readouterr().err

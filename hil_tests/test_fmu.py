@@ -226,7 +226,13 @@ def test_a_mapped_variable_that_is_missing_or_of_the_wrong_causality_is_named(fm
 
 
 def test_profile_and_scenario_mistakes_of_an_fmu_plant_are_one_line(fmus, capfd):
-    from exhil.cli import main
+    from exhil.cli import main as cli_main
+
+    def main(argv):                  # a profile is checked while the command line is parsed: exit 2 there too
+        try:
+            return cli_main(argv)
+        except SystemExit as exc:
+            return exc.code
     path = fmus.dir / "missing-role.toml"
     path.write_text('extends = "bench"\n[plant]\nfmu = "servo.fmu"\n[plant.inputs]\n"boom.spool" = "u_boom"\n'
                     '[plant.outputs]\n"boom.position" = "y_boom"\n')

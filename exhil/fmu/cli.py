@@ -239,24 +239,26 @@ def cmd_probe(args) -> int:
 
 
 def add_parser(sub) -> None:
+    from exhil.cli_args import output_file, profile_arg, scenario_arg
+    from exhil_lib.errors import number, positive
     f = sub.add_parser("fmu", help="FMUs as the plant: info, check a profile's mapping, export the built-in plant")
     fs = f.add_subparsers(dest="fmu_command", required=True, parser_class=type(f))
     i = fs.add_parser("info", help="FMI version, interfaces, platforms, variables, and a profile skeleton")
     i.add_argument("fmu", help="an .fmu file")
     i.set_defaults(func=cmd_info)
     c = fs.add_parser("check", help="a profile's [plant] FMU: its mapping, an open-loop step of every valve, its cost")
-    c.add_argument("--profile", required=True)
-    c.add_argument("--scenario", default="s1", help="its start pose and [plant] values (default s1)")
-    c.add_argument("--steps", type=int, default=2000, help="steps timed for the cost (default 2000)")
+    c.add_argument("--profile", required=True, type=profile_arg)
+    c.add_argument("--scenario", default="s1", type=scenario_arg, help="its start pose and [plant] values (default s1)")
+    c.add_argument("--steps", type=number(int, 10, 10**6), default=2000, help="steps timed for the cost (default 2000)")
     c.set_defaults(func=cmd_check)
     e = fs.add_parser("export", help="the built-in plant of a machine as an FMI 2.0 co-simulation FMU")
     e.add_argument("--machine", default="mini_excavator", help="a machine (or a profile's machine) by name or path")
-    e.add_argument("--out", required=True, help="the .fmu to write")
+    e.add_argument("--out", required=True, type=output_file, help="the .fmu to write")
     e.set_defaults(func=cmd_export)
     p = fs.add_parser("probe")        # exhil.fmu.probe_in_child: before a run of separate processes
-    p.add_argument("--profile", required=True)
-    p.add_argument("--scenario", default="s1")
-    p.add_argument("--period", type=float, default=0.001)
+    p.add_argument("--profile", required=True, type=profile_arg)
+    p.add_argument("--scenario", default="s1", type=scenario_arg)
+    p.add_argument("--period", type=positive(float, 1.0), default=0.001)
     p.set_defaults(func=cmd_probe)
 
 
