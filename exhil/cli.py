@@ -14,6 +14,8 @@
     exhil preflight  the checks before AUTO: every sensor present, plausible, fresh; valves answering; ECU
     exhil jog        bring-up: one cylinder, a small bounded command, a dead man's handle
     exhil canopen    a CANopen machine: scan its nodes, bring them up, generate its DBC, emulate its devices
+    exhil foxglove   a machine's telemetry live in Foxglove / Lichtblick (WebSocket), with a 3D scene
+    exhil panel      a bench panel in the browser: live plots, state, operator buttons (localhost)
     exhil uml        run a command inside user-mode Linux with vcan0 (kernels without SocketCAN)
 """
 
@@ -308,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from exhil.telemetry.cli import add_commands
     add_commands(sub)
+    from exhil.live.cli import add_commands as add_live_commands
+    add_live_commands(sub)
     from exhil.campaign.cli import add_parser as add_campaign_parser
     add_campaign_parser(sub)
 

@@ -126,7 +126,9 @@ class Telemetry:
             info.update({"scenario": cfg.scenario, "controller": cfg.controller, "mode": cfg.mode,
                          "feedforward": cfg.feedforward, "gains": gain_set(cfg)})
         if profile is not None:
-            info.update({"profile": profile.name,
+            from exhil.live.gate import panel_allowed
+            info.update({"profile": profile.name, "machine_model": profile.machine,
+                         "live_panel": panel_allowed(profile),
                          "bus": {"interface": profile.bus.interface, "channel": profile.bus.channel}})
             if cfg is not None:
                 try:

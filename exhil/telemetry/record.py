@@ -10,7 +10,9 @@ arrays (`pandas.DataFrame(...)` of them is one line).
 
 Channels: the Zenoh key expressions (excavator/<machine>/<node>/<leaf>), message encoding "json",
 JSON Schema per channel. Per-tick batches are stored one message per tick (log time = the node's
-epoch + t), the rest as received. Floats are written with Python's repr, which reads back to the same
+epoch + t), the rest as received; and the channels a viewer derives from them (the 3D scene, the
+events as a log, the bus load: excavator/<machine>/view/...). exhil/live/channels.py makes them all,
+for this file and for `exhil foxglove` alike. Floats are written with Python's repr, which reads back to the same
 float64: RMSE and MAXE recomputed from a recording are the gateway's to the last bit.
 
 The recording ends when the gateway ends its stream (its "end" event, or its liveliness token goes)
@@ -32,28 +34,16 @@ from exhil.telemetry.client import TelemetryClient
 CHUNK_SIZE = 256 * 1024
 
 
-def _json_schema_for(stream: schema.Stream) -> dict:
-    props = {}
-    for c in stream.columns:
-        t = "integer" if c.dtype[1] in "iu" else "number"
-        item = {"type": [t, "null"] if t == "number" else t}
-        if c.width > 1:
-            props[c.name] = {"type": "array", "items": item, "minItems": c.width, "maxItems": c.width,
-                             "description": f"{c.doc} [{c.unit}] ({', '.join(schema.JOINT_ORDER)})"}
-        else:
-            props[c.name] = {**item, "description": f"{c.doc} [{c.unit}]" if c.unit else c.doc}
-    return {"title": f"exhil.{stream.node}.{stream.leaf}.v{schema.SCHEMA_VERSION}", "type": "object",
-            "properties": props}
-
-
-_GENERIC = {"type": "object", "title": f"exhil.json.v{schema.SCHEMA_VERSION}"}
-
-
 class Recorder:
+    """Writes what exhil.live.channels.Translator makes of each message: the same channels, schemas and
+    messages as `exhil foxglove` serves live (plus the derived ones: the 3D scene, the log, the bus load)."""
+
     def __init__(self, path: str | Path, machine: str):
         from mcap.writer import CompressionType, Writer
+        from exhil.live.channels import Translator
         self.path = Path(path)
         self.machine = machine
+        self.translator = Translator(machine)
         self._fh = open(self.path, "wb")
         self.writer = Writer(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library=f"exhil-record (telemetry schema v{schema.SCHEMA_VERSION})")
@@ -65,20 +55,20 @@ class Recorder:
         self.events = 0
         self._finished = False
 
-    def _channel(self, topic: str, stream: schema.Stream | None) -> int:
-        cid = self._channels.get(topic)
+    def _channel(self, spec) -> int:
+        cid = self._channels.get(spec.topic)
         if cid is None:
-            name = f"exhil.{stream.node}.{stream.leaf}.v{schema.SCHEMA_VERSION}" if stream else _GENERIC["title"]
-            sid = self._schemas.get(name)
+            sid = self._schemas.get(spec.schema_name)
             if sid is None:
-                body = _json_schema_for(stream) if stream else _GENERIC
-                sid = self.writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(body).encode())
-                self._schemas[name] = sid
+                sid = self.writer.register_schema(name=spec.schema_name, encoding=spec.schema_encoding,
+                                                  data=spec.schema_data)
+                self._schemas[spec.schema_name] = sid
             meta = {"machine": self.machine, "schema_version": str(schema.SCHEMA_VERSION)}
-            if stream:
+            if tuple(spec.topic.split("/")[2:]) in schema.STREAM_BY_LEAF:
                 meta["zenoh_encoding"] = schema.BATCH_ENCODING
-            cid = self.writer.register_channel(topic=topic, message_encoding="json", schema_id=sid, metadata=meta)
-            self._channels[topic] = cid
+            cid = self.writer.register_channel(topic=spec.topic, message_encoding=spec.message_encoding,
+                                               schema_id=sid, metadata=meta)
+            self._channels[spec.topic] = cid
         return cid
 
     def _add(self, cid: int, log_ns: int, data: bytes, recv_ns: int) -> None:
@@ -88,31 +78,22 @@ class Recorder:
                                 sequence=seq & 0xFFFFFFFF)
         self.messages += 1
 
+    def _write(self, outputs, recv_ns: int) -> None:
+        for spec, log_ns, data in outputs:
+            self._add(self._channel(spec), log_ns, data, recv_ns)
+
     def add(self, m) -> None:
+        self._write(self.translator.translate(m), m.recv_ns)
         if m.kind == "batch":
-            b = m.data
-            cid = self._channel(m.key, b.stream)
-            epoch = b.epoch_ns
-            dumps = json.dumps
-            for row, t in zip(schema.batch_rows(b), b.columns["t"].tolist()):
-                self._add(cid, epoch + round(t * 1e9), dumps(row, separators=(",", ":")).encode(), m.recv_ns)
-            self.ticks[m.key] = self.ticks.get(m.key, 0) + b.n
-        elif m.kind == "json":
-            d = m.data
-            cid = self._channel(m.key, None)
-            t, epoch = d.get("t"), d.get("epoch_ns")
-            log_ns = epoch + round(t * 1e9) if isinstance(t, (int, float)) and isinstance(epoch, int) else m.recv_ns
-            self._add(cid, log_ns, json.dumps(d, separators=(",", ":")).encode(), m.recv_ns)
-            if m.leaf == "events":
-                self.events += 1
-        elif m.kind in ("alive", "gone"):
-            cid = self._channel(m.key, None)
-            self._add(cid, m.recv_ns, json.dumps({"node": m.node, "alive": m.kind == "alive"}).encode(), m.recv_ns)
+            self.ticks[m.key] = self.ticks.get(m.key, 0) + m.data.n
+        elif m.kind == "json" and m.leaf == "events":
+            self.events += 1
 
     def add_info(self, node: str, info: dict) -> None:
         ns = time.time_ns()
-        cid = self._channel(schema.key(self.machine, node, "info"), None)
-        self._add(cid, ns, json.dumps(info, separators=(",", ":")).encode(), ns)
+        if node == "gateway" and isinstance(info.get("run"), dict):
+            self.translator.set_machine_geometry(info["run"].get("machine_model"))
+        self._write([self.translator.info(node, info, ns)], ns)
 
     def finish(self, metadata: dict | None = None) -> None:
         if self._finished:
@@ -137,15 +118,17 @@ def main(args) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
 
+    rec = Recorder(args.file, args.machine)        # before subscribing: it builds the scene's linkage (numba)
     client = TelemetryClient(args.machine, settings, retry_for=args.wait if args.wait is not None else 3600.0,
                              on_wait=lambda e: print(f"exhil record: waiting for {', '.join(settings.connect)} ...",
                                                      file=sys.stderr, flush=True))
     try:
         client.open()
     except ConnectionError as exc:
+        rec.finish()
+        rec.path.unlink(missing_ok=True)
         print(f"exhil record: {exc}", file=sys.stderr)
         return 1
-    rec = Recorder(args.file, args.machine)
     print(f"exhil record: machine {args.machine} ({settings.describe()}) -> {args.file}", file=sys.stderr, flush=True)
     if args.ready_file:
         Path(args.ready_file).write_text("ready\n")

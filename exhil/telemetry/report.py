@@ -66,8 +66,8 @@ def load(path: str | Path) -> Recording:
         reader = make_reader(fh)
         for _, channel, message in reader.iter_messages(log_time_order=False):
             parts = channel.topic.split("/")
-            if len(parts) < 4:
-                continue
+            if len(parts) < 4 or channel.message_encoding != "json" or parts[2] not in schema.NODES:
+                continue                    # the viewer's derived channels (view/scene, view/log, ...)
             rec.machine = rec.machine or parts[1]
             node, leaf = parts[2], "/".join(parts[3:])
             d = json.loads(message.data)

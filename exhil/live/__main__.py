@@ -1,0 +1,5 @@
+import sys
+
+from exhil.live.cli import main
+
+sys.exit(main())
