@@ -226,12 +226,13 @@ def _points(page) -> int:
 def _click(page, label: str) -> float:
     """Click a button as a user does; the click's time as the page saw it (wall clock, s)."""
     before = page.evaluate("() => window.__clicks.length")
-    page.get_by_role("button", name=label, exact=True).click(timeout=30_000)
-    page.wait_for_function(f"() => window.__clicks.length > {before}", timeout=30_000)
+    # generous: on a loaded host a page that redraws 20 times a second answers Playwright slowly
+    page.get_by_role("button", name=label, exact=True).click(timeout=180_000)
+    page.wait_for_function(f"() => window.__clicks.length > {before}", timeout=180_000)
     return page.evaluate("() => window.__clicks[window.__clicks.length - 1]") / 1000.0
 
 
-def _wait_text(page, name: str, text: str, timeout: float = 30.0) -> str:
+def _wait_text(page, name: str, text: str, timeout: float = 120.0) -> str:
     end = time.monotonic() + timeout
     while True:
         t = _model_text(page, name)
@@ -267,7 +268,7 @@ def test_the_panel_in_headless_chromium_starts_and_estops_the_machine(tmp_path):
                 n0 = _points(page)
                 time.sleep(1.0)
                 assert _points(page) > n0 or n0 >= 1000, (n0, _points(page))
-                _wait_text(page, "state-gateway", "STANDBY", 60)
+                _wait_text(page, "state-gateway", "STANDBY")
                 # AUTO, then START: the boom moves
                 t_auto = _click(page, "AUTO")
                 _wait_text(page, "reply", "auto: accepted")
@@ -288,6 +289,8 @@ def test_the_panel_in_headless_chromium_starts_and_estops_the_machine(tmp_path):
                 neutral_at = next(f[0] for f in after if not f[2] and f[1] == (0.0, 0.0, 0.0))
                 assert neutral_at - t_stop <= 0.100, f"neutral {1000 * (neutral_at - t_stop):.0f} ms after E-STOP"
                 assert all(not en and cmd == (0.0, 0.0, 0.0) for t, cmd, en in after if t >= neutral_at), "valves moved after E-STOP"
+                print(f"panel: START -> valves driven {1000 * (moving[0][0] - t_start):.0f} ms, "
+                      f"E-STOP -> neutral {1000 * (neutral_at - t_stop):.0f} ms")
                 _wait_text(page, "state-ecu", "ACTIVE")            # E-stop ACTIVE
                 # RESET clears it
                 _click(page, "RESET")

@@ -278,23 +278,30 @@ def render_state(gs: dict, es: dict, loop: dict, row: dict, alive: set, events: 
 def make_document(doc, hub: PanelHub, *, session, machine: str, buttons: bool, refresh_hz: float,
                   executor: concurrent.futures.Executor, identity: str) -> None:
     from bokeh.layouts import column, gridplot, row
-    from bokeh.models import Button, ColumnDataSource, DataRange1d, Div
+    from bokeh.models import Button, ColumnDataSource, Div, Range1d
 
     seen, data = hub.since(0)
     empty = {"t": []} | {f"{k}{i}": [] for i in range(3) for k in ("ref", "pos", "err")}
     source = ColumnDataSource(data=data or empty, name="joints")
-    x_range = DataRange1d(follow="end", follow_interval=hub.window_s, range_padding=0.0)
+    # one x range for the six plots, moved from here at each redraw (cheaper for the page than a range
+    # that follows the data, which every plot would recompute from every point at every redraw)
+    t_end = float(data["t"][-1]) if data and data["t"] else hub.window_s
+    x_range = Range1d(t_end - hub.window_s, t_end)
     tops, bottoms = [], []
     from bokeh.plotting import figure
+
+    def plain(fig):
+        fig.xaxis.minor_tick_line_color = None
+        fig.yaxis.minor_tick_line_color = None
+        fig.title.text_font_size = "12px"
+        return fig
     for i, j in enumerate(JOINTS):
-        top = figure(title=f"{j}: reference and position (mm)", height=260, width=430, x_range=x_range,
-                     tools="", toolbar_location=None, name=f"plot-{j}")
-        top.line("t", f"ref{i}", source=source, color="#8250df", line_dash="dashed", line_width=2, legend_label="reference")
-        top.line("t", f"pos{i}", source=source, color="#0969da", line_width=2, legend_label="position")
-        top.legend.location = "top_left"
-        top.legend.background_fill_alpha = 0.6
-        bot = figure(title=f"{j}: error (mm)", height=170, width=430, x_range=x_range, tools="",
-                     toolbar_location=None, name=f"error-{j}")
+        top = plain(figure(title=f"{j}: reference (dashed) and position (mm)", height=250, width=430, x_range=x_range,
+                           tools="", toolbar_location=None, name=f"plot-{j}"))
+        top.line("t", f"ref{i}", source=source, color="#8250df", line_dash="dashed", line_width=2)
+        top.line("t", f"pos{i}", source=source, color="#0969da", line_width=2)
+        bot = plain(figure(title=f"{j}: error (mm)", height=160, width=430, x_range=x_range, tools="",
+                           toolbar_location=None, name=f"error-{j}"))
         bot.line("t", f"err{i}", source=source, color="#cf222e", line_width=1.5)
         bot.xaxis.axis_label = "t (s)"
         tops.append(top)
@@ -330,15 +337,20 @@ def make_document(doc, hub: PanelHub, *, session, machine: str, buttons: bool, r
                     gridplot([tops, bottoms], toolbar_location=None), divs["events"], name="panel")
     doc.add_root(layout)
     doc.title = f"exhil panel: {machine}"
-    state = {"seen": seen, "version": -1}
+    state = {"seen": seen, "version": -1, "texts_at": 0.0}
 
     def update() -> None:
         n, new = hub.since(state["seen"])
         state["seen"] = n
         if new is not None:
             source.stream(new, rollover=hub.capacity)
-        if hub.version != state["version"]:
+            t = new["t"][-1]
+            x_range.update(start=t - hub.window_s, end=t)
+        now = time.monotonic()
+        # the state's text at most 4 times a second (a text that changes makes the page lay itself out)
+        if hub.version != state["version"] and now - state["texts_at"] >= 0.25:
             state["version"] = hub.version
+            state["texts_at"] = now
             for k, text in hub.state_html().items():
                 if divs[k].text != text:
                     divs[k].text = text
