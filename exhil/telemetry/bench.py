@@ -14,6 +14,9 @@ the subscribers take from a shared machine's CPUs.
       reader     a subscriber process that reads and decodes everything (every batch built and sent);
       stalled    a subscriber process that never reads (a Zenoh FIFO of 1, never drained), whose link is
                  flooded before the run (its socket buffers full: every put is dropped).
+      viewers    (--viewers) the live views connected: `exhil foxglove` with the npm Foxglove client and
+                 `exhil panel` with a headless Chromium on its page (exhil/live); what they add is
+                 their difference less the reader's (target: 3 us at most).
    Must be: reader <= 3 us; stalled: no more than reader (nothing measurable of its own). Also the same
    on the tick's CPU time (thread_time: what the tick executed, without the time the OS gave others),
    on the time from the tick's deadline to its valve frame (LoopStats.to_valves: the actuation, which
@@ -100,6 +103,74 @@ class _Subscribed:
         self.tel.close()
         self.proc.kill()
         self.proc.wait()
+
+
+class _Viewers:
+    """`exhil foxglove` with the npm Foxglove client subscribed to every channel, and `exhil panel` with a
+    headless Chromium on its page: the live views (exhil/live), connected, each in its own processes.
+    A short lockstep run first lets them find the machine and the page load before the measured run."""
+
+    def __init__(self, machine: str):
+        import shutil
+        import tempfile
+        from exhil.live.rig import REPO, exhil_cmd
+        from exhil.telemetry.config import ZenohSettings
+        from exhil.telemetry.publisher import Telemetry
+        self.dir = Path(tempfile.mkdtemp(prefix="exhil-bench-viewers-"))
+        rv = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.tel = Telemetry(machine, ZenohSettings(rendezvous=rv)).open()
+        self.procs: list[subprocess.Popen] = []
+        self.flood = None
+        zen = ["--zenoh-rendezvous", rv, "--machine", machine, "--wait", "600"]
+        fx_port, panel_port = free_tcp_port(), free_tcp_port()
+
+        def start(cmd, name, **kw):
+            log = open(self.dir / f"{name}.log", "w")
+            self.procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                               cwd=REPO, **kw))
+            log.close()
+        start(exhil_cmd("foxglove", "--port", str(fx_port), *zen), "foxglove")
+        start(exhil_cmd("panel", "--port", str(panel_port), "--view-only", *zen), "panel")
+        self._wait_log("foxglove", " on ws://")
+        node, js = shutil.which("node"), REPO / "hil_tests" / "js"
+        if node is None or not (js / "node_modules").is_dir():
+            raise RuntimeError("the viewers' benchmark needs Node and hil_tests/js's packages (hil_tests/run installs them)")
+        start([node, str(js / "foxglove_client.mjs"), "--url", f"ws://127.0.0.1:{fx_port}", "--out",
+               str(self.dir / "client.json"), "--timeout", "100000"], "node-client", cwd=js)
+        from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+        cfg = RunConfig()
+        run_embedded_lockstep(cfg, resolve_profile(cfg), telemetry=self.tel, max_time=3.0,
+                              on_tick=lambda *a: time.sleep(0.0005))     # the machine appears to them
+        self._wait_log("panel", "on http://")
+        from playwright.sync_api import sync_playwright
+        from exhil.live.soak import CHROMIUM, CHROMIUM_FLAGS
+        self._pw = sync_playwright().start()
+        self.browser = self._pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+        self.page = self.browser.new_page(viewport={"width": 1400, "height": 1000})
+        self.page.goto(f"http://127.0.0.1:{panel_port}/", timeout=180_000)
+        self.page.wait_for_function("() => window.Bokeh && Bokeh.documents.length > 0", timeout=180_000)
+
+    def _wait_log(self, name: str, text: str, timeout: float = 180.0) -> None:
+        end = time.monotonic() + timeout
+        while text not in (self.dir / f"{name}.log").read_text():
+            if time.monotonic() > end:
+                raise RuntimeError(f"{name} not up: {(self.dir / f'{name}.log').read_text()[-1000:]}")
+            time.sleep(0.2)
+
+    def close(self) -> None:
+        try:
+            self.browser.close()
+            self._pw.stop()
+        except Exception:  # noqa: BLE001
+            pass
+        for p in self.procs:
+            p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        self.tel.close()
 
 
 def measure_offer(calls: int = 20000, *, max_time: float = 1.0) -> dict:
@@ -206,7 +277,7 @@ def measure_realtime(kinds=("reader", "stalled"), block: int = 200, max_time: fl
     run_embedded_lockstep(RunConfig(), resolve_profile(RunConfig()), max_time=0.5)     # warm-up (numba cache)
     out = {}
     for kind in kinds:
-        sub = _Subscribed(kind, f"bench-rt-{kind}")
+        sub = _Viewers(f"bench-rt-{kind}") if kind == "viewers" else _Subscribed(kind, f"bench-rt-{kind}")
         try:
             r = _interleaved(cfg, profile, sub.tel, run_embedded_realtime, block, max_time)
             r["offer_in_place_us"] = _offer_in_place(cfg, profile, sub.tel, run_embedded_realtime, 3.0)
@@ -312,6 +383,10 @@ def main(argv=None) -> int:
     p.add_argument("--jitter", action="store_true", help="also the separate real-time runs (about 25 s each)")
     p.add_argument("--runs", type=int, default=3, help="--jitter: runs of each kind (default 3)")
     p.add_argument("--layout", choices=["embedded", "multi"], default="embedded", help="--jitter: the layout")
+    p.add_argument("--viewers", action="store_true",
+                   help="also the live views connected (exhil foxglove with a Foxglove client, exhil panel with a "
+                        "browser): their tick difference against the reader's is what they add")
+    p.add_argument("--kinds", default=None, help="real-time kinds, comma-separated (default reader,stalled)")
     p.add_argument("--json")
     args = p.parse_args(argv)
     out = {"cpus": os.cpu_count(), "load_before": os.getloadavg()}
@@ -321,8 +396,13 @@ def main(argv=None) -> int:
           f"p99 {o['p99_us']:.2f} us", flush=True)
     print(f"gateway tick, real time, telemetry on / off every {args.block} ticks of one S1 cycle, "
           f"a reader, then a stalled subscriber ...", flush=True)
-    out["realtime"] = rt = measure_realtime(block=args.block, max_time=args.rt_time)
+    kinds = tuple(args.kinds.split(",")) if args.kinds else ("reader", "stalled")
+    if args.viewers and "viewers" not in kinds:
+        kinds = kinds + ("viewers",)
+    out["realtime"] = rt = measure_realtime(kinds, block=args.block, max_time=args.rt_time)
     for kind, r in rt.items():
+        if not isinstance(r, dict):
+            continue
         c, u = r["compute"], r["cpu"]
         print(f"  {kind:<8} tick compute p50: on {c['on_median_us']:.1f} us, off {c['off_median_us']:.1f} us, "
               f"median of {c['blocks'] // 2} block differences {c['difference_us']:+.1f} us "
@@ -331,6 +411,11 @@ def main(argv=None) -> int:
               f"offer() in place p50 {r['offer_in_place_us']['p50']:.1f} us; "
               f"publisher CPU {r.get('publisher_cpu_per_on_tick_us', float('nan')):.1f} us per tick; "
               f"dropped {r['dropped']}", flush=True)
+    if "viewers" in rt and "reader" in rt:
+        extra = rt["viewers"]["compute"]["difference_us"] - rt["reader"]["compute"]["difference_us"]
+        rt["viewers_over_reader_us"] = extra
+        print(f"  the live views connected add {extra:+.1f} us to the tick compute p50 over a reader's (target <= 3 us)",
+              flush=True)
     if not args.no_lockstep:
         print("gateway tick, lockstep, the same interleaved, and pairs of separate runs ...", flush=True)
         out["lockstep"] = ls = measure_lockstep(args.block, args.pairs)

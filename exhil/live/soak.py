@@ -1,0 +1,100 @@
+"""The panel's memory over a long run: `python -m exhil.live.soak [--minutes 10] [--json out.json]`
+(a benchmark, not a test).
+
+It starts a bench (exhil/live/rig.py: a router with the shipped access control, the plant, the ECU
+and the gateway in real time on udp_multicast), `exhil panel` as the operator, and a headless
+Chromium on the page; presses AUTO and START (and START again every minute, so the machine keeps
+moving), and every `--every` s samples the page's JS heap (after a forced garbage collection, over
+Chrome's DevTools protocol), the panel server's resident memory, and the points in the page's data
+source. The criterion: from the first sample after the warm-up to the last, each grows by less than
+20 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def rss_bytes(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m exhil.live.soak", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--minutes", type=float, default=10.0)
+    p.add_argument("--every", type=float, default=30.0, help="s between samples (default 30)")
+    p.add_argument("--warmup", type=float, default=60.0, help="s before the first sample that counts (default 60)")
+    p.add_argument("--json")
+    args = p.parse_args(argv)
+    from playwright.sync_api import sync_playwright
+
+    from exhil.live.rig import Rig
+    samples = []
+    with tempfile.TemporaryDirectory(prefix="exhil-soak-") as tmp, Rig(Path(tmp)) as rig:
+        rig.start_nodes()
+        url = rig.start_panel()
+        print(f"soak: panel on {url}, {args.minutes:g} min", flush=True)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.goto(url, timeout=180_000)
+            page.wait_for_function("() => window.Bokeh && Bokeh.documents.length > 0", timeout=180_000)
+            cdp = page.context.new_cdp_session(page)
+
+            def press(label):
+                page.get_by_role("button", name=label, exact=True).click(timeout=180_000)
+            press("AUTO")
+            time.sleep(2)
+            press("START")
+            t0 = time.monotonic()
+            last_start = t0
+            end = t0 + args.minutes * 60
+            next_sample = t0 + args.warmup
+            while time.monotonic() < end:
+                now = time.monotonic()
+                if now - last_start >= 60:
+                    press("START")
+                    last_start = now
+                if now >= next_sample:
+                    cdp.send("HeapProfiler.collectGarbage")
+                    heap = cdp.send("Runtime.getHeapUsage")["usedSize"]
+                    points = page.evaluate("() => Bokeh.documents[0].get_model_by_name('joints').data.t.length")
+                    s = {"t_s": round(now - t0, 1), "js_heap_bytes": heap, "server_rss_bytes": rss_bytes(rig.pid("panel")),
+                         "points": points}
+                    samples.append(s)
+                    print(f"  {s['t_s']:7.1f} s: JS heap {heap / 1e6:7.2f} MB, panel server RSS "
+                          f"{s['server_rss_bytes'] / 1e6:7.1f} MB, points {points}", flush=True)
+                    next_sample += args.every
+                time.sleep(0.5)
+            browser.close()
+    if len(samples) < 2:
+        print("soak: too short for two samples", file=sys.stderr)
+        return 1
+    first, last = samples[0], samples[-1]
+    growth = {k: (last[k] - first[k]) / first[k] for k in ("js_heap_bytes", "server_rss_bytes")}
+    peak = {k: (max(s[k] for s in samples) - first[k]) / first[k] for k in ("js_heap_bytes", "server_rss_bytes")}
+    ok = all(v < 0.20 for v in growth.values())
+    print(f"soak: JS heap {100 * growth['js_heap_bytes']:+.1f} % (peak {100 * peak['js_heap_bytes']:+.1f} %), panel "
+          f"server RSS {100 * growth['server_rss_bytes']:+.1f} % (peak {100 * peak['server_rss_bytes']:+.1f} %) from "
+          f"{first['t_s']:.0f} s to {last['t_s']:.0f} s: {'holds (< 20 %)' if ok else 'GROWS'}", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"minutes": args.minutes, "samples": samples, "growth": growth,
+                                               "peak_growth": peak, "holds": ok}, indent=2) + "\n")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
