@@ -110,6 +110,28 @@ def test_the_shipped_layout_reads_only_what_the_bridge_and_the_recorder_write():
     assert all(t.startswith("excavator/m1/") for t in layout_mod.topics(other))
 
 
+def test_the_scene_puts_the_links_and_cylinders_where_the_linkage_does():
+    """The 3D scene's pins: the tip where the paper's forward kinematics puts it, each cylinder as long as
+    the linkage says for those joint angles; the transforms chain the same angles."""
+    import math
+    import numpy as np
+    from exhil.live.scene import Scene
+    from exhil_lib.linkage import cylinder_lengths, tip_pose
+    scene = Scene.for_machine(None)
+    g = scene.g
+    for theta in ([0.39, -1.12, 0.11], [0.05, -0.80, 0.20], [0.60, -1.40, -0.30]):
+        pins = scene.pins(theta)
+        x, z, _ = tip_pose(g, *theta)
+        assert np.allclose(pins["tip"], (x, z), atol=1e-12)
+        lengths = cylinder_lengths(g, *theta)
+        for name, length in zip(("boom_cylinder", "arm_cylinder", "bucket_cylinder"), lengths):
+            (x0, z0), (x1, z1) = pins[name]
+            assert math.hypot(x1 - x0, z1 - z0) == pytest.approx(length, abs=1e-9), name
+        tf, update = scene.frame(theta, scene.linkage.cylinder_positions(theta), 1_000_000_000)
+        # the transforms round-trip through their protobuf encoding (the bytes a viewer gets)
+        assert len(tf.encode()) > 0 and len(update.encode()) > 0
+
+
 def test_a_recording_has_the_bridges_channels_and_schemas(tmp_path):
     """`exhil record` writes what the bridge serves: the same topics, schemas and messages."""
     from mcap.reader import make_reader
@@ -156,7 +178,7 @@ def test_foxglove_client_from_npm_sees_every_tick_of_a_realtime_s1_run(tmp_path)
         url = rig.start_foxglove()
         out, ready = tmp_path / "client.json", tmp_path / "client.ready"
         client = subprocess.Popen([node, str(JS / "foxglove_client.mjs"), "--url", url, "--out", str(out),
-                                   "--timeout", "240", "--stall", "--ready", str(ready)],
+                                   "--timeout", "240", "--stall", "--late", "8", "--ready", str(ready)],
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=JS)
         try:
             end = time.monotonic() + 60
@@ -207,6 +229,13 @@ def test_foxglove_client_from_npm_sees_every_tick_of_a_realtime_s1_run(tmp_path)
     assert 20 * seconds <= n_scene <= 61 * seconds, (n_scene, seconds)
     # the stalled viewer: connected and subscribed, then read nothing; the other got everything (above)
     assert r["stalled"]["opened"] and r["stalled"]["subscribed"] >= len(expected) and r["stalled"]["paused"], r["stalled"]
+    # a viewer that joins 8 s into the run: the state at once (the gateway's info is published once, when
+    # its token appears: only the bridge's replay can give it to a late joiner), the ticks with the next batch
+    first = r["late"]["firstMs"]
+    for leaf in ("gateway/info", "gateway/status", "ecu/status", "gateway/loop", "view/scene", "view/tf"):
+        assert f"excavator/bench/{leaf}" in first, (leaf, sorted(first))
+        assert first[f"excavator/bench/{leaf}"] < 500, (leaf, first[f"excavator/bench/{leaf}"])
+    assert first["excavator/bench/gateway/joints"] < 1000, first
     assert "Traceback" not in bridge_log, bridge_log[-3000:]
 
 
@@ -268,6 +297,14 @@ def test_the_panel_in_headless_chromium_starts_and_estops_the_machine(tmp_path):
                 n0 = _points(page)
                 time.sleep(1.0)
                 assert _points(page) > n0 or n0 >= 1000, (n0, _points(page))
+                # an operator's start: a gateway that latched a fault before anyone pressed anything (a
+                # host stalled longer than the relaxed timeouts) is reset first, from the panel
+                for _ in range(3):
+                    if "FAULT" not in _model_text(page, "state-gateway"):
+                        break
+                    print("panel: gateway in FAULT before the test:", _model_text(page, "state-fault"))
+                    _click(page, "RESET")
+                    time.sleep(1.0)
                 _wait_text(page, "state-gateway", "STANDBY")
                 # AUTO, then START: the boom moves
                 t_auto = _click(page, "AUTO")

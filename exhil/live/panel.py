@@ -18,7 +18,6 @@ no CDN, no internet. A page opened late gets the current window and state at onc
 from __future__ import annotations
 
 import collections
-import concurrent.futures
 import html
 import signal
 import sys
@@ -276,7 +275,7 @@ def render_state(gs: dict, es: dict, loop: dict, row: dict, alive: set, events: 
 
 # ============================================================================ the page
 def make_document(doc, hub: PanelHub, *, session, machine: str, buttons: bool, refresh_hz: float,
-                  executor: concurrent.futures.Executor, identity: str) -> None:
+                  identity: str) -> None:
     from bokeh.layouts import column, gridplot, row
     from bokeh.models import Button, ColumnDataSource, Div, Range1d
 
@@ -314,18 +313,17 @@ def make_document(doc, hub: PanelHub, *, session, machine: str, buttons: bool, r
     controls = []
     if buttons:
         def click(action: str) -> None:
-            reply.text = html.escape(f"{action}: sent to {request_key(machine)} as {identity} ...")
-            fut = executor.submit(send_request, session, machine, action)
-
-            def done(f):
-                try:
-                    r = f.result()
-                except Exception as exc:  # noqa: BLE001 - shown, not raised into Bokeh
-                    r = {"accepted": False, "error": f"{type(exc).__name__}: {exc}"}
+            # the query leaves from here, at once (no thread to hand it to); the answer comes on a Zenoh thread
+            def done(r: dict) -> None:
                 text = (f"{action}: accepted, ECU mode {r.get('mode')}" if r.get("accepted")
                         else f"{action}: NOT accepted: {r.get('error') or r}")
                 doc.add_next_tick_callback(partial(_set_text, reply, text, r.get("accepted")))
-            fut.add_done_callback(done)
+            try:
+                send_request(session, machine, action, on_done=done)
+            except Exception as exc:  # noqa: BLE001 - shown on the page, not raised into Bokeh
+                done({"accepted": False, "error": f"{type(exc).__name__}: {exc}"})
+                return
+            reply.text = html.escape(f"{action}: sent to {request_key(machine)} as {identity} ...")
         for action, label, kind in BUTTONS:
             b = Button(label=label, button_type=kind, width=110, name=f"button-{action}")
             b.on_click(partial(click, action))
@@ -385,7 +383,6 @@ def serve(args) -> int:
     except ConnectionError as exc:
         raise NotFound(str(exc)) from None
     hub = PanelHub(client, args.machine, window_s=args.window, points_per_s=args.points)
-    executor = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="panel-request")
     server = None
     try:
         wait_for_machine(client, args.machine, args.wait, settings.describe(), on_message=hub.handle)
@@ -405,7 +402,7 @@ def serve(args) -> int:
         hub.start()
         server = _bokeh_server(args, partial(make_document, hub=hub, session=client.session, machine=args.machine,
                                              buttons=not args.view_only, refresh_hz=args.refresh,
-                                             executor=executor, identity=identity))
+                                             identity=identity))
         url = f"http://{args.host}:{server.port}/"
         print(f"exhil panel: machine {args.machine} (profile {profile}; {settings.describe()}; requests as "
               f"{identity}) on {url}", flush=True)
@@ -413,7 +410,7 @@ def serve(args) -> int:
 
         def on_signal(signum, frame):
             stop[0] = True
-            server.io_loop.add_callback_from_signal(server.io_loop.stop)
+            server.io_loop.add_callback(server.io_loop.stop)      # thread- and signal-safe (Tornado >= 6.4)
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
         server.io_loop.start()
@@ -421,7 +418,6 @@ def serve(args) -> int:
         if server is not None:
             server.stop()
         hub.stop()
-        executor.shutdown(wait=False, cancel_futures=True)
         client.close()
     print("exhil panel: stopped", file=sys.stderr, flush=True)
     return 0

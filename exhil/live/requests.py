@@ -21,23 +21,39 @@ def request_key(machine: str) -> str:
     return schema.key(schema.valid_machine(machine), "ecu", "request")
 
 
-def send_request(session, machine: str, action: str, timeout: float = 2.0) -> dict:
-    """Ask the ECU of `machine` to carry out `action`; its answer as a dict:
-    {"accepted": bool, "action", "mode"} from the ECU, {"accepted": False, "error": ...} otherwise."""
+def _answer(rep, action: str) -> dict:
+    if rep.ok is not None:
+        return schema.decode_json(rep.ok.payload)
+    try:
+        err = schema.decode_json(rep.err.payload)
+    except Exception:  # noqa: BLE001
+        err = {"error": rep.err.payload.to_string()}
+    return {"accepted": False, "action": action, **(err if isinstance(err, dict) else {"error": err})}
+
+
+def _no_answer(action: str) -> dict:
+    return {"accepted": False, "action": action,
+            "error": "no answer: the ECU takes no requests over Zenoh (run it with --zenoh-commands), "
+                     "or this identity may not send them (access control)"}
+
+
+def send_request(session, machine: str, action: str, timeout: float = 2.0, on_done=None) -> dict | None:
+    """Ask the ECU of `machine` to carry out `action`; its answer as a dict: {"accepted": bool, "action",
+    "mode"} from the ECU, {"accepted": False, "error": ...} otherwise. With `on_done`, the query leaves at
+    once and on_done(answer) is called from a Zenoh thread when it is over (the panel: nothing waits)."""
     if action not in ACTIONS or action not in ECU_ACTIONS:
-        return {"accepted": False, "action": action, "error": f"unknown action {action!r}"}
-    replies = []
-    for rep in session.get(f"{request_key(machine)}?action={action}", timeout=timeout):
-        if rep.ok is not None:
-            replies.append(schema.decode_json(rep.ok.payload))
-        else:
-            try:
-                err = schema.decode_json(rep.err.payload)
-            except Exception:  # noqa: BLE001
-                err = {"error": rep.err.payload.to_string()}
-            replies.append({"accepted": False, "action": action, **(err if isinstance(err, dict) else {"error": err})})
-    if not replies:
-        return {"accepted": False, "action": action,
-                "error": "no answer: the ECU takes no requests over Zenoh (run it with --zenoh-commands), "
-                         "or this identity may not send them (access control)"}
-    return replies[0]
+        answer = {"accepted": False, "action": action, "error": f"unknown action {action!r}"}
+        if on_done is not None:
+            on_done(answer)
+            return None
+        return answer
+    selector = f"{request_key(machine)}?action={action}"
+    if on_done is not None:
+        import zenoh
+        replies: list[dict] = []
+        session.get(selector, zenoh.handlers.Callback(lambda rep: replies.append(_answer(rep, action)),
+                                                      lambda: on_done(replies[0] if replies else _no_answer(action))),
+                    timeout=timeout)
+        return None
+    replies = [_answer(rep, action) for rep in session.get(selector, timeout=timeout)]
+    return replies[0] if replies else _no_answer(action)

@@ -2,7 +2,7 @@
 // over the `ws` package, under Node. hil_tests/test_live_views.py runs it against `exhil foxglove`.
 //
 //   node foxglove_client.mjs --url ws://127.0.0.1:PORT --machine bench --out result.json
-//                            [--timeout 120] [--stall] [--ready FILE]
+//                            [--timeout 120] [--stall] [--late S] [--ready FILE]
 //
 // It subscribes to every channel the server advertises (also those advertised later), checks each
 // schema (a JSON Schema: every message of the channel against it; protobuf: the schema decodes as a
@@ -12,6 +12,7 @@
 // the plant's joint angle of the same log time. It stops once the gateway's `end` event has come (and
 // 1.5 s more), or at --timeout, and writes what it found as JSON. --stall also opens a second
 // connection that subscribes to everything and then never reads (its socket paused): a stalled viewer.
+// --late S opens a third one S s into the run: a viewer that joins late (what it gets, how soon).
 import fs from "node:fs";
 import pkg from "@foxglove/ws-protocol";
 import protobuf from "protobufjs";
@@ -167,6 +168,29 @@ if (args.stall) {
   });
 }
 
+// --late S: a third viewer joins S s after the gateway's first tick; what it gets first on each state
+// channel, and how soon after it subscribed (the bridge logs a state channel's last message again)
+let late = null;
+if (args.late) {
+  late = { joinedAfterS: Number(args.late), firstMs: {}, subscribedAt: null };
+  const waitForRun = setInterval(() => {
+    if (joints.length === 0) return;
+    clearInterval(waitForRun);
+    setTimeout(() => {
+      const l = connect();
+      const subs = new Map();
+      l.client.on("advertise", (list) => {
+        late.subscribedAt = performance.now();
+        for (const ch of list) subs.set(l.client.subscribe(ch.id), ch.topic);
+      });
+      l.client.on("message", ({ subscriptionId }) => {
+        const topic = subs.get(subscriptionId);
+        if (topic !== undefined && !(topic in late.firstMs)) late.firstMs[topic] = performance.now() - late.subscribedAt;
+      });
+    }, late.joinedAfterS * 1000);
+  }, 50);
+}
+
 if (args.ready) client.on("open", () => fs.writeFileSync(args.ready, "ready\n"));
 
 function rate(times) {
@@ -208,6 +232,7 @@ function finish(why) {
     rates_per_s: { joints: rate(arrivals.joints), tf: rate(arrivals.tf), scene: rate(arrivals.scene) },
     tf_vs_plant: tfChecks,
     stalled,
+    late,
   };
   fs.writeFileSync(args.out, JSON.stringify(out, null, 1));
   process.exit(0);
