@@ -324,7 +324,12 @@ def test_the_panel_in_headless_chromium_starts_and_estops_the_machine(tmp_path):
                 time.sleep(0.5)
                 after = rig.listener.since(t_stop)
                 neutral_at = next(f[0] for f in after if not f[2] and f[1] == (0.0, 0.0, 0.0))
-                assert neutral_at - t_stop <= 0.100, f"neutral {1000 * (neutral_at - t_stop):.0f} ms after E-STOP"
+                with rig.listener.lock:
+                    ecu_at = next((t for t, v in rig.listener.ecu if t >= t_stop and v.get("ecu.estop")), None)
+                assert neutral_at - t_stop <= 0.100, (
+                    f"neutral {1000 * (neutral_at - t_stop):.0f} ms after E-STOP (the ECU's status said E-stop "
+                    f"{'never' if ecu_at is None else f'{1000 * (ecu_at - t_stop):.0f} ms'} after it); the panel's "
+                    f"log: {rig.log('panel')[-600:]}")
                 assert all(not en and cmd == (0.0, 0.0, 0.0) for t, cmd, en in after if t >= neutral_at), "valves moved after E-STOP"
                 print(f"panel: START -> valves driven {1000 * (moving[0][0] - t_start):.0f} ms, "
                       f"E-STOP -> neutral {1000 * (neutral_at - t_stop):.0f} ms")

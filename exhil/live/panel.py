@@ -314,9 +314,15 @@ def make_document(doc, hub: PanelHub, *, session, machine: str, buttons: bool, r
     if buttons:
         def click(action: str) -> None:
             # the query leaves from here, at once (no thread to hand it to); the answer comes on a Zenoh thread
+            sent = time.time()
+
             def done(r: dict) -> None:
                 text = (f"{action}: accepted, ECU mode {r.get('mode')}" if r.get("accepted")
                         else f"{action}: NOT accepted: {r.get('error') or r}")
+                # the console keeps every operator request and its answer (a bench's log of who pressed what)
+                print(f"exhil panel: {time.strftime('%H:%M:%S', time.localtime(sent))}.{int(sent * 1000) % 1000:03d} "
+                      f"{action} as {identity}: {text.split(': ', 1)[1]} ({1000 * (time.time() - sent):.0f} ms)",
+                      flush=True)
                 doc.add_next_tick_callback(partial(_set_text, reply, text, r.get("accepted")))
             try:
                 send_request(session, machine, action, on_done=done)
@@ -363,6 +369,9 @@ def _set_text(div, text: str, ok) -> None:
 
 # ============================================================================ the command
 def serve(args) -> int:
+    # the page's server thread and the Zenoh subscriber's share the GIL: hand it over every 1 ms, not 5,
+    # so that a button's request does not wait for a batch being decoded
+    sys.setswitchinterval(0.001)
     from bokeh.settings import settings as bokeh_settings
     bokeh_settings.resources.set_value("server")         # BokehJS from the installed wheel, never a CDN
     settings = settings_from_args(args)

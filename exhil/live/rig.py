@@ -108,15 +108,17 @@ class Rig:
                 raise RuntimeError(f"{name} not ready within {timeout} s: {self.log(name)[-2000:]}")
             time.sleep(0.1)
 
-    def start_nodes(self, *, telemetry_plant: bool = True) -> None:
-        """Plant, ECU (requests over Zenoh, no autostart: an operator starts the cycle) and gateway."""
+    def start_nodes(self, *, telemetry_plant: bool = True, fifo: int | None = None) -> None:
+        """Plant, ECU (requests over Zenoh, no autostart: an operator starts the cycle) and gateway.
+        fifo: run the three under SCHED_FIFO at that priority (chrt; a bench on a loaded computer)."""
         if "router" not in self.procs:
             self.start_router()
         common = ["--bus", self.bus, "--mode", "realtime"]
         tel = ["--telemetry", *self.zenoh_args("machine")]
-        self._start("plant", exhil_cmd("plant", *common, *(tel if telemetry_plant else ["--no-telemetry"])))
-        self._start("ecu", exhil_cmd("ecu", "run", *common, *RELAXED, *tel, "--zenoh-commands"))
-        self._start("gateway", exhil_cmd("gateway", *common, *RELAXED, *tel, "--forever"))
+        pre = ["chrt", "-f", str(fifo)] if fifo else []
+        self._start("plant", pre + exhil_cmd("plant", *common, *(tel if telemetry_plant else ["--no-telemetry"])))
+        self._start("ecu", pre + exhil_cmd("ecu", "run", *common, *RELAXED, *tel, "--zenoh-commands"))
+        self._start("gateway", pre + exhil_cmd("gateway", *common, *RELAXED, *tel, "--forever"))
         self.listener = BusListener(self.bus)
         self.listener.start()
 

@@ -38,7 +38,12 @@ def main(argv=None) -> int:
     p.add_argument("--every", type=float, default=30.0, help="s between samples (default 30)")
     p.add_argument("--warmup", type=float, default=60.0, help="s before the first sample that counts (default 60)")
     p.add_argument("--json")
+    p.add_argument("--screenshot", metavar="PNG",
+                   help="instead: the picture of docs/ (docs/panel.png): the nodes under SCHED_FIFO (chrt), AUTO, "
+                        "START, the page 8 s into the cycle")
     args = p.parse_args(argv)
+    if args.screenshot:
+        return screenshot(Path(args.screenshot))
     from playwright.sync_api import sync_playwright
 
     from exhil.live.rig import Rig
@@ -94,6 +99,33 @@ def main(argv=None) -> int:
         Path(args.json).write_text(json.dumps({"minutes": args.minutes, "samples": samples, "growth": growth,
                                                "peak_growth": peak, "holds": ok}, indent=2) + "\n")
     return 0 if ok else 1
+
+
+def screenshot(path: Path, seconds_into_cycle: float = 8.0, fifo: int = 20) -> int:
+    """docs/panel.png: a real-time run whose nodes run SCHED_FIFO (as on a bench PC set up for it), so
+    that a loaded computer does not show a starved loop; the page seconds_into_cycle s after START."""
+    from playwright.sync_api import sync_playwright
+
+    from exhil.live.rig import Rig
+    with tempfile.TemporaryDirectory(prefix="exhil-shot-") as tmp, Rig(Path(tmp)) as rig:
+        rig.start_nodes(fifo=fifo)
+        url = rig.start_panel()
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            page = browser.new_page(viewport={"width": 1400, "height": 930})
+            page.goto(url, timeout=180_000)
+            page.wait_for_function("() => window.Bokeh && Bokeh.documents.length > 0", timeout=180_000)
+            cdp = page.context.new_cdp_session(page)
+            for label in ("RESET", "AUTO"):
+                page.get_by_role("button", name=label, exact=True).click(timeout=180_000)
+                time.sleep(1.5)
+            page.get_by_role("button", name="START", exact=True).click(timeout=180_000)
+            time.sleep(seconds_into_cycle)
+            import base64
+            path.write_bytes(base64.b64decode(cdp.send("Page.captureScreenshot", {"format": "png"})["data"]))
+            browser.close()
+    print(f"wrote {path}")
+    return 0
 
 
 if __name__ == "__main__":

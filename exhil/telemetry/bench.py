@@ -124,10 +124,10 @@ class _Viewers:
         zen = ["--zenoh-rendezvous", rv, "--machine", machine, "--wait", "600"]
         fx_port, panel_port = free_tcp_port(), free_tcp_port()
 
-        def start(cmd, name, **kw):
+        def start(cmd, name, cwd=REPO):
             log = open(self.dir / f"{name}.log", "w")
             self.procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                               cwd=REPO, **kw))
+                                               cwd=cwd))
             log.close()
         start(exhil_cmd("foxglove", "--port", str(fx_port), *zen), "foxglove")
         start(exhil_cmd("panel", "--port", str(panel_port), "--view-only", *zen), "panel")
@@ -186,7 +186,7 @@ def measure_offer(calls: int = 20000, *, max_time: float = 1.0) -> dict:
         sink = gw.telemetry
         sink._blocking = False                  # not a run: nobody needs every row
         ref = gw.table.position[100].copy()
-        vel = gw._table_velocity[100]
+        vel = gw.table.velocity[100].tolist()       # what the drive hands over: a list of 3 floats
         cmd = np.array(gw.last_command, dtype=float)
         clock = time.perf_counter
         times = np.empty(calls)
