@@ -14,8 +14,10 @@
 - every new command's bad input: one line, exit 2.
 
 Node (and hil_tests/js's packages) and Chromium are installed by hil_tests/run; a test that finds
-them missing fails, it does not skip. Costs, on the 2-core shared VM: the layout and recording tests
-~10 s, the bad-input tests ~40 s, the Foxglove test ~45 s and the panel test ~60 s (both `slow`).
+them missing fails, it does not skip. Costs, measured on the 2-core shared VM while other jobs loaded it
+(load average 15-25): the five fast tests about 50 s together (most of it starting `exhil` processes);
+the Foxglove test 33 s (a 22 s real-time S1 run); the panel test 3.5-8 min (three node processes, a
+router, the panel and Chromium, and a page that answers slowly on a loaded host): both `slow`.
 """
 
 from __future__ import annotations

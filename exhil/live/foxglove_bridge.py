@@ -24,12 +24,13 @@ import time
 
 from exhil_lib.errors import BadValue, NotFound
 
-from exhil.live.channels import ChannelSpec, Translator, known_specs
+from exhil.live.channels import ChannelSpec, Translator, known_specs, view_topic
 from exhil.telemetry import schema
 from exhil.telemetry.client import TelemetryClient
 from exhil.telemetry.config import settings_from_args
 
-STATE_LEAVES = ("status", "loop", "info", "alive", "view/bus", "view/scene", "view/tf")
+STATE_LEAVES = ("status", "loop", "info", "alive")       # per node: its last message again for a late joiner
+STATE_VIEWS = ("bus", "scene", "tf")
 SCENE_WALL_PERIOD = 1.0 / 60.0          # s: in lockstep (faster than real time) no more than 60 frames/s
 
 
@@ -87,9 +88,8 @@ class FoxgloveBridge:
         self.host = host
         self.channels: dict[str, object] = {}
         self.latest: dict[str, tuple[int, bytes]] = {}
-        self._state_topics = {f"{schema.machine_prefix(machine)}/{n}/{leaf}" for n in schema.NODES
-                              for leaf in STATE_LEAVES} | {f"{schema.machine_prefix(machine)}/{leaf}"
-                                                           for leaf in STATE_LEAVES if leaf.startswith("view/")}
+        self._state_topics = ({schema.key(machine, n, leaf) for n in schema.NODES for leaf in STATE_LEAVES}
+                              | {view_topic(machine, leaf) for leaf in STATE_VIEWS})
         for spec in known_specs(machine):
             self._channel(spec)
         self.logged = 0

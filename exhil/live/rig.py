@@ -122,10 +122,11 @@ class Rig:
         self.listener = BusListener(self.bus)
         self.listener.start()
 
-    def start_panel(self, *extra: str, who: str = "operator") -> str:
+    def start_panel(self, *extra: str, who: str = "operator", timeout: float = 180.0) -> str:
         port = free_tcp_port()
-        self._start("panel", exhil_cmd("panel", "--port", str(port), "--wait", "120", *self.zenoh_args(who), *extra))
-        self._wait_for(lambda: "on http://" in self.log("panel"), "panel", 180)
+        self._start("panel", exhil_cmd("panel", "--port", str(port), "--wait", str(timeout), *self.zenoh_args(who),
+                                       *extra))
+        self._wait_for(lambda: "on http://" in self.log("panel"), "panel", timeout + 30)
         self.panel_url = f"http://127.0.0.1:{port}/"
         return self.panel_url
 

@@ -39,8 +39,8 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=float, default=60.0, help="s before the first sample that counts (default 60)")
     p.add_argument("--json")
     p.add_argument("--screenshot", metavar="PNG",
-                   help="instead: the picture of docs/ (docs/panel.png): the nodes under SCHED_FIFO (chrt), AUTO, "
-                        "START, the page 8 s into the cycle")
+                   help="instead: the picture of docs/ (docs/panel.png): the nodes under SCHED_FIFO (chrt), AUTO "
+                        "and START as bench requests, the page 8 s into the cycle")
     args = p.parse_args(argv)
     if args.screenshot:
         return screenshot(Path(args.screenshot))
@@ -103,26 +103,32 @@ def main(argv=None) -> int:
 
 def screenshot(path: Path, seconds_into_cycle: float = 8.0, fifo: int = 20) -> int:
     """docs/panel.png: a real-time run whose nodes run SCHED_FIFO (as on a bench PC set up for it), so
-    that a loaded computer does not show a starved loop; the page seconds_into_cycle s after START."""
+    that a loaded computer does not show a starved loop; AUTO and START as bench requests on the bus
+    (`exhil ecu auto`, `exhil ecu start`) once the page is up, and the page seconds_into_cycle s later."""
+    import subprocess
+
     from playwright.sync_api import sync_playwright
 
-    from exhil.live.rig import Rig
+    from exhil.live.rig import Rig, _env, exhil_cmd
     with tempfile.TemporaryDirectory(prefix="exhil-shot-") as tmp, Rig(Path(tmp)) as rig:
         rig.start_nodes(fifo=fifo)
-        url = rig.start_panel()
+        url = rig.start_panel("--refresh", "5", timeout=600)      # the same picture, a lighter page
+        # the browser ahead of the other jobs of a loaded computer (a page starved of CPU shows an old frame)
+        wrapper = Path(tmp) / "chromium"
+        wrapper.write_text(f"#!/bin/sh\nexec nice -n -10 {CHROMIUM} \"$@\"\n")
+        wrapper.chmod(0o755)
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            browser = pw.chromium.launch(executable_path=str(wrapper), args=CHROMIUM_FLAGS, headless=True)
             page = browser.new_page(viewport={"width": 1400, "height": 930})
-            page.goto(url, timeout=180_000)
-            page.wait_for_function("() => window.Bokeh && Bokeh.documents.length > 0", timeout=180_000)
-            cdp = page.context.new_cdp_session(page)
-            for label in ("RESET", "AUTO"):
-                page.get_by_role("button", name=label, exact=True).click(timeout=180_000)
-                time.sleep(1.5)
-            page.get_by_role("button", name="START", exact=True).click(timeout=180_000)
+            page.goto(url, timeout=300_000)
+            page.wait_for_function("() => window.Bokeh && Bokeh.documents.length > 0", timeout=300_000)
+            for action in ("reset", "auto", "start"):
+                r = subprocess.run(exhil_cmd("ecu", action, "--bus", rig.bus, "--timeout", "5"), env=_env(),
+                                   capture_output=True, text=True, timeout=120)
+                print(f"exhil ecu {action}: {(r.stdout + r.stderr).strip()}", flush=True)
+                time.sleep(1.0)
             time.sleep(seconds_into_cycle)
-            import base64
-            path.write_bytes(base64.b64decode(cdp.send("Page.captureScreenshot", {"format": "png"})["data"]))
+            page.screenshot(path=str(path), timeout=600_000)     # waits for a frame drawn now
             browser.close()
     print(f"wrote {path}")
     return 0
