@@ -31,7 +31,17 @@ def rss_bytes(pid: int) -> int:
     return 0
 
 
+def _stop_on_sigterm() -> None:
+    """SIGTERM ends the soak as Ctrl-C does: the rig's processes are stopped on the way out."""
+    import signal
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, handler)
+
+
 def main(argv=None) -> int:
+    _stop_on_sigterm()
     p = argparse.ArgumentParser(prog="python -m exhil.live.soak", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--minutes", type=float, default=10.0)
