@@ -214,10 +214,11 @@ def test_foxglove_client_from_npm_sees_every_tick_of_a_realtime_s1_run(tmp_path)
     joint_schema = channels["excavator/bench/gateway/joints"]
     assert {"tick", "reference", "position", "error", "command", "phase"} <= set(joint_schema["properties"])
     assert set(channels["excavator/bench/view/scene"]["entities"]) >= {"boom", "arm", "bucket", "cylinders"}
-    # every tick, in order, none missing, none twice: far more than the 10 s asked for
+    # every tick, in order, none missing, none twice, over the whole run: more than the 10 s asked for (in
+    # real time a tick is a deadline met: a loaded host skips some, the tick counter does not)
     j = r["joints"]
     assert j["gaps"] == 0 and j["duplicates"] == 0, j
-    assert j["rows"] == j["last_tick"] - j["first_tick"] + 1 and j["rows"] >= 10_000, j
+    assert j["rows"] == j["last_tick"] - j["first_tick"] + 1 and j["last_t"] - j["first_t"] >= 10.0, j
     assert j["cycle_rows"] == res["samples"], (j["cycle_rows"], res["samples"])
     # the run's RMSE, recomputed from the joints' messages
     assert abs(j["average_rmse_mm"] - res["average"]["rmse_mm"]) <= 1e-6, (j, res["average"])
@@ -227,7 +228,7 @@ def test_foxglove_client_from_npm_sees_every_tick_of_a_realtime_s1_run(tmp_path)
     tf = r["tf_vs_plant"]
     assert tf["compared"] > 300 and tf["worst"] < 1e-9, tf
     n_scene = channels["excavator/bench/view/scene"]["messages"]
-    seconds = j["rows"] / 1000.0
+    seconds = j["last_t"] - j["first_t"]
     assert 20 * seconds <= n_scene <= 61 * seconds, (n_scene, seconds)
     # the stalled viewer: connected and subscribed, then read nothing; the other got everything (above)
     assert r["stalled"]["opened"] and r["stalled"]["subscribed"] >= len(expected) and r["stalled"]["paused"], r["stalled"]

@@ -318,7 +318,7 @@ def make_document(doc, hub: PanelHub, *, session, machine: str, buttons: bool, r
 
             def done(r: dict) -> None:
                 text = (f"{action}: accepted, ECU mode {r.get('mode')}" if r.get("accepted")
-                        else f"{action}: NOT accepted: {r.get('error') or r}")
+                        else f"{action}: NOT accepted: {r.get('error') or r.get('result') or r}")
                 # the console keeps every operator request and its answer (a bench's log of who pressed what)
                 print(f"exhil panel: {time.strftime('%H:%M:%S', time.localtime(sent))}.{int(sent * 1000) % 1000:03d} "
                       f"{action} as {identity}: {text.split(': ', 1)[1]} ({1000 * (time.time() - sent):.0f} ms)",

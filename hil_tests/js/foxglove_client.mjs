@@ -116,7 +116,7 @@ function onMessage({ subscriptionId, timestamp, data }) {
   const topic = entry.channel.topic;
   const m = decoded.msg;
   if (topic === `${prefix}/gateway/joints`) {
-    joints.push([m.tick, m.phase, m.cycle_seq, m.error]);
+    joints.push([m.tick, m.phase, m.cycle_seq, m.error, m.t]);
     arrivals.joints.push(now);
   } else if (topic === `${prefix}/plant/state`) {
     plantAngles.set(timestamp.toString(), m.joint_angle[0]);
@@ -226,6 +226,7 @@ function finish(why) {
       entities: e.entities ?? null,
     })),
     joints: { rows: joints.length, first_tick: joints[0]?.[0] ?? null, last_tick: joints.at(-1)?.[0] ?? null,
+      first_t: joints[0]?.[4] ?? null, last_t: joints.at(-1)?.[4] ?? null,
       gaps, largest_gap: largestGap, duplicates, cycle_rows: n,
       cycle_first_tick: n ? joints[start][0] : null, cycle_last_tick: n ? joints[end][0] : null,
       rmse_mm: rmse, average_rmse_mm: n ? (rmse[0] + rmse[1] + rmse[2]) / 3 : null },
