@@ -51,8 +51,11 @@ def send_request(session, machine: str, action: str, timeout: float = 2.0, on_do
     if on_done is not None:
         import zenoh
         replies: list[dict] = []
+        # indirect=False: the two small callbacks run on Zenoh's own thread; the default (indirect) starts
+        # a Python thread per query, and a soak with it saw the panel's memory grow by 20 MB steps
         session.get(selector, zenoh.handlers.Callback(lambda rep: replies.append(_answer(rep, action)),
-                                                      lambda: on_done(replies[0] if replies else _no_answer(action))),
+                                                      lambda: on_done(replies[0] if replies else _no_answer(action)),
+                                                      indirect=False),
                     timeout=timeout)
         return None
     replies = [_answer(rep, action) for rep in session.get(selector, timeout=timeout)]
