@@ -15,6 +15,8 @@
     exhil jog        bring-up: one cylinder, a small bounded command, a dead man's handle
     exhil canopen    a CANopen machine: scan its nodes, bring them up, generate its DBC, emulate its devices
     exhil fmu        an FMU as the plant: info, check a profile's mapping, export the built-in plant
+    exhil foxglove   a machine's telemetry live in Foxglove / Lichtblick (WebSocket), with a 3D scene
+    exhil panel      a bench panel in the browser: live plots, state, operator buttons (localhost)
     exhil uml        run a command inside user-mode Linux with vcan0 (kernels without SocketCAN; a development
                      tool: devtools/, installed by the test command)
 """
@@ -415,6 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from exhil.telemetry.cli import add_commands
     add_commands(sub)
+    from exhil.live.cli import add_commands as add_live_commands
+    add_live_commands(sub)
     from exhil.campaign.cli import add_parser as add_campaign_parser
     add_campaign_parser(sub)
     from exhil.fmu.cli import add_parser as add_fmu_parser
