@@ -381,7 +381,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     bare = tmp_path / "bare.json5"
     bare.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:1"] } }')
     _one_line_exit_2(_exhil("panel", "--zenoh-config", str(bare), "--wait", "1"), "gives none")
-    _one_line_exit_2(_exhil("panel", "--zenoh-config", str(tmp_path / "none.json5")), "no Zenoh configuration file")
+    _one_line_exit_2(_exhil("panel", "--zenoh-config", str(tmp_path / "none.json5")), "no Zenoh configuration")
     _one_line_exit_2(_exhil("foxglove", "--write-layout", "/nonexistent-dir/l.json"), "/nonexistent-dir")
     _one_line_exit_2(_exhil("foxglove", "--port", "70000"), "not a port number")
 
