@@ -12,6 +12,9 @@ Modes (the values of role ecu.mode in the DBC): OFF, MANUAL, AUTO, ESTOP.
   when the ECU leaves AUTO, on E-stop and RESET, and when the gateway's heartbeat goes stale or the gateway
   restarts (its status reads INIT again). A gateway runs a cycle only on a change of the sequence that it
   saw after it joined, so a gateway that joins later never runs a start meant for another.
+- The enable output: the machine's hardwired enable chain (exhil_lib/enable_chain.py), driven every
+  tick, on only in the modes the profile's [safety] `enabled_in` names (AUTO). It switches the valves'
+  supply (pilot pressure or coil power) out of band, whatever CAN frames say; off when the ECU stops.
 - `autostart` (bench runs): AUTO once the gateway is alive, then one START once the gateway has heard the
   ECU (its status has left INIT), so that the gateway sees the START happen.
 - Bench requests (role bench.request) are E2E protected. A request that comes after a silence longer than
@@ -51,8 +54,12 @@ class EcuNode(NodeRuntime):
     lockstep_waits_for = "tick frame (the plant's tick)"
 
     def __init__(self, bus: can.BusABC, contract: BusContract, profile, *, autostart: bool = False,
-                 initial_mode: str = "OFF", paced_by_plant: bool = False, mute=None, telemetry=None):
+                 initial_mode: str = "OFF", paced_by_plant: bool = False, mute=None, telemetry=None,
+                 enable_output=None):
         super().__init__(bus, contract, profile.timing)
+        # the hardwired enable chain's output (exhil_lib.enable_chain.EnableOutput; None: none wired)
+        self.enable_output = enable_output
+        self._enabled_in = frozenset(enable_output.spec.enabled_in) if enable_output is not None else frozenset()
         self.modes = choice_table(contract, "ecu.mode")
         self.requests = {v: k for k, v in choice_table(contract, "bench.request").items()} \
             if contract.has_role("bench.request") else {}
@@ -250,6 +257,12 @@ class EcuNode(NodeRuntime):
         elif state is not None:
             self._gateway_ready = True
 
+    def resync(self) -> None:
+        """A backlog dropped unread: every message's next counter starts a new sequence."""
+        for seq in self._seq.values():
+            seq.reset()
+        self._sim_tick.last_raw = None
+
     def lockstep_trigger(self, timeout: float):
         """Lockstep: the ECU's tick is the plant's (the sim.tick frame); returns the tick number.
         Before the first tick it keeps announcing itself: the plant waits for it."""
@@ -267,7 +280,18 @@ class EcuNode(NodeRuntime):
     def _announce(self) -> None:
         self.inbox.drain(self._now)
         self._autostart_if_due()
+        self._drive_enable_output()
         self._send_status()
+
+    def _drive_enable_output(self) -> None:
+        """The enable chain's output, every tick: on in the modes that may move the machine (AUTO)."""
+        if self.enable_output is not None:
+            self.enable_output.drive(self.mode in self._enabled_in)
+
+    def finish(self) -> None:
+        """On the way out: the enable output off (the valves' supply is cut now, not once it is stale)."""
+        if self.enable_output is not None:
+            self.enable_output.close()
 
     def _autostart_if_due(self) -> None:
         if not self._autostart_pending or self.mode == "ESTOP" or not self.gateway_alive:
@@ -287,6 +311,7 @@ class EcuNode(NodeRuntime):
                 self._set_mode("MANUAL", "gateway heartbeat lost")
             self._gateway_ready = False
         self._autostart_if_due()
+        self._drive_enable_output()
         # the heartbeat is due by the clock's tick number, not by steps taken: a lockstep ECU that fell
         # behind skips ticks to catch up, and must not stretch its heartbeat period while it does
         slot = int(round(t / self.timing.period)) // self._status_every

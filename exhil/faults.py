@@ -114,11 +114,13 @@ class Timeline:
     valve: list[tuple[int, bool, list[float]]] = field(default_factory=list)        # tick, enabled, spools
     status: list[tuple[int, int, int]] = field(default_factory=list)               # tick, state, fault
     ecu: list[tuple[int, int, bool, int]] = field(default_factory=list)            # tick, mode, estop, reset_seq
+    ecu_cycle: list[tuple[int, int, bool]] = field(default_factory=list)           # tick, cycle_seq, cycle_request
     positions: dict[str, list[tuple[int, object]]] = field(default_factory=dict)   # joint -> (tick, frame)
     valve_status: list[tuple[int, str, int]] = field(default_factory=list)        # tick, joint, state
     unknown: list[int] = field(default_factory=list)                               # ticks
     bad_valve_frames: list[int] = field(default_factory=list)
     ticks: int = 0
+    auto_mode: int = 2            # the ecu.mode value of AUTO
     lost_ticks: int = 0           # plant ticks whose sim.tick frame the recording lacks (a lossy recording)
 
 
@@ -126,6 +128,7 @@ def build_timeline(frames, contract: BusContract, period: float, clock_joint: st
     """Place each frame on a plant tick. The plant's sim.tick frame closes its tick k: the positions
     before it belong to tick k; the gateway's and the ECU's frames after it answer tick k."""
     tl = Timeline(period, clock_joint, positions={j: [] for j in JOINTS})
+    tl.auto_mode = choice_table(contract, "ecu.mode").get("AUTO", tl.auto_mode)
     sim_msg = contract.message_for_role("sim.tick")
     pos_msg = {contract.message_for_role(r): j for r, j in zip(roles.POSITION, JOINTS)}
     valve_msgs = {contract.message_for_role(r) for r in roles.VALVE_COMMAND}
@@ -161,6 +164,7 @@ def build_timeline(frames, contract: BusContract, period: float, clock_joint: st
             # the gateway takes the ECU's frames into the tick it runs next
             tl.ecu.append((n_sim, int(f.values["ecu.mode"]), bool(f.values.get("ecu.estop", 0)),
                            int(f.values.get("ecu.reset_seq", 0))))
+            tl.ecu_cycle.append((n_sim, int(f.values.get("ecu.cycle_seq", 0)), bool(f.values.get("ecu.cycle_request", 0))))
         elif f.message in vstate and f.valid:
             tl.valve_status.append((k, vstate[f.message], int(f.values.get(f"{vstate[f.message]}.valve_state", 0))))
             tl.valve_status[-1] = (k, vstate[f.message], vnames.get(tl.valve_status[-1][2], "?"))
@@ -376,7 +380,10 @@ def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=N
         procs.start("ecu", ecu_args)
         gw_args = ["gateway", *common, "--report", str(work / "gateway.json")]
         if case.mode == "lockstep":
-            gw_args += ["--max-time", str(end_time)]
+            # a bound only: the bench stops it (SIGTERM) once the recovery is on the bus, or RUN_AFTER s of
+            # plant time after the requests went out, however late this process got to send them (the
+            # lockstep runs at its own pace, not this process's)
+            gw_args += ["--max-time", str(end_time + 30.0)]
         else:
             gw_args += ["--forever"]
         if case.action == "kill-gateway":
@@ -394,7 +401,9 @@ def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=N
             _wait_tick(rec, contract, clock_joint, recover_tick + 100, 60)
             _request(sender, contract, "MODE_AUTO")       # the valves move again only on a new START
             _request(sender, contract, "START_CYCLE")
-            procs.procs["gateway"].wait(timeout=120)
+            sent_at = _last_tick(rec, contract)
+            _wait_recovered(rec, contract, sent_at, int(round(RUN_AFTER / period)), procs.procs["gateway"], 120)
+            procs.kill("gateway", signal.SIGTERM)         # a graceful stop: its report is written
     finally:
         time.sleep(0.3)
         procs.stop_all()
@@ -406,6 +415,38 @@ def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=N
         r.measures = {**r.measures, "recorder_lost_ticks": tl.lost_ticks}
         r.detail = (r.detail + "; " if r.detail else "") + f"the recording lost the frames of {tl.lost_ticks} ticks"
     return r
+
+
+def _last_tick(rec: Recorder, contract: BusContract) -> int:
+    """The plant's newest tick in the recording so far (-1: none)."""
+    sim_id = contract.frame_id("sim.tick")
+    for _, msg in reversed(rec.frames[-200:]):
+        if msg.arbitration_id == sim_id:
+            f = contract.decode(msg)
+            if f is not None and f.valid:
+                return int(f.values["sim.tick"])
+    return -1
+
+
+def _wait_recovered(rec: Recorder, contract: BusContract, from_tick: int, ticks: int, gateway, timeout: float) -> bool:
+    """Wait until an enabled valve frame is on the bus after `from_tick` (the recovery), or the plant has
+    run `ticks` past it, or the gateway has ended, or `timeout` s of wall time."""
+    valve_id = contract.frame_id("boom.valve_command")
+    enable = "boom.valve_enable"
+    start, end = 0, time.monotonic() + timeout
+    while time.monotonic() < end and gateway.poll() is None:
+        frames = rec.frames
+        n = len(frames)
+        for _, msg in frames[start:n]:
+            if msg.arbitration_id == valve_id:
+                f = contract.decode(msg)
+                if f is not None and f.valid and f.values.get(enable, 1) and _last_tick(rec, contract) > from_tick:
+                    return True
+        start = n
+        if _last_tick(rec, contract) > from_tick + ticks:
+            return False
+        time.sleep(0.005)
+    return False
 
 
 def _act(case: Case, procs: _Procs, sender, contract: BusContract, common) -> None:
@@ -452,13 +493,45 @@ def judge(case: Case, tl: Timeline, profile: Profile, inject_tick: int, work: Pa
             detail = "the valves were not driven just before the fault became detectable"
     else:
         detail = "could not locate the moment the fault became detectable in the recording"
-    resets = [k for k, _, _, seq in tl.ecu if seq != (tl.ecu[0][3] if tl.ecu else 0)]
-    recovered = False
-    if resets:
-        r = resets[0]
-        recovered = any(en for k, en, _ in tl.valve if k > r) and any(
-            f == 0 and k > r for k, _, f in tl.status)
+    recovered, why = recovery(tl, fault_names)
+    if not recovered:
+        detail = (detail + "; " if detail else "") + f"no recovery: {why}"
     return CaseResult(case.name, case.expect, detected, detected_as, ttn, recovered, detail)
+
+
+def recovery(tl: Timeline, fault_names: dict[int, str] | None = None) -> tuple[bool, str]:
+    """Did the loop come back after the operator's RESET, AUTO and START, and if not, which step of the
+    recovery did not happen: the ECU's reset (its reset sequence), the gateway's fault cleared (its
+    status), the ECU back in AUTO, a START carried out (a new cycle sequence with the request set), the
+    valves driven again (an enabled valve frame)."""
+    fault_names = fault_names or {int(f): f.name for f in Fault}
+    if not tl.ecu:
+        return False, "no ECU status in the recording"
+    first_seq = tl.ecu[0][3]
+    reset = next((k for k, _, _, seq in tl.ecu if seq != first_seq), None)
+    if reset is None:
+        return False, "the ECU never reported the RESET (its reset sequence did not change)"
+    cleared = next((k for k, _, f in tl.status if k >= reset and f == 0), None)
+    if cleared is None:
+        after = [f for k, _, f in tl.status if k >= reset]
+        return False, (f"the gateway's status never cleared its fault after the RESET at tick {reset} "
+                       + (f"(still {fault_names.get(after[-1], after[-1])})" if after else "(no status after it)"))
+    auto = next((k for k, mode, _, _ in tl.ecu if k >= reset and mode == tl.auto_mode), None)
+    if auto is None:
+        return False, f"the ECU never went back to AUTO after the RESET at tick {reset}"
+    seq_at_auto = next((c for k, c, _ in tl.ecu_cycle if k >= auto), None)
+    start = next((k for k, c, req in tl.ecu_cycle if k >= auto and req and c != seq_at_auto), None)
+    if start is None:
+        start = next((k for k, c, req in tl.ecu_cycle if k >= reset and req), None)
+    if start is None:
+        return False, f"the ECU carried out no START after going to AUTO at tick {auto} (no new cycle request)"
+    driven = next((k for k, en, _ in tl.valve if k >= start and en), None)
+    if driven is None:
+        last = tl.valve[-1][0] if tl.valve else None
+        states = sorted({fault_names.get(f, f) for k, _, f in tl.status if k >= start})
+        return False, (f"the gateway never drove the valves after the START at tick {start} (valve frames up to "
+                       f"tick {last}; its faults since: {', '.join(map(str, states)) or 'none'})")
+    return True, f"reset at tick {reset}, fault cleared {cleared}, AUTO {auto}, START {start}, driven {driven}"
 
 
 def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContract, common) -> None:

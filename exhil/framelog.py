@@ -6,11 +6,14 @@ python-can's writers, chosen by the file's suffix:
 - `.blf` is Vector binary logging;
 - `.csv`, `.trc` and `.mf4` also work where python-can has them.
 
-Frames carry their direction (R / T, Rx / Tx). Timestamps are `base + node time`:
-- `base` is the wall time at the start;
-- node time is the node's clock at the tick that handled the frame.
-
-A replay therefore rebuilds every tick exactly (`exhil replay`). The sidecar `FILE.json` records what a
+Frames carry their direction (R / T, Rx / Tx). Timestamps are `base + t`, `base` a whole second of
+wall time at the start:
+- lockstep: t is the node's (simulated) time at the tick that handled the frame; a replay therefore
+  rebuilds every tick exactly (`exhil replay`);
+- real time: t is wall time after `base`: a received frame's receive time (the kernel's, on
+  udp_multicast and SocketCAN), a sent frame's tick. Frames before the node's loop began are stamped
+  the same way (not with its clock's zero); the sidecar's `clock_offset` is where the node's time 0
+  lies, so that a replay puts each frame on the node's own clock. The sidecar `FILE.json` records what a
 replay needs: profile, scenario, controller, gains, base, period, the ticks that overran.
 
 No file is written in the loop's process. The node's loop packs each frame into a ring of fixed
@@ -57,6 +60,8 @@ class FrameLog:
         self.first_t: float | None = None
         self.lost = 0                # frames that found the ring full (real time only)
         self.waits = 0               # times the loop waited for the writer (lockstep only)
+        self._wall = False           # real time: stamps on the wall clock (use_wall_clock)
+        self._shift: float | None = None   # node time + shift = seconds after base, once the clock started
         self.errors: list[str] = []  # files the writer could not finish (known once closed)
         self._shm, mem = shm.create(shm.RINGS_AT + Ring.size_for(FRAME_FIELDS, capacity))
         self.ring = Ring(FRAME_FIELDS, capacity, mem, shm.RINGS_AT)
@@ -81,12 +86,27 @@ class FrameLog:
             self._release()
             raise BadValue(f"--log: {reply['error']}")
 
+    # --- set by the node before its loop ----------------------------------------------------
+    def use_wall_clock(self) -> None:
+        """Real time: stamp with wall time (a node time given to rx/tx is turned into it)."""
+        self._wall = True
+
+    def align(self, epoch: float) -> None:
+        """The node's clock has started: its time 0 is wall time `epoch` (until then frames are stamped
+        with the wall time at which they were logged, less their age: what the node's stamp says)."""
+        self._shift = epoch - self.base
+
     # --- called by the node, in its loop: no I/O here ---------------------------------------
     def rx(self, msg: can.Message, now: float) -> None:
-        self._add(msg, now, RX)
+        self._add(msg, self._stamp(now) if self._wall else now, RX)
 
     def tx(self, msg: can.Message, now: float) -> None:
-        self._add(msg, now, 0)
+        self._add(msg, self._stamp(now) if self._wall else now, 0)
+
+    def _stamp(self, now: float) -> float:
+        shift = self._shift
+        # before the node's clock starts its time reads 0 (a frame read then: minus its age)
+        return now + (shift if shift is not None else time.time() - self.base)
 
     def _add(self, msg: can.Message, now: float, flags: int) -> None:
         h = self._head
@@ -142,7 +162,8 @@ class FrameLog:
         if self.lost:
             log.warning("frame log: %d frames found the ring full and are not in the log", self.lost)
         self.meta.update(meta)
-        self.meta.update({"base": self.base, "first_t": self.first_t, "frames": self.count, "lost": self.lost,
+        self.meta.update({"base": self.base, "first_t": self.first_t, "clock_offset": self._shift or 0.0,
+                          "frames": self.count, "lost": self.lost,
                           "waits": self.waits, "errors": self.errors, "format": "exhil framelog 1"})
         for p in self.paths:
             Path(str(p) + ".json").write_text(json.dumps(self.meta, indent=2, default=_plain) + "\n")

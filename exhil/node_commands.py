@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 from contextlib import contextmanager
@@ -24,6 +25,8 @@ def cmd_gateway(args) -> int:
     profile = resolve_profile(cfg)
     listen_only = cfg.gateway_mode == "listen-only"
     bus = open_bus(profile.bus, listen_only=listen_only) if listen_only else open_node_bus(profile, GATEWAY_READS)
+    # what queues from here until the loop begins is dropped then, by its receive times (Inbox.discard_pending)
+    logging.getLogger("exhil.gateway").info("gateway on %s: bus open", profile.bus)
     if args.preflight:
         from exhil.canopen_cli import preflight_lines
         from gateway.preflight import passed, preflight

@@ -68,10 +68,11 @@ def replay(path, *, limit_ticks: int | None = None) -> ReplayResult:
         period = profile.timing.period
         t0_stamp = frames[0].timestamp if frames else 0.0
         first_t = meta.get("first_t") or 0.0
+        clock_offset = meta.get("clock_offset") or 0.0    # a real-time log: where the node's time 0 is
 
         def node_time(msg) -> float:
-            # stamps are base + node time, and node times are on the k * period grid
-            return round((msg.timestamp - t0_stamp + first_t) / period) * period
+            # stamps are base + node time (+ clock_offset), and node times are on the k * period grid
+            return round((msg.timestamp - t0_stamp + first_t - clock_offset) / period) * period
 
         produced: list[can.Message] = []
         gw.send = lambda msg: produced.append(msg) or True    # nothing leaves: collect what would be sent

@@ -29,6 +29,7 @@ from dbc.canopen_map import HEARTBEAT_BASE, canopen_config, device_reads
 from exhil_lib.busio import IN_PROCESS, open_bus
 from exhil_lib.errors import BadValue
 from exhil_lib.clock import LockstepClock, LockstepStalled, RealTimeClock
+from exhil_lib.enable_chain import enable_output, valve_supply
 from exhil_lib.linkage import Linkage
 from exhil_lib.machine import load_machine, with_plant_overrides
 from exhil_lib.node_runtime import frozen_heap
@@ -189,13 +190,15 @@ def build_plant(bus, profile: Profile, scenario_name: str, *, faults=None, sim_c
     model.reset(start)
     model.step(profile.timing.period, np.zeros(3), np.zeros(3))
     return PlantNode(bus, contract, profile, machine, scenario, model, start, faults=faults,
-                     sim_clock=sim_clock, telemetry=telemetry, await_start=await_start)
+                     sim_clock=sim_clock, telemetry=telemetry, await_start=await_start,
+                     supply=valve_supply(profile))
 
 
 def build_ecu(bus, profile: Profile, *, autostart: bool = True, paced_by_plant: bool = False,
               telemetry=None, mute: tuple[float, float] | None = None) -> EcuNode:
     return EcuNode(bus, BusContract.from_profile(profile), profile, autostart=autostart,
-                   paced_by_plant=paced_by_plant, telemetry=telemetry, mute=mute)
+                   paced_by_plant=paced_by_plant, telemetry=telemetry, mute=mute,
+                   enable_output=enable_output(profile))
 
 
 def make_clock(node, mode: str, *, capacity_s: float = 0.0, stall_timeout: float = 30.0, peers_alive=None):
@@ -374,6 +377,7 @@ def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_fa
                         break
         finally:
             gateway.finish()
+            ecu.finish()                  # its enable output off (the wire of this run's bus goes)
         wall = time.perf_counter() - t_wall
         close_gateway_log(gateway)
         return gateway, clock, wall, {"plant": plant, "ecu": ecu}

@@ -9,8 +9,10 @@ a vendor adapter). The few backend differences that matter are handled here:
 from __future__ import annotations
 
 import errno
+import math
 import os
 import socket
+import struct
 import time
 from typing import Callable
 
@@ -24,6 +26,13 @@ _NO_BITRATE = {"virtual", "embedded", "udp_multicast", "socketcan", "socketcand"
 IN_PROCESS = frozenset({"embedded", "virtual"})
 # backends that filter what a node reads themselves (the kernel for socketcan, delivery for embedded)
 _FILTERING = frozenset({"socketcan", "embedded"})
+# backends whose frames carry the kernel's receive time on the wall clock (SO_TIMESTAMPNS, CLOCK_REALTIME):
+# a node can tell when a frame arrived, however late it reads it. A vendor adapter's timestamps are on
+# its own clock (hardware time since the adapter started), so no other backend's are taken for one.
+KERNEL_STAMPED = frozenset({"udp_multicast", "socketcan"})
+# backends on which a node receives its own frames back (multicast loopback delivers a datagram to every
+# socket of the group on this host, the sender's too; python-can does not filter them out)
+ECHOES_OWN = frozenset({"udp_multicast"})
 
 # A socket's default receive buffer (net.core.rmem_default, about 200 KB) holds a few hundred SocketCAN
 # frames, some 40 ms of a full 1 Mbit/s bus, and about 13 ms of this bench's udp_multicast traffic: a
@@ -79,6 +88,29 @@ def receive_own_group_only(bus: can.BusABC) -> bool:
         sock.close()
 
 
+_SO_MEMINFO = 55            # Linux: the socket's memory counters (struct sk_meminfo), its drops last
+_SK_MEMINFO_DROPS = 8
+
+
+def kernel_drops(bus: can.BusABC) -> int | None:
+    """Frames the kernel dropped at this bus's socket because its receive buffer was full (sk_drops; a
+    SocketCAN raw socket and a UDP one alike), since the socket was opened; None where the backend has
+    no socket or the kernel no SO_MEMINFO. Read through a duplicate of the public `fileno()`. (python-can
+    reads each frame with room for its timestamp alone, so SO_RXQ_OVFL's per-frame count would be cut.)"""
+    try:
+        sock = socket.socket(fileno=os.dup(bus.fileno()))
+    except (OSError, NotImplementedError, AttributeError, ValueError):
+        return None
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * 16)
+        n = len(raw) // 4
+        return struct.unpack(f"{n}I", raw[:4 * n])[_SK_MEMINFO_DROPS] if n > _SK_MEMINFO_DROPS else None
+    except OSError:
+        return None
+    finally:
+        sock.close()
+
+
 def open_bus(spec: BusSpec, *, can_filters: list[dict] | None = None, receive_own_messages: bool = False,
              listen_only: bool = False) -> can.BusABC:
     kwargs = dict(spec.options)
@@ -104,6 +136,8 @@ def open_bus(spec: BusSpec, *, can_filters: list[dict] | None = None, receive_ow
     try:
         bus = can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
         bus.exhil_accept = accept          # (id, extended) the node reads; None: everything
+        bus.exhil_kernel_stamped = spec.interface in KERNEL_STAMPED
+        bus.exhil_echoes_own = spec.interface in ECHOES_OWN
         if spec.interface == "udp_multicast":
             receive_own_group_only(bus)
         grow_receive_buffer(bus)           # every backend with a socket (socketcan, udp_multicast)
@@ -171,7 +205,9 @@ class Inbox:
     """Reads frames from a bus, decodes them through the contract and hands them to a node.
 
     `drain()` takes what has arrived (bounded, so a flood cannot hold the loop); `wait()` blocks until
-    a predicate holds (the lockstep trigger). Frames are stamped with the node's clock time `now`.
+    a predicate holds (the lockstep trigger). Frames are stamped with the node's clock time `now`; in real
+    time on a backend with the kernel's receive times (`use_receive_times`), with the time each frame
+    arrived, on the node's clock: a frame read late is not taken for a fresh one.
     """
 
     def __init__(self, bus: can.BusABC, contract, on_frame: Callable, *, max_frames_per_drain: int = 256):
@@ -189,6 +225,20 @@ class Inbox:
         self.ignored = 0
         self.skipped = 0               # frames of messages the node routed to nobody
         self._routes: dict = {}        # (id, extended) -> handler(msg, now): see route()
+        # the frames carry the kernel's receive time (wall clock): see open_bus and use_receive_times
+        self.kernel_stamped = bool(getattr(bus, "exhil_kernel_stamped", False))
+        self.receive_times = False
+        self.on_backlog_dropped: Callable[[], None] | None = None   # the node's receivers start new sequences
+        # with receive times: a frame read more than this after it arrived is a backlog (the node was
+        # stalled that long: it sent nothing meanwhile, and its valves are at neutral by their own timeout);
+        # its receivers start new sequences at it (on_backlog_dropped), as after a silence. The node sets it
+        self.stall_after = math.inf
+        self.backlog_frames = 0        # frames read that late
+        self.discarded = 0             # frames dropped unread as stale (queued before the loop began)
+        self.caught_up = 0             # frames read after a deadline had passed (a late tick's input)
+        self.drops_at_start: int | None = None    # frames the kernel dropped before the loop began
+        self.drops_at_end: int | None = None      # ... up to the end of the loop (NodeRuntime.run)
+        self._held = None              # the first present frame a discard read: the next read returns it
         # BusABC.recv() only adds a debug log call, a clock read and the python-can filter check (none
         # are set: see open_bus) around the backend's _recv_internal(); per frame that is ~10 % of a
         # lockstep tick. The backend is called directly where recv() is python-can's own.
@@ -199,24 +249,67 @@ class Inbox:
                 and getattr(bus, "_filters", None) is None):
             self._recv_internal = bus._recv_internal
 
-    discarded = 0
+    def use_receive_times(self, on: bool) -> bool:
+        """Stamp frames with their receive time (real time) where the backend's frames carry the kernel's;
+        returns whether they are. Lockstep stamps with simulated time: the same frames on the same tick."""
+        self.receive_times = bool(on) and self.kernel_stamped
+        return self.receive_times
 
     def discard_pending(self, max_frames: int = 1_000_000, max_time: float = 0.5) -> int:
-        """Drop every frame queued before now, unread (bounded, so a flooded bus cannot hold it)."""
+        """Drop every frame that arrived before now, unread: what queued while the node was being built
+        (or stalled before its loop) is stale, and a receive buffer that overflowed meanwhile holds gaps.
+
+        With the kernel's receive times (udp_multicast, SocketCAN) by those: every frame received before
+        this call, however long reading them takes (a loaded host reads a backlog slowly, and the frames
+        that arrive meanwhile are the present: the first of them is kept for the node's first read).
+        Elsewhere whatever is queued now (the embedded bus), or until the queue is empty (bounded by
+        `max_time`). The node's receivers then start new counter sequences (`on_backlog_dropped`)."""
         n = 0
-        end = time.monotonic() + max_time
-        while n < max_frames and self._recv(0.0) is not None:
-            n += 1
-            if not n % 256 and time.monotonic() > end:
-                break
+        pending = self._pending
+        if pending is not None:                       # in-process: what has been delivered so far
+            for _ in range(len(pending)):
+                pending.popleft()
+                n += 1
+        elif self.kernel_stamped:
+            cut = time.time()
+            while n < max_frames:
+                msg = self._recv(0.0)
+                if msg is None:
+                    break
+                if msg.timestamp >= cut:
+                    self._held = msg
+                    break
+                n += 1
+        else:
+            end = time.monotonic() + max_time
+            while n < max_frames and self._recv(0.0) is not None:
+                n += 1
+                if not n % 256 and time.monotonic() > end:
+                    break
         self.discarded += n
+        if self.drops_at_start is None:
+            self.drops_at_start = kernel_drops(self.bus)
+        if n and self.on_backlog_dropped is not None:
+            self.on_backlog_dropped()
         return n
+
+    def drop_counts(self) -> dict:
+        """Frames the kernel dropped at this node's socket: before its loop began, and since (None: the
+        backend cannot say)."""
+        now = kernel_drops(self.bus)
+        if now is None:
+            now = self.drops_at_end             # the bus is closed: what it said when the loop ended
+        start = self.drops_at_start
+        return {"at_start": start, "in_loop": None if now is None or start is None else now - start}
 
     def route(self, codec, handler) -> None:
         """Hand the frames of one message to `handler(msg, now)` itself, undecoded (the node decodes
         them on its fast path, dbc/fastpath.py); handler None: the node does not read them (counted)."""
-        key = (codec.frame_id, codec.message.is_extended_frame)
-        self._routes[key] = handler if handler is not None else self._skip
+        self.route_id(codec.frame_id, codec.message.is_extended_frame, handler)
+
+    def route_id(self, frame_id: int, extended: bool, handler) -> None:
+        """The same, by identifier (a frame the contract has no codec for: a CANopen SYNC)."""
+        self._routes[(frame_id, bool(extended))] = handler if handler is not None else self._skip
 
     def _skip(self, msg: can.Message, now: float) -> None:
         self.skipped += 1
@@ -250,13 +343,20 @@ class Inbox:
         `deadline` (on `clock`), blocked meanwhile in the backend's select() on its socket (a queue for
         the virtual bus). No reader thread: the tick finds every frame that arrived before it already
         decoded and handed to the node, and nothing else in the process takes the GIL from the loop.
-        Frames are stamped with `now()`, the node's clock when each arrived. The last `poll` seconds
-        before the deadline the bus is polled instead (the loop does not sleep, so it does not wake late)."""
+        Frames are stamped with `now()`, the node's clock when each arrived (their receive time, with
+        `use_receive_times`). The last `poll` seconds before the deadline the bus is polled instead (the
+        loop does not sleep, so it does not wake late). Past the deadline (a late tick: the host stalled
+        the loop) it reads on without waiting until it has what arrived before then (`catch_up`): a tick
+        never decides on less than what had come, however slow the host."""
         n = 0
+        stamped = self.receive_times
+        wall = time.time() if stamped else 0.0
+        offset = wall - now() if stamped else 0.0           # wall clock - node clock
+        late = wall - self.stall_after                      # a frame that arrived before this: a backlog
         while True:
             remaining = deadline - clock()
             if remaining <= 0.0:
-                return n
+                return n + self.catch_up(now)
             errors = self.receive_errors
             wait = remaining - poll
             msg = self._recv(wait if wait > 0.0 else 0.0)
@@ -269,10 +369,56 @@ class Inbox:
                         pass
                     return n
                 continue
-            self._handle(msg, now())
+            if stamped:
+                t = msg.timestamp
+                if t < late:
+                    self._backlog()
+                self._handle(msg, t - offset)
+            else:
+                self._handle(msg, now())
             n += 1
 
+    def _backlog(self) -> None:
+        self.backlog_frames += 1
+        if self.on_backlog_dropped is not None:
+            self.on_backlog_dropped()
+
+    max_catch_up = 100_000          # frames one catch-up reads at most (a guard: the receive times end it)
+
+    def catch_up(self, now: Callable[[], float]) -> int:
+        """Handle, without waiting, every frame that arrived before this call: with receive times up to
+        the first frame received after it (so a flood cannot hold it), else at most `max_frames`."""
+        n = 0
+        if self.receive_times:
+            cut = time.time()
+            offset = cut - now()
+            late = cut - self.stall_after
+            limit = self.max_catch_up
+            while n < limit:
+                msg = self._recv(0.0)
+                if msg is None:
+                    break
+                t = msg.timestamp
+                if t < late:
+                    self._backlog()
+                self._handle(msg, t - offset)
+                n += 1
+                if t >= cut:
+                    break
+        else:
+            while n < self.max_frames:
+                msg = self._recv(0.0)
+                if msg is None:
+                    break
+                self._handle(msg, now())
+                n += 1
+        self.caught_up += n
+        return n
+
     def _recv(self, timeout: float) -> can.Message | None:
+        if self._held is not None:
+            msg, self._held = self._held, None
+            return msg
         try:
             if self._recv_internal is not None:
                 return self._recv_internal(timeout)[0]
@@ -294,11 +440,21 @@ class Inbox:
                 if until is not None and until():
                     break
             return n
+        stamped = self.receive_times
+        wall = time.time() if stamped else 0.0
+        offset = wall - now                           # receive times on the node's clock (real time)
+        late = wall - self.stall_after
         while n < self.max_frames:
             msg = self._recv(0.0)
             if msg is None:
                 break
-            self._handle(msg, now)
+            if stamped:
+                t = msg.timestamp
+                if t < late:
+                    self._backlog()
+                self._handle(msg, t - offset)
+            else:
+                self._handle(msg, now)
             n += 1
             if until is not None and until():
                 break

@@ -118,6 +118,10 @@ class RealTimeClock:
             return None
         return self._deadline - self._clock() + time.perf_counter()
 
+    def wall_epoch(self) -> float:
+        """The wall time (time.time(), the kernel's receive timestamps' clock) of this clock's time 0."""
+        return time.time() - self.now()
+
     def now(self) -> float:
         """Time since start on this clock's scale, for stamping frames between ticks."""
         return self._clock() - (self.t0 if self.t0 is not None else self._clock())

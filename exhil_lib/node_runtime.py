@@ -25,7 +25,7 @@ import logging
 
 import can
 
-from exhil_lib.busio import Inbox, queue_full, send_frame
+from exhil_lib.busio import Inbox, kernel_drops, queue_full, send_frame
 from exhil_lib.clock import LOCKSTEP_SEND_TIMEOUT
 
 log = logging.getLogger("exhil.node")
@@ -73,6 +73,10 @@ class NodeRuntime:
         self.timing = timing
         self.period = timing.period
         self.inbox = Inbox(bus, contract, self._on_frame)
+        self.inbox.on_backlog_dropped = self.resync
+        # a frame read this long after it arrived: the node was stalled longer than its valves wait for a
+        # command (they are at neutral), and what it reads is a backlog: its receivers resynchronise
+        self.inbox.stall_after = timing.valve_timeout
         self.frames_out = 0
         self.send_errors = 0
         self.send_timeout = REALTIME_SEND_TIMEOUT
@@ -85,6 +89,16 @@ class NodeRuntime:
         """Run on `clock` (what `run` does first; compositions that step nodes by hand call it)."""
         self.clock = clock
         self.send_timeout = send_timeout_for(clock)
+        # real time: each frame stamped with when it arrived (the kernel's receive time), not when the
+        # loop got round to reading it; lockstep: with simulated time (the same frames on the same tick)
+        self.inbox.use_receive_times(getattr(clock, "kind", "realtime") == "realtime")
+        if self.frame_log is not None and getattr(clock, "kind", "realtime") == "realtime":
+            self.frame_log.use_wall_clock()
+
+    def resync(self) -> None:
+        """The frames before now were dropped unread (a backlog): every receiver of the node starts a new
+        counter sequence with the next frame, as after a silence (E2E's NODATA), not a jump from the last
+        frame it read. Nodes with receivers override it."""
 
     def now(self) -> float:
         """The node's time on its clock (frames read between ticks are stamped with it)."""
@@ -146,8 +160,11 @@ class NodeRuntime:
         """Tick on `clock` until `stop()` or `after_step` says so (one thread; see the module doc)."""
         self.use_clock(clock)
         # what queued up while the node was being built is stale (and a receive buffer that overflowed
-        # meanwhile would read as a counter gap)
-        self.inbox.discard_pending()
+        # meanwhile would read as a counter gap): dropped by its receive times (Inbox.discard_pending)
+        stale = self.inbox.discard_pending()
+        if stale or self.inbox.drops_at_start:
+            log.info("%s: %d frames that queued before its loop dropped as stale; the kernel dropped %s at its "
+                     "socket meanwhile", self.name, stale, self.inbox.drops_at_start)
         self.start()
         idle = None
         if clock.kind == "realtime":
@@ -163,6 +180,8 @@ class NodeRuntime:
         try:
             with frozen_heap():
                 clock.start()
+                if self.frame_log is not None and clock.kind == "realtime":
+                    self.frame_log.align(clock.wall_epoch())     # its stamps: wall times from now on
                 while stop is None or not stop():
                     t = clock.wait(idle)
                     self.before_step(t)
@@ -171,4 +190,5 @@ class NodeRuntime:
                         break
         finally:
             self.read_before_tick = False
+            self.inbox.drops_at_end = kernel_drops(self.bus)
             self.finish()

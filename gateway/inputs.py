@@ -4,6 +4,8 @@ plant's tick. Every frame goes through the contract's E2E checks and the supervi
 
     inputs = GatewayInputs(contract, profile, supervisor, interlock, dry_run=False, canopen=None)
     inputs.route(inbox)              # once: the fast paths; every other frame: inputs.on_frame
+    inputs.watch_own(inbox, frames, echoes)   # a transmitting gateway: a frame on its own identifiers
+                                              # that it did not send is a fault
 
 On a CANopen profile (`canopen`: gateway/canopen_loop.py) a device's heartbeat, EMCY or valve status word
 goes to the device supervision first, and no further.
@@ -11,6 +13,7 @@ goes to the device supervision first, and no further.
 
 from __future__ import annotations
 
+import collections
 import math
 
 from dbc.codec import BusContract, choice_value
@@ -19,6 +22,9 @@ from dbc.fastpath import BAD_LENGTH
 from exhil_lib.clock import TickFollower
 from exhil_lib.machine import JOINTS
 from exhil_lib import roles
+
+
+ECHO_WINDOW = 256     # frames sent and not yet had back that an echoing bus is allowed (a few are usual)
 
 
 class GatewayInputs:
@@ -53,6 +59,14 @@ class GatewayInputs:
         self.sim_new = False                          # a new plant tick since the gateway last took one
         self._dry_run_started = False
 
+    def resync(self) -> None:
+        """A backlog was dropped unread: each message's next counter starts a new sequence (as after a
+        silence), and so does the plant's tick. Safe where it happens: before the loop (nothing driven
+        yet), or after a stall longer than the sensor timeout, when the valves have timed out already."""
+        for seq in self._seq.values():
+            seq.reset()
+        self.sim_tick.last_raw = None
+
     def ecu_view(self, t: float, mode: str):
         """What the supervisor weighs of the ECU this tick: (age of its last status, it enables the
         valves, E-stop). A dry run transmits nothing: it computes as if enabled, and starts its cycle
@@ -76,6 +90,33 @@ class GatewayInputs:
                 inbox.route(c.codec_for_role(role), None)
         if self._sim_message is not None:
             inbox.route(c.codecs[self._sim_message], self._sim_tick_reader())
+
+    def watch_own(self, inbox, frames, echoes: bool) -> dict | None:
+        """Watch the gateway's own transmit identifiers (`frames`: (id, extended) it sends: the valve
+        commands, its status, a CANopen SYNC). A frame on one of them that it did not send is another
+        sender: FOREIGN_SENDER, latched as it is read (the valves to neutral in the next tick). Where the
+        bus hands a node its own frames back (`echoes`: udp_multicast's multicast loopback), a frame is
+        its own if it is one it sent and has not had back yet; elsewhere (SocketCAN, virtual, embedded:
+        a node does not receive its own frames) every frame on them is another's. Returns the record of
+        what it sent, by identifier, that the node's send fills (echoes), or None."""
+        sent = {key: collections.deque(maxlen=ECHO_WINDOW) for key in frames} if echoes else None
+        sup = self.supervisor
+        for key in frames:
+            inbox.route_id(key[0], key[1], self._own_reader(key[0], sent[key] if sent is not None else None, sup))
+        return sent
+
+    @staticmethod
+    def _own_reader(frame_id: int, sent, sup):
+        def read(msg, now: float) -> None:
+            if sent is not None:
+                data = msg.data
+                for k, d in enumerate(sent):
+                    if d == data:                 # one of its own, back: it and any before it are done
+                        for _ in range(k + 1):
+                            sent.popleft()
+                        return
+            sup.foreign_sender(frame_id, now)
+        return read
 
     def _position_reader(self, idx: int):
         codec = self.contract.codec_for_role(self._position_roles[idx])

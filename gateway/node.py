@@ -79,10 +79,35 @@ class GatewayNode(NodeRuntime):
         cap = max_ticks if max_ticks is not None else table.n + int(5.0 / self.period)
         self.stats = LoopStats(self.period, cap)
         self.inputs.route(self.inbox)
+        # its own transmit identifiers, watched: a frame on one that it did not send is a fault
+        self._echo = None
+        if self.transmit:
+            self._echo = self.inputs.watch_own(self.inbox, self.own_frames(), bool(getattr(bus, "exhil_echoes_own", False)))
+
+    def own_frames(self) -> list[tuple[int, bool]]:
+        """(id, extended) of every frame the gateway sends in its loop: valve commands (a CANopen machine's
+        set-point RPDOs), its status, a CANopen SYNC."""
+        out = [(codec.frame_id, codec.message.is_extended_frame) for codec, _, _ in self.outputs.valve_frames]
+        if self.contract.has_role("gateway.state"):
+            codec = self.contract.codec_for_role("gateway.state")
+            out.append((codec.frame_id, codec.message.is_extended_frame))
+        out += [(m.arbitration_id, m.is_extended_id) for m in self.outputs.after_valves]
+        return sorted(set(out))
+
+    def send(self, msg: can.Message) -> bool:
+        echo = self._echo
+        if echo is not None:                 # an echoing bus (udp_multicast): what comes back is its own
+            sent = echo.get((msg.arbitration_id, msg.is_extended_id))
+            if sent is not None:
+                sent.append(msg.data)
+        return NodeRuntime.send(self, msg)
 
     # ------------------------------------------------------------------ read (gateway/inputs.py)
     def _on_frame(self, frame, msg, now: float) -> None:
         self.inputs.on_frame(frame, msg, now)
+
+    def resync(self) -> None:
+        self.inputs.resync()
 
     def lockstep_trigger(self, timeout: float):
         """Block reading the bus until the plant's next tick is complete (its sim.tick frame, sent

@@ -45,6 +45,12 @@ class LoopStats:
             "receive_errors": int(inbox.receive_errors),
             "neutral_ticks": int(self.neutral_ticks),
             "clock": clock.kind,
+            # a late join: the frames that queued before the loop began, dropped unread as stale, and
+            # what the kernel dropped at the socket before the loop and in it; frames read past a deadline
+            "stale_discarded": int(inbox.discarded),
+            "kernel_drops": inbox.drop_counts(),
+            "caught_up_frames": int(inbox.caught_up),
+            "receive_times": bool(inbox.receive_times),
         }
         wakes = getattr(clock, "wakes", None)
         if wakes is not None and wakes.n > 1:

@@ -10,7 +10,8 @@ Checks:
 - per value: position outside the stroke, a step no cylinder can make in the time between frames;
 - per tick: a position older than `sensor_timeout`; a position frozen while its valve is driven;
   the ECU heartbeat lost, an E-stop; a non-finite controller output; a streak of loop overruns;
-  bus errors and bus-off (error frames, failed sends).
+  bus errors and bus-off (error frames, failed sends); a frame on one of the gateway's own transmit
+  identifiers that it did not send (another sender: a second gateway, a forger).
 The node asks `evaluate()` once a tick and drives only if the verdict says so.
 """
 
@@ -62,6 +63,7 @@ class Fault(enum.IntEnum):
     CANOPEN_SDO_ABORT = 23           # bring-up: a device aborted an SDO transfer of its configuration
     CANOPEN_IDENTITY = 24            # bring-up: a device's identity (1018h) is not its EDS's
     CANOPEN_NODE_MISSING = 25        # bring-up: a device the profile names does not answer
+    FOREIGN_SENDER = 26              # a frame on one of the gateway's own transmit identifiers it did not send
 
 
 @dataclass
@@ -285,6 +287,12 @@ class Supervisor:
                 self._raise(Fault.BUS_OFF, 0, f"CAN controller bus-off (error frame 0x{msg.arbitration_id:X})", now)
             else:
                 self._raise(Fault.BUS_ERROR, 0, f"CAN error frame 0x{msg.arbitration_id:X}", now)
+
+    def foreign_sender(self, frame_id: int, now: float) -> None:
+        """A frame on one of the gateway's own transmit identifiers that it did not send: someone else
+        commands its valves (or speaks for it); whose commands the valves follow is unknown."""
+        self._raise(Fault.FOREIGN_SENDER, 0, f"a frame on the gateway's own identifier 0x{frame_id:X} that it did "
+                    f"not send (another sender on the bus)", now)
 
     def bus_error(self, exc: Exception, now: float = math.nan) -> None:
         self._pending.append((Fault.BUS_ERROR, 0, f"send failed: {type(exc).__name__}: {exc}"))

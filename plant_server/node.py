@@ -6,7 +6,10 @@ One tick (`step(t)`):
   read    drain the bus: valve commands (checked by each valve node), the gateway's status (cycle time,
           which the load schedule of a scenario follows)
   valves  each valve node holds its last good command, and goes to neutral on its own when commands
-          stop for `valve_timeout`, fail the E2E check, or come with the valve enable off (as CAN valves do)
+          stop for `valve_timeout`, fail the E2E check, come with the valve enable off (as CAN valves do),
+          or come from two senders at once (interleaved counters); and no valve opens without its supply,
+          which the ECU's enable output switches through the machine's hardwired enable chain
+          (exhil_lib/enable_chain.py: not a CAN frame)
   plant   integrate the model over one period with those spool commands and the scenario's loads
   status  each valve's status frame at its DBC cycle time
 
@@ -42,8 +45,51 @@ CATCH_UP_PER_TICK = 1      # extra periods simulated per tick while behind
 MAX_BEHIND = 1000          # periods owed at most (1 s at 1 kHz); more is dropped and reported as lost time
 
 
+class CommandSenders:
+    """Tells two senders on one command identifier from one: each sender's frames continue its own
+    counter sequence, so frames of two interleave, and each frame continues the sequence of the frame
+    before last rather than the last's. One sender's lost or reordered frame switches once or twice;
+    two senders switch on most frames. `two` is set once switches come close together (a score that
+    gains SWITCH a switch and loses 1 a frame passes FLAG), and clears when the score has decayed (a
+    quarter second of frames at 1 kHz with no switch) or the commands went silent (`reset`)."""
+
+    SWITCH, FLAG = 8, 24
+    __slots__ = ("modulo", "head", "other", "score", "two", "switches")
+
+    def __init__(self, modulo: int = 16):
+        self.modulo = modulo
+        self.head: int | None = None       # the counter of the last frame
+        self.other: int | None = None      # the last counter of the sequence before it
+        self.score = 0
+        self.two = False
+        self.switches = 0
+
+    def see(self, counter: int) -> bool:
+        head, other, m = self.head, self.other, self.modulo
+        if head is not None and counter == (head + 1) % m:
+            self.head = counter
+        elif other is not None and counter == (other + 1) % m:
+            self.head, self.other = counter, head           # the other sequence goes on: a switch
+            self.switches += 1
+            self.score += self.SWITCH
+        else:
+            self.head, self.other = counter, head           # a jump (lost frames) or a new sender
+        if self.score:
+            self.score -= 1
+        if self.score >= self.FLAG:
+            self.two = True
+        elif self.score == 0:
+            self.two = False
+        return self.two
+
+    def reset(self) -> None:
+        self.head = self.other = None
+        self.score = 0
+        self.two = False
+
+
 class ValveNode:
-    """One proportional valve's CAN side: command freshness, E2E, enable, status."""
+    """One proportional valve's CAN side: command freshness, E2E, enable, two senders, status."""
 
     def __init__(self, joint: str, timeout: float, states: dict[str, int]):
         self.joint = joint
@@ -53,6 +99,7 @@ class ValveNode:
         self.enabled = False
         self.last_good = -math.inf
         self.e2e_error = False
+        self.two_senders = False       # frames from two senders on its command identifier (CommandSenders)
         self.state = "NEUTRAL_TIMEOUT"
         self.neutral_events = 0
         self.events: list[tuple[float, str, float]] = []   # (time, new state, time of the last good command)
@@ -67,7 +114,9 @@ class ValveNode:
         self.last_good = now
 
     def spool_command(self, now: float) -> float:
-        if self.e2e_error:
+        if self.two_senders:
+            state = "NEUTRAL_TWO_SENDERS"
+        elif self.e2e_error:
             state = "NEUTRAL_E2E"
         elif now - self.last_good > self.timeout + 1e-9:
             state = "NEUTRAL_TIMEOUT"
@@ -90,8 +139,11 @@ class PlantNode(NodeRuntime):
 
     def __init__(self, bus: can.BusABC, contract: BusContract, profile, machine, scenario, plant,
                  start_positions: np.ndarray, *, faults=None, sim_clock: bool = False, telemetry=None,
-                 await_start: bool = False):
+                 await_start: bool = False, supply=None):
         super().__init__(bus, contract, profile.timing)
+        # the valves' supply through the machine's enable chain (exhil_lib.enable_chain.ValveSupply; None:
+        # a profile without one, the valves obey their frames alone)
+        self.supply = supply
         self.profile = profile
         self.scenario = scenario
         self.plant = plant
@@ -119,6 +171,7 @@ class PlantNode(NodeRuntime):
         # its counter anywhere), as E2E's receiver does after NODATA
         self._seq = {m: SequenceChecker(max_delta=profile.timing.max_counter_delta,
                                         resync_after=profile.timing.valve_timeout) for m in contract.codecs}
+        self._senders = {m: CommandSenders() for m in self._valve_messages}
         self._gateway_message = contract.message_for_role("gateway.state") if contract.has_role("gateway.state") else None
         self._status_every = None
         if contract.has_role(roles.VALVE_STATE[0]):
@@ -192,6 +245,7 @@ class PlantNode(NodeRuntime):
         decode = codec.decoder(roles + [r for r in enables if r is not None])
         slot = {r: 1 + len(roles) + k for k, r in enumerate(r for r in enables if r is not None)}
         check, valves = self._seq[name].check, self.valves
+        senders = self._senders[name]
         everything = len(self._valve_messages)
 
         def read(msg, now: float) -> None:
@@ -200,6 +254,11 @@ class PlantNode(NodeRuntime):
             if valid and r[0] is not None:
                 status = check(r[0], now)
                 valid = status is not SequenceStatus.REPEATED and status is not SequenceStatus.WRONG_SEQUENCE
+                if status is SequenceStatus.INITIAL:
+                    senders.reset()                     # a new sequence after a silence: one sender again
+                two = senders.see(r[0])
+                for i in joints:
+                    valves[i].two_senders = two
             for n, i in enumerate(joints):
                 if valid:
                     enable = enables[n]
@@ -228,6 +287,13 @@ class PlantNode(NodeRuntime):
             seq = self._seq[frame.message]
             status = seq.check(frame.counter, now) if frame.valid and frame.counter is not None else SequenceStatus.INITIAL
             valid = frame.valid and status not in (SequenceStatus.REPEATED, SequenceStatus.WRONG_SEQUENCE)
+            if frame.valid and frame.counter is not None:
+                senders = self._senders[frame.message]
+                if status is SequenceStatus.INITIAL:
+                    senders.reset()
+                two = senders.see(frame.counter)
+                for i in joints:
+                    self.valves[i].two_senders = two
             for i in joints:
                 enable_role = self._enable_roles[i]
                 enabled = frame.values.get(enable_role, 1) if (valid and enable_role) else valid
@@ -250,6 +316,14 @@ class PlantNode(NodeRuntime):
             # lockstep start: the ECU has heard the gateway (so its own state is settled)
             self._ecu_seen = bool(frame.values.get("ecu.gateway_alive", 1))
             self._start_seen = self._start_seen or bool(frame.values.get("ecu.cycle_request", 1))
+
+    def resync(self) -> None:
+        """A backlog dropped unread: each valve takes the next command frame as a new start (it has had
+        none for that long: it is at neutral by its own timeout already)."""
+        for seq in self._seq.values():
+            seq.reset()
+        for senders in self._senders.values():
+            senders.reset()
 
     peer_timeout = 2.0       # s (wall clock): a gateway silent this long is gone; the machine runs on
 
@@ -332,6 +406,11 @@ class PlantNode(NodeRuntime):
                 spools[i] = v.spool_command(t) * sign[i]
             if self.faults is not None:
                 spools = self.faults.on_spools(spools, t)
+        supply = self.supply
+        if supply is not None and not supply.on(t):
+            # the enable chain has cut the valves' supply (pilot pressure, coil power): every spool centres,
+            # whatever its command frames say
+            spools[0] = spools[1] = spools[2] = 0.0
         self.spools = spools
         if self._tick_encoder is not None:
             self.send(self._tick_encoder(self.ticks & 0xFFFF))
@@ -405,6 +484,10 @@ class PlantNode(NodeRuntime):
         for msg in self._valve_status_encoder(values):
             self.send(msg)
 
+    def finish(self) -> None:
+        if self.supply is not None:
+            self.supply.close()
+
     trace_every = 10         # ticks between two samples of the position trace of `report()` (run only)
 
     def after_step(self, t: float) -> bool:
@@ -416,6 +499,7 @@ class PlantNode(NodeRuntime):
         """The plant's state, as its telemetry status shows it."""
         valves = self.canopen.valve_states() if self.canopen is not None else [v.state for v in self.valves]
         return {"ticks": self.ticks, "valves": valves, "cycle_offset": self.cycle_offset,
+                "supply": None if self.supply is None else bool(self.supply.supplied),
                 "frames_out": self.frames_out, "send_errors": self.send_errors}
 
     def config(self) -> dict:
@@ -436,6 +520,9 @@ class PlantNode(NodeRuntime):
             "trace": self.trace,
             "frames_out": self.frames_out, "send_errors": self.send_errors, "caught_up_periods": self.caught_up,
             "lost_time_s": self.lost_time,
+            # the valves' supply through the enable chain: (time, supplied, why) at each change
+            "supply": None if self.supply is None else {"chain": self.supply.kind, "events": self.supply.events},
+            "two_senders_switches": {name: s.switches for name, s in self._senders.items()},
             # a CANopen machine: its emulated devices (the bench valve nodes above are not in its loop)
             "canopen": self.canopen.devices.describe() if self.canopen is not None else None,
         }
