@@ -68,23 +68,51 @@ def _stop(*procs) -> None:
             p.wait()
 
 
-def late_gateway(common: list[str], work: Path, k: int, seconds: float, stall: float | None) -> dict:
-    """One gateway joining the running bench (optionally stalled between its bus opening and its loop)."""
+def _wait_for_status(common: list[str], timeout: float) -> bool:
+    """Until a GATEWAY_STATUS frame is on the bus (a gateway's loop has begun)."""
+    from dbc.codec import BusContract
+    from exhil_lib.busio import open_bus
+    from exhil_lib.profile import load_profile
+    profile = load_profile("bench").with_bus(common[common.index("--bus") + 1])
+    fid = BusContract.from_profile(profile).frame_id("gateway.state")
+    bus = open_bus(profile.bus)
+    try:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = bus.recv(0.1)
+            if m is not None and m.arbitration_id == fid:
+                return True
+        return False
+    finally:
+        bus.shutdown()
+
+
+def late_gateway(common: list[str], work: Path, k: int, seconds: float, stall: float | None,
+                 loop_stall: float | None = None) -> dict:
+    """One gateway joining the running bench (optionally stalled between its bus opening and its loop,
+    and again in its loop, 1.5 s after it continued)."""
     report = work / f"gw{k}.json"
     p = _spawn(work / f"gw{k}.log", "--log-level", "info", "gateway", *common, "--max-time", str(seconds),
                "--report", str(report), stdout=subprocess.PIPE)
     out = []
     stalled = None
-    if stall:
+    if stall or loop_stall:
         for line in p.stdout:
             out.append(line)
             if "bus open" in line:
-                os.kill(p.pid, signal.SIGSTOP)
-                t = time.monotonic()
-                time.sleep(stall)
-                os.kill(p.pid, signal.SIGCONT)
-                stalled = time.monotonic() - t
+                if stall:
+                    os.kill(p.pid, signal.SIGSTOP)
+                    t = time.monotonic()
+                    time.sleep(stall)
+                    os.kill(p.pid, signal.SIGCONT)
+                    stalled = time.monotonic() - t
                 break
+        if loop_stall:
+            _wait_for_status(common, 60)         # its loop runs: its status frames are on the bus
+            time.sleep(0.5)
+            os.kill(p.pid, signal.SIGSTOP)
+            time.sleep(loop_stall)
+            os.kill(p.pid, signal.SIGCONT)
     rest, _ = p.communicate(timeout=120)
     out.append(rest or "")
     text = "".join(out)
@@ -112,14 +140,15 @@ def cmd_late_join(args) -> int:
         try:
             time.sleep(3.0)                             # the bench has been running for a while
             for k in range(args.runs):
-                r = late_gateway(common, work, k, args.seconds, args.stall)
+                r = late_gateway(common, work, k, args.seconds, args.stall, args.loop_stall)
                 results.append(r)
                 print(json.dumps(r), flush=True)
         finally:
             _stop(*procs)
     bad = [r for r in results if r["latched"] != "NONE" or r["traceback"]]
     print(f"late join: {len(results) - len(bad)} of {len(results)} gateways latched no fault "
-          f"({args.hogs} CPU hogs{f', stalled {args.stall} s before the loop' if args.stall else ''}); "
+          f"({args.hogs} CPU hogs{f', stalled {args.stall} s before the loop' if args.stall else ''}"
+          f"{f', {args.loop_stall} s in it' if args.loop_stall else ''}); "
           f"stale frames dropped at start: {_spread([r.get('stale_discarded') for r in results])}; "
           f"kernel drops before the loop: {_spread([(r.get('kernel_drops') or {}).get('at_start') for r in results])}, "
           f"in the loop: {_spread([(r.get('kernel_drops') or {}).get('in_loop') for r in results])}; work {work}")
@@ -179,7 +208,8 @@ def main(argv=None) -> int:
     lj.add_argument("--runs", type=int, default=20)
     lj.add_argument("--hogs", type=int, default=3)
     lj.add_argument("--seconds", type=float, default=3.0)
-    lj.add_argument("--stall", type=float, default=None)
+    lj.add_argument("--stall", type=float, default=None, help="s stopped between its bus opening and its loop")
+    lj.add_argument("--loop-stall", type=float, default=None, help="s stopped in its loop")
     lj.add_argument("--bus")
     lj.add_argument("--profile-timing", action="store_true", help="the bench profile's timeouts, not the relaxed ones")
     lj.add_argument("--timing", action="append", metavar="KEY=VALUE", help="over them, e.g. max_counter_delta=1")

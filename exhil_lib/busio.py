@@ -229,11 +229,14 @@ class Inbox:
         self.kernel_stamped = bool(getattr(bus, "exhil_kernel_stamped", False))
         self.receive_times = False
         self.on_backlog_dropped: Callable[[], None] | None = None   # the node's receivers start new sequences
-        # with receive times: a frame read more than this after it arrived is a backlog (the node was
-        # stalled that long: it sent nothing meanwhile, and its valves are at neutral by their own timeout);
-        # its receivers start new sequences at it (on_backlog_dropped), as after a silence. The node sets it
+        # with receive times: a frame that arrived more than `stall_after` after the node's last tick
+        # (`last_tick`, node time, set by its loop) came while the node was stalled: it sent nothing for that
+        # long (its valves are at neutral by their own timeout), and its own socket may have dropped frames
+        # meanwhile (a full buffer). Its receivers start new sequences at each such frame
+        # (on_backlog_dropped), as after a silence; from the node's next tick on, frames are checked again
         self.stall_after = math.inf
-        self.backlog_frames = 0        # frames read that late
+        self.last_tick = -math.inf
+        self.backlog_frames = 0        # frames that came during a stall
         self.discarded = 0             # frames dropped unread as stale (queued before the loop began)
         self.caught_up = 0             # frames read after a deadline had passed (a late tick's input)
         self.drops_at_start: int | None = None    # frames the kernel dropped before the loop began
@@ -350,9 +353,8 @@ class Inbox:
         never decides on less than what had come, however slow the host."""
         n = 0
         stamped = self.receive_times
-        wall = time.time() if stamped else 0.0
-        offset = wall - now() if stamped else 0.0           # wall clock - node clock
-        late = wall - self.stall_after                      # a frame that arrived before this: a backlog
+        offset = time.time() - now() if stamped else 0.0    # wall clock - node clock
+        stalled = self.last_tick + self.stall_after         # a frame that came after this: during a stall
         while True:
             remaining = deadline - clock()
             if remaining <= 0.0:
@@ -370,10 +372,10 @@ class Inbox:
                     return n
                 continue
             if stamped:
-                t = msg.timestamp
-                if t < late:
+                t = msg.timestamp - offset
+                if t > stalled:
                     self._backlog()
-                self._handle(msg, t - offset)
+                self._handle(msg, t)
             else:
                 self._handle(msg, now())
             n += 1
@@ -392,14 +394,14 @@ class Inbox:
         if self.receive_times:
             cut = time.time()
             offset = cut - now()
-            late = cut - self.stall_after
+            stalled = self.last_tick + self.stall_after
             limit = self.max_catch_up
             while n < limit:
                 msg = self._recv(0.0)
                 if msg is None:
                     break
                 t = msg.timestamp
-                if t < late:
+                if t - offset > stalled:
                     self._backlog()
                 self._handle(msg, t - offset)
                 n += 1
@@ -441,18 +443,17 @@ class Inbox:
                     break
             return n
         stamped = self.receive_times
-        wall = time.time() if stamped else 0.0
-        offset = wall - now                           # receive times on the node's clock (real time)
-        late = wall - self.stall_after
+        offset = time.time() - now if stamped else 0.0    # receive times on the node's clock (real time)
+        stalled = self.last_tick + self.stall_after
         while n < self.max_frames:
             msg = self._recv(0.0)
             if msg is None:
                 break
             if stamped:
-                t = msg.timestamp
-                if t < late:
+                t = msg.timestamp - offset
+                if t > stalled:
                     self._backlog()
-                self._handle(msg, t - offset)
+                self._handle(msg, t)
             else:
                 self._handle(msg, now)
             n += 1

@@ -74,8 +74,8 @@ class NodeRuntime:
         self.period = timing.period
         self.inbox = Inbox(bus, contract, self._on_frame)
         self.inbox.on_backlog_dropped = self.resync
-        # a frame read this long after it arrived: the node was stalled longer than its valves wait for a
-        # command (they are at neutral), and what it reads is a backlog: its receivers resynchronise
+        # a frame that came this long after the node's last tick came while it was stalled longer than its
+        # valves wait for a command (they are at neutral): its receivers resynchronise (Inbox.stall_after)
         self.inbox.stall_after = timing.valve_timeout
         self.frames_out = 0
         self.send_errors = 0
@@ -182,8 +182,10 @@ class NodeRuntime:
                 clock.start()
                 if self.frame_log is not None and clock.kind == "realtime":
                     self.frame_log.align(clock.wall_epoch())     # its stamps: wall times from now on
+                inbox = self.inbox
                 while stop is None or not stop():
                     t = clock.wait(idle)
+                    inbox.last_tick = t        # frames that come long after this came while it stalled
                     self.before_step(t)
                     self.step(t)
                     if not self.after_step(t):
