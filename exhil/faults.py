@@ -429,18 +429,21 @@ def _last_tick(rec: Recorder, contract: BusContract) -> int:
 
 
 def _wait_recovered(rec: Recorder, contract: BusContract, from_tick: int, ticks: int, gateway, timeout: float) -> bool:
-    """Wait until an enabled valve frame is on the bus after `from_tick` (the recovery), or the plant has
-    run `ticks` past it, or the gateway has ended, or `timeout` s of wall time."""
+    """Wait until an enabled valve frame is on the bus after the requests (the recovery), or the plant has
+    run `ticks` past `from_tick` (its tick when they went out), or the gateway has ended, or `timeout` s
+    of wall time."""
     valve_id = contract.frame_id("boom.valve_command")
     enable = "boom.valve_enable"
-    start, end = 0, time.monotonic() + timeout
+    start, end = len(rec.frames), time.monotonic() + timeout      # what the requests can have caused
     while time.monotonic() < end and gateway.poll() is None:
         frames = rec.frames
         n = len(frames)
         for _, msg in frames[start:n]:
             if msg.arbitration_id == valve_id:
                 f = contract.decode(msg)
-                if f is not None and f.valid and f.values.get(enable, 1) and _last_tick(rec, contract) > from_tick:
+                if f is not None and f.valid and f.values.get(enable, 1):
+                    # a little more of it on the record (50 plant ticks), then the bench may stop it
+                    _wait_tick(rec, contract, "", _last_tick(rec, contract) + 50, 30)
                     return True
         start = n
         if _last_tick(rec, contract) > from_tick + ticks:
@@ -525,7 +528,9 @@ def recovery(tl: Timeline, fault_names: dict[int, str] | None = None) -> tuple[b
         start = next((k for k, c, req in tl.ecu_cycle if k >= reset and req), None)
     if start is None:
         return False, f"the ECU carried out no START after going to AUTO at tick {auto} (no new cycle request)"
-    driven = next((k for k, en, _ in tl.valve if k >= start and en), None)
+    # a valve frame is placed on the tick it answers, an ECU frame on the next: the first enabled frame
+    # may answer the tick before the one the START is placed on
+    driven = next((k for k, en, _ in tl.valve if k >= start - 1 and en), None)
     if driven is None:
         last = tl.valve[-1][0] if tl.valve else None
         states = sorted({fault_names.get(f, f) for k, _, f in tl.status if k >= start})
