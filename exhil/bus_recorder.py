@@ -35,6 +35,24 @@ class Recorder:
                 self.frames.append((time.monotonic(), msg))
 
     def close(self) -> None:
+        """Stop recording, once everything the socket still holds is in `frames`: a listener that fell
+        behind (a loaded host, user-mode Linux) has the end of the run in its buffer, not yet read, and a
+        recording cut there misses it (a recovery, a gateway's last status)."""
         self._stop.set()
         self._thread.join(timeout=2)
+        self.drain()
         self.bus.shutdown()
+
+    def drain(self, limit: int = 10_000_000) -> int:
+        """Read what the socket holds now, without waiting (the reading thread must have stopped)."""
+        n = 0
+        while n < limit:
+            try:
+                msg = self.bus.recv(0.0)
+            except Exception:  # noqa: BLE001 - a bus gone down holds nothing more
+                break
+            if msg is None:
+                break
+            self.frames.append((time.monotonic(), msg))
+            n += 1
+        return n

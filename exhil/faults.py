@@ -410,11 +410,24 @@ def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=N
         rec.close()
         sender.shutdown()
     tl = build_timeline(rec.frames, contract, period, clock_joint)
+    _keep_timeline(tl, work / "timeline.json")
     r = judge(case, tl, profile, inject_tick, work)
     if tl.lost_ticks:
         r.measures = {**r.measures, "recorder_lost_ticks": tl.lost_ticks}
         r.detail = (r.detail + "; " if r.detail else "") + f"the recording lost the frames of {tl.lost_ticks} ticks"
     return r
+
+
+def _keep_timeline(tl: Timeline, path: Path) -> None:
+    """What the judge read, for a post-mortem: the ECU's and the gateway's frames and each change of the
+    valves' enable (not every valve frame)."""
+    changes, last = [], None
+    for k, en, _ in tl.valve:
+        if en != last:
+            changes.append((k, en))
+            last = en
+    path.write_text(json.dumps({"ecu": tl.ecu, "ecu_cycle": tl.ecu_cycle, "status": tl.status,
+                                "valve_enable_changes": changes, "ticks": tl.ticks, "lost_ticks": tl.lost_ticks}))
 
 
 def _last_tick(rec: Recorder, contract: BusContract) -> int:

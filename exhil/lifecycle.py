@@ -378,9 +378,11 @@ class Bench:
         """Stop every node gracefully, then give the violations of the whole sequence."""
         self._end_all(NODES[::-1], signal.SIGTERM, "stopped")
         time.sleep(0.05)
+        # the recording whole before the last judgement: a recorder behind on a loaded host still holds
+        # the end (the gateways' last status frames) in its socket
+        self.recorder.close()
         self.check()
         problems = self.invariants.finish(self.ended) + self.crashed()
-        self.recorder.close()
         self._marker_bus.shutdown()
         return problems
 

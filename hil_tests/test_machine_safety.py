@@ -551,3 +551,22 @@ def test_a_case_that_does_not_recover_says_which_step_did_not_happen():
     tl.valve += [(420, True, [0.1] * 3)]
     ok, why = recovery(tl)
     assert ok and "driven 420" in why
+
+
+def test_a_recorder_that_fell_behind_keeps_the_end_of_the_run():
+    """The fault matrix and the lifecycle test judge a second listener's recording. On a loaded host (in
+    user-mode Linux most) the listener falls behind, and the end of the run is still in its socket when
+    the bench stops it: before the fix the recording was cut there, and a recovery that had happened, or a
+    gateway's last status, was not in it (the vcan matrix's recovered=False with nothing to say)."""
+    from exhil.bus_recorder import Recorder
+    spec = _udp(80)
+    rec = Recorder(spec)
+    tx = open_bus(spec)
+    try:
+        for k in range(3000):
+            tx.send(can.Message(arbitration_id=0x300, data=k.to_bytes(4, "little"), is_extended_id=False))
+    finally:
+        rec.close()
+        tx.shutdown()
+    got = [int.from_bytes(m.data, "little") for _, m in rec.frames if m.arbitration_id == 0x300]
+    assert got == list(range(3000))
