@@ -570,3 +570,49 @@ def test_a_recorder_that_fell_behind_keeps_the_end_of_the_run():
         tx.shutdown()
     got = [int.from_bytes(m.data, "little") for _, m in rec.frames if m.arbitration_id == 0x300]
     assert got == list(range(3000))
+
+
+# ---------------------------------------------------------------------------- on a kernel bus (vcan)
+@pytest.mark.vcan
+def test_over_vcan_the_wire_works_and_the_gateway_hears_only_others_on_its_identifiers():
+    """On SocketCAN (vcan0, in user-mode Linux where this kernel has none): the enable chain's wire between
+    an ECU process and the plant's reader (the guest's own /dev/shm), and the own-identifier watch: a
+    socket does not receive its own frames, so the gateway's own are never taken for another's, and a
+    frame from another socket on VALVE_CMD latches FOREIGN_SENDER."""
+    from exhil_lib.clock import LockstepClock
+    profile = PROFILE.with_bus(BusSpec.parse("socketcan:vcan0"))
+    supply = valve_supply(profile)
+    code = ("import time\nfrom exhil_lib.enable_chain import enable_output\nfrom exhil_lib.profile import load_profile, BusSpec\n"
+            "out = enable_output(load_profile('bench').with_bus(BusSpec.parse('socketcan:vcan0')))\n"
+            "print('up', flush=True)\nend = time.monotonic() + 1.0\n"
+            "while time.monotonic() < end:\n    out.drive(True)\n    time.sleep(0.001)\nout.close()\n")
+    ecu = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        assert ecu.stdout.readline().strip() == "up"
+        t0, states = time.monotonic(), []
+        while time.monotonic() - t0 < 0.4:
+            states.append(supply.on(time.monotonic()))
+            time.sleep(0.002)
+        assert states[-1] is True
+    finally:
+        ecu.wait(timeout=30)
+    assert supply.on(time.monotonic()) is False
+    supply.close()
+
+    bus, other = open_node_bus(profile, GATEWAY_READS), open_bus(profile.bus)
+    try:
+        gw = build_gateway(bus, profile, RunConfig())
+        gw.use_clock(LockstepClock(PERIOD, lambda timeout: True))
+        for k in range(30):
+            gw.step(k * PERIOD)
+            time.sleep(0.001)
+            gw.inbox.drain(k * PERIOD)
+        assert gw.supervisor.fault.name == "NONE", gw.supervisor.fault_reason
+        for m in BusContract.from_profile(profile).encode_roles(ENABLED):
+            other.send(m)
+        time.sleep(0.05)
+        gw.inbox.drain(0.031)
+        assert gw.supervisor.fault.name == "FOREIGN_SENDER"
+    finally:
+        bus.shutdown()
+        other.shutdown()
