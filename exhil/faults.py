@@ -392,9 +392,10 @@ def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=N
         if not _wait_tick(rec, contract, clock_joint, inject_tick, 120):
             return CaseResult(case.name, case.expect, False, "closed loop did not start", None, False,
                               procs.log("plant") + procs.log("gateway"))
+        acted_at = time.time()
         _act(case, procs, sender, contract, common)
         if case.action == "kill-gateway":
-            _recover_after_kill(procs, rec, sender, contract, common)
+            _recover_after_kill(procs, rec, sender, contract, common, acted_at)
         else:
             _wait_tick(rec, contract, clock_joint, recover_tick, 60)
             _request(sender, contract, "RESET")
@@ -447,12 +448,15 @@ def _wait_recovered(rec: Recorder, contract: BusContract, from_tick: int, ticks:
     of wall time."""
     valve_id = contract.frame_id("boom.valve_command")
     enable = "boom.valve_enable"
-    start, end = len(rec.frames), time.monotonic() + timeout      # what the requests can have caused
+    # what the requests can have caused: frames that arrived after now (by the kernel's receive time; a
+    # listener behind on a loaded host still appends frames from before, the drive before the fault too)
+    since = time.time()
+    start, end = 0, time.monotonic() + timeout
     while time.monotonic() < end and gateway.poll() is None:
         frames = rec.frames
         n = len(frames)
         for _, msg in frames[start:n]:
-            if msg.arbitration_id == valve_id:
+            if msg.arbitration_id == valve_id and msg.timestamp >= since:
                 f = contract.decode(msg)
                 if f is not None and f.valid and f.values.get(enable, 1):
                     # a little more of it on the record (50 plant ticks), then the bench may stop it
@@ -552,27 +556,52 @@ def recovery(tl: Timeline, fault_names: dict[int, str] | None = None) -> tuple[b
     return True, f"reset at tick {reset}, fault cleared {cleared}, AUTO {auto}, START {start}, driven {driven}"
 
 
-def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContract, common) -> None:
+def _tick_at(rec: Recorder, contract: BusContract, wall: float, timeout: float) -> int | None:
+    """The plant's first tick received at or after wall time `wall` (the kernel's receive time)."""
+    sim_id = contract.frame_id("sim.tick")
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        for _, msg in rec.frames[-20000:]:
+            if msg.arbitration_id == sim_id and msg.timestamp >= wall:
+                f = contract.decode(msg)
+                if f is not None and f.valid:
+                    return int(f.values["sim.tick"])
+        time.sleep(0.05)
+    return None
+
+
+def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContract, common, killed_at: float) -> None:
     """After the gateway was killed: the plant runs on alone (its valves time out); a new gateway
     joins, the operator resets and asks for AUTO again (the ECU left AUTO when the heartbeat went)."""
     time.sleep(3.0)                                    # the plant notices, runs on alone for a while
-    n_before = len(rec.frames)
+    # ... long enough in plant time for the drift to be judged (0.2-1.2 s after the neutral), however slowly
+    # it runs alone here (user-mode Linux: a tenth of real time)
+    kill_tick = _tick_at(rec, contract, killed_at, 60)
+    if kill_tick is not None:
+        _wait_tick(rec, contract, "", kill_tick + 1300, 120)
+    # the new gateway's frames and the recovery's are told by their receive times (the kernel's), not by
+    # where they fall in the list: a listener behind on a loaded host appends the old gateway's frames late
+    since = time.time()
     procs.start("gateway2", ["gateway", *common, "--forever"])
     status_id = contract.frame_id("gateway.state")
     valve_id = contract.frame_id("boom.valve_command")
     t1 = time.monotonic()
-    while time.monotonic() - t1 < 60 and not any(m.arbitration_id == status_id for _, m in rec.frames[n_before:]):
+    while time.monotonic() - t1 < 60 and not any(m.arbitration_id == status_id and m.timestamp >= since
+                                                 for _, m in rec.frames[-2000:]):
         time.sleep(0.05)
     for _ in range(3):
-        n_before = len(rec.frames)
+        since = time.time()
         _request(sender, contract, "RESET")
         time.sleep(0.3)
         _request(sender, contract, "MODE_AUTO")
         _request(sender, contract, "START_CYCLE")
-        time.sleep(1.0)
-        frames = [contract.decode(m) for _, m in rec.frames[n_before:] if m.arbitration_id == valve_id]
-        if any(f is not None and f.valid and f.values.get("boom.valve_enable", 1) for f in frames):
-            break
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end:
+            frames = [contract.decode(m) for _, m in rec.frames[-5000:] if m.arbitration_id == valve_id
+                      and m.timestamp >= since]
+            if any(f is not None and f.valid and f.values.get("boom.valve_enable", 1) for f in frames):
+                return
+            time.sleep(0.1)
 
 
 def judge_valve(case: Case, work: Path, profile: Profile) -> CaseResult:
@@ -598,7 +627,7 @@ def judge_valve(case: Case, work: Path, profile: Profile) -> CaseResult:
         trace = np.array(plant["trace"])
         after = trace[(trace[:, 0] >= t + 0.2) & (trace[:, 0] <= min(t + 1.2, until))]
         before = trace[(trace[:, 0] >= t - 0.2) & (trace[:, 0] < t)]
-        if after.size > 7 and before.size > 7:
+        if len(after) >= 20 and len(before) >= 5:        # rows of the trace (a sample every 10 ticks)
             speed_before = np.max(np.abs(np.diff(before[:, 1:4], axis=0)) / np.diff(before[:, :1], axis=0), axis=0)
             # a closed cylinder rings on its oil springs after an abrupt stop; the straight line through
             # the window is its drift, what is left around the line its ringing
@@ -619,6 +648,9 @@ def judge_valve(case: Case, work: Path, profile: Profile) -> CaseResult:
                       + ", ".join(f"{j} {v * 1000:.2f}" for j, v in zip(JOINTS, drift))
                       + " (leakage allows " + ", ".join(f"{v * 1000:.2f}" for v in leak) + ")"
                       + ", ringing (mm) " + ", ".join(f"{j} {d:.3f}" for j, d in zip(JOINTS, ringing * 1000)))
+        else:
+            detail = (f"the plant's trace holds {len(after)} samples 0.2-1.2 s after the neutral and {len(before)} "
+                      f"before it: too few to judge the drift (the plant ran {trace[-1, 0] - t:.2f} s after it)")
     else:
         injected = [t for t, what in plant.get("injected", []) if what.startswith("valve-crc")]
         first = min(injected) if injected else None

@@ -180,14 +180,17 @@ class NodeRuntime:
         try:
             with frozen_heap():
                 clock.start()
+                self.inbox.last_tick = clock.now()      # the loop's start, as its tick -1
                 if self.frame_log is not None and clock.kind == "realtime":
                     self.frame_log.align(clock.wall_epoch())     # its stamps: wall times from now on
                 inbox = self.inbox
                 while stop is None or not stop():
                     t = clock.wait(idle)
-                    inbox.last_tick = t        # frames that come long after this came while it stalled
                     self.before_step(t)
                     self.step(t)
+                    # frames that come long after this tick came while the node stalled (the gateway reads
+                    # them between ticks, the plant and the ECU at their next tick)
+                    inbox.last_tick = t
                     if not self.after_step(t):
                         break
         finally:

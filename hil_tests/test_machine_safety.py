@@ -135,9 +135,12 @@ def test_a_counter_gap_after_a_stall_of_the_gateway_is_a_new_sequence_not_a_faul
         contract = BusContract.from_profile(PROFILE)
         codec = contract.codec_for_role("arm.position")
 
-        def tick():
-            gw.inbox.last_tick = clock.now()
-            gw.inbox.drain(clock.now())
+        gw.inbox.last_tick = clock.now()          # its loop has begun (NodeRuntime.run)
+
+        def tick():                     # what its loop does: read, then the tick's time is the last tick's
+            now = clock.now()
+            gw.inbox.drain(now)
+            gw.inbox.last_tick = now
         for k in range(10):
             tx.send(codec.encode({"arm.position": 0.3, "arm.sensor_status": 0}))
             time.sleep(0.001)
