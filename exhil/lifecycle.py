@@ -203,6 +203,7 @@ class NodeProc:
     marker: int                   # the marker sent just before it was started
     paused: bool = False
     ended: str | None = None      # "killed", "stopped" (SIGTERM), "exited"
+    started_wall: float = 0.0     # wall time (time.time(): the clock of the frames' receive times) of its start
 
 
 @dataclass
@@ -276,19 +277,26 @@ class Bench:
         report = self.work / f"{name}{k}.json" if name in ("plant", "gateway") else None
         marker = self._mark("start", name, incarnation=k)
         log = self.work / f"{name}{k}.log"
+        started = time.time()
         pid = self.launcher.spawn(self._argv(name, report), log)
-        self.nodes[name] = NodeProc(name, pid, k, log, report, marker)
+        self.nodes[name] = NodeProc(name, pid, k, log, report, marker, started_wall=started)
         if wait:
             self._wait_heard(name)
 
     def _wait_heard(self, name: str, timeout: float = 5.0) -> bool:
         ids = {"plant": self.contract.frame_id("boom.position"), "ecu": self.contract.frame_id("ecu.mode"),
                "gateway": self.contract.frame_id("gateway.state")}[name]
-        start = len(self.recorder.frames)
+        # its frames by their receive times (the kernel's): a recorder behind on a loaded host still appends
+        # frames from before this start (a killed gateway's), and those are not this node's
+        since = self.nodes[name].started_wall if name in self.nodes else time.time()
+        start = max(0, len(self.recorder.frames) - 5000)           # its first frames may be in already
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            if any(m.arbitration_id == ids for _, m in self.recorder.frames[start:]):
+            frames = self.recorder.frames
+            n = len(frames)
+            if any(m.arbitration_id == ids and m.timestamp >= since for _, m in frames[start:n]):
                 return True
+            start = n
             if self.launcher.returncode(self.nodes[name].pid) is not None:
                 return False
             time.sleep(0.005)
