@@ -461,10 +461,11 @@ def test_the_valves_tell_two_senders_from_one():
 def test_a_forger_in_estop_and_off_moves_nothing_and_the_gateway_latches_at_once(tmp_path):
     """Plant, ECU and gateway in their own processes (udp_multicast, real time); a forger process sends
     valve frames with a correct E2E, every spool at 0.8 and the enable set, at 1 kHz for 1 s, with the ECU
-    in OFF, then in ESTOP. No cylinder moves more than 0.5 mm beyond the sag the plant shows over the same
-    time with its valves neutral and no forger; the gateway latches FOREIGN_SENDER before its next valve
-    frame after the first forged one (within one period). Before the fix the forger moved the arm 12.6 mm
-    in ESTOP and the boom 8.5 mm in OFF. Costs ~25 s."""
+    in OFF, then in ESTOP. No cylinder moves more than 0.5 mm beyond the sag the plant shows with its valves
+    neutral and no forger (its rate over 1 s, for as long as the forger sent); the gateway latches
+    FOREIGN_SENDER before its next valve frame after the first forged one (within one period). Before the
+    fix the forger moved the arm 79-82 mm, the bucket 68 mm and the boom 30 mm in each (measured here with
+    these relaxed timeouts; the issue saw the arm move 12.6 mm in ESTOP). Costs ~20 s."""
     from exhil.bus_recorder import Recorder
     spec = BusSpec.parse("udp_multicast:239.74.179.70:44870")
     common = ["--bus", str(spec), "--mode", "realtime", "--no-telemetry", *RELAXED]
@@ -504,8 +505,13 @@ def test_a_forger_in_estop_and_off_moves_nothing_and_the_gateway_latches_at_once
         rec.close()
     frames = [m for _, m in rec.frames]
     ids = {contract.frame_id(f"{j}.position"): j for j in JOINTS}
+    vid = contract.frame_id("boom.valve_command")
+
+    def forged(k):                       # the forger's frames: the enable set (the gateway's is off)
+        return frames[k].arbitration_id == vid and contract.decode(frames[k]).values.get("boom.valve_enable")
 
     def travel(a, b):
+        """Each cylinder's travel (mm) over frames a..b, and how long that is (s, receive times)."""
         pos = {j: [] for j in JOINTS}
         for m in frames[a:b]:
             j = ids.get(m.arbitration_id)
@@ -513,17 +519,21 @@ def test_a_forger_in_estop_and_off_moves_nothing_and_the_gateway_latches_at_once
                 f = contract.decode(m)
                 if f is not None and f.valid:
                     pos[j].append(f.values[f"{j}.position"])
-        return {j: (max(v) - min(v)) * 1000 if v else None for j, v in pos.items()}
-    sag = travel(*windows["sag"])
-    assert all(v is not None for v in sag.values()), sag
+        return {j: (max(v) - min(v)) * 1000 if v else None for j, v in pos.items()}, \
+            frames[b - 1].timestamp - frames[a].timestamp
+    sag, sag_s = travel(*windows["sag"])
+    assert all(v is not None for v in sag.values()) and sag_s > 0.5, (sag, sag_s)
     for name in ("OFF", "ESTOP"):
-        moved = travel(*windows[name])
-        assert all(moved[j] <= sag[j] + 0.5 for j in JOINTS), (name, moved, sag)
+        a, b = windows[name]
+        sent = [k for k in range(a, b) if forged(k)]
+        assert len(sent) > 500, (name, len(sent))          # the forger was heard for most of its second
+        moved, seconds = travel(sent[0], sent[-1] + 1)
+        # the same sag over the time the forger sent: neutral valves leak, nothing more
+        allowed = {j: sag[j] * seconds / sag_s + 0.5 for j in JOINTS}
+        assert all(moved[j] <= allowed[j] for j in JOINTS), (name, moved, allowed, seconds)
     # the gateway's valve frames (enable off) between the first forged one (enable on) and its fault
     fault = choice_table(contract, "gateway.fault")["FOREIGN_SENDER"]
-    vid = contract.frame_id("boom.valve_command")
-    first = next(k for k in range(*windows["OFF"]) if frames[k].arbitration_id == vid
-                 and contract.decode(frames[k]).values.get("boom.valve_enable"))
+    first = next(k for k in range(*windows["OFF"]) if forged(k))
     latched = next(k for k in range(first, len(frames)) if frames[k].arbitration_id == gw_state
                    and int(contract.decode(frames[k]).values["gateway.fault"]) == fault)
     own_between = [k for k in range(first, latched) if frames[k].arbitration_id == vid
