@@ -60,9 +60,10 @@ class GatewayInputs:
         self._dry_run_started = False
 
     def resync(self) -> None:
-        """A backlog was dropped unread: each message's next counter starts a new sequence (as after a
-        silence), and so does the plant's tick. Safe where it happens: before the loop (nothing driven
-        yet), or after a stall longer than the sensor timeout, when the valves have timed out already."""
+        """A backlog: frames dropped unread, or a frame that came while the gateway was stalled longer than
+        its valve timeout. Each message's next counter starts a new sequence (as after a silence), and so
+        does the plant's tick. Safe where it happens: before the loop (nothing driven yet), or when the
+        gateway has sent no command for longer than its valves wait (they are at neutral already)."""
         for seq in self._seq.values():
             seq.reset()
         self.sim_tick.last_raw = None

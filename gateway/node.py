@@ -80,7 +80,6 @@ class GatewayNode(NodeRuntime):
         self.stats = LoopStats(self.period, cap)
         self.inputs.route(self.inbox)
         # its own transmit identifiers, watched: a frame on one that it did not send is a fault
-        self._echo = None
         if self.transmit:
             self._echo = self.inputs.watch_own(self.inbox, self.own_frames(), bool(getattr(bus, "exhil_echoes_own", False)))
 
@@ -93,6 +92,8 @@ class GatewayNode(NodeRuntime):
             out.append((codec.frame_id, codec.message.is_extended_frame))
         out += [(m.arbitration_id, m.is_extended_id) for m in self.outputs.after_valves]
         return sorted(set(out))
+
+    _echo = None             # what it sent, by identifier, on a bus that hands it back (watch_own)
 
     def send(self, msg: can.Message) -> bool:
         echo = self._echo
