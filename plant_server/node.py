@@ -144,6 +144,7 @@ class PlantNode(NodeRuntime):
         # the valves' supply through the machine's enable chain (exhil_lib.enable_chain.ValveSupply; None:
         # a profile without one, the valves obey their frames alone)
         self.supply = supply
+        self._cut_said = False
         self.profile = profile
         self.scenario = scenario
         self.plant = plant
@@ -410,7 +411,13 @@ class PlantNode(NodeRuntime):
         if supply is not None and not supply.on(t):
             # the enable chain has cut the valves' supply (pilot pressure, coil power): every spool centres,
             # whatever its command frames say
+            if not self._cut_said and (spools[0] or spools[1] or spools[2]):
+                self._cut_said = True          # said once a cut: valve frames ask for motion it stops
+                log.warning("plant: valve frames command motion at t=%.3f s, but the valves have no supply "
+                            "(%s): they stay centred", t, supply.events[-1][2] if supply.events else "no wire")
             spools[0] = spools[1] = spools[2] = 0.0
+        elif self._cut_said:
+            self._cut_said = False
         self.spools = spools
         if self._tick_encoder is not None:
             self.send(self._tick_encoder(self.ticks & 0xFFFF))
