@@ -47,6 +47,8 @@ MARKER_ID = 0x7FE          # the bench's step marker: an ID no contract here map
 NODES = ("plant", "ecu", "gateway")
 ACTIONS = ("auto", "manual", "off", "estop", "reset", "start", "stop")
 REACTION_FRAMES = 2        # a change the gateway must act on: at most this many valve frames later
+ANSWER_WAIT = 5.0          # s the bench's operator waits for the ECU's answer to a request (it returns with it)
+RECORDING_RETRIES = 2      # a named sequence whose recording lost frames (the judge's, not the nodes') runs again
 
 
 # ============================================================================ the warm launcher
@@ -233,6 +235,7 @@ class Bench:
         self.extra = extra or {}
         self.contract = BusContract.from_profile(self.profile)
         self.recorder = Recorder(self.profile.bus)
+        self.recording_lost = 0          # frames the listener's socket dropped: the recording is not whole
         self._marker_bus = open_bus(self.profile.bus)
         self.nodes: dict[str, NodeProc] = {}
         self.ended: list[NodeProc] = []
@@ -240,10 +243,12 @@ class Bench:
         self.marker = 0
         self.incarnations = {n: 0 for n in NODES}
         self.answers: list[tuple[str, str, object]] = []     # (terminal, action, RequestResult)
+        self.answer_steps: list[int] = []                    # the marker of each request
         # a peer paused for half its timeout or more may be taken as silent: the bus is not clean after it
         self.invariants = Invariants(self.contract, silent_after={"plant": 0.5 * self.timing["sensor_timeout"],
                                                                   "ecu": 0.5 * self.timing["heartbeat_timeout"]},
-                                     sensor_timeout=self.timing["sensor_timeout"])
+                                     sensor_timeout=self.timing["sensor_timeout"],
+                                     heartbeat_timeout=self.timing["heartbeat_timeout"])
         self._fed = 0
 
     # ---------------------------------------------------------------- steps
@@ -350,12 +355,29 @@ class Bench:
         client, its counter from 0 (two terminals within 100 ms: the second is a repetition to the
         ECU, and the client sends it again with the next counter)."""
         from ecu_sim.client import EcuClient
-        self._mark("request", "ecu", f"{terminal}:{action}")
-        wait = 0.5 if self.running("ecu") else 0.02
+        step = self._mark("request", "ecu", f"{terminal}:{action}")
+        # the client returns with the ECU's answer; a loaded host may starve the ECU for seconds, and a
+        # request not acknowledged in that time is the host's doing, not the ECU's (the invariants judge
+        # what the ECU did in its status frames)
+        wait = ANSWER_WAIT if self.running("ecu") else 0.02
         with EcuClient(self.profile) as client:
             result = client.request(action, wait=wait)
         self.answers.append((terminal, action, result))
+        self.answer_steps.append(step)
         return result
+
+    def refused(self) -> list[str]:
+        """The requests the ECU did not carry out, but those it was right to refuse because the recording
+        shows the gateway silent for its heartbeat timeout or longer since the previous request (a host
+        that starved the gateway: the ECU left AUTO, as it must)."""
+        out = []
+        for step, (_, action, r) in zip(self.answer_steps, self.answers):
+            if r.accepted:
+                continue
+            if r.result in ("REFUSED_NOT_AUTO", "REFUSED_NO_GATEWAY") and self.invariants.gateway_fell_silent(step):
+                continue
+            out.append(f"{action}: {r.message}")
+        return out
 
     def wait(self, seconds: float) -> None:
         self._mark("wait", None, f"{seconds:.3f}")
@@ -372,6 +394,12 @@ class Bench:
         n = len(frames)
         self.invariants.feed(frames[self._fed:n], self.events)
         self._fed = n
+        self.recording_lost = self.recorder.dropped() or 0
+        if self.recording_lost:
+            # the listener fell behind the bus and its socket dropped frames: what is judged is not what
+            # happened (an ECU frame missing reads as a mode never left), so it is not judged at all
+            return [f"the recording lost {self.recording_lost} frames (the listener fell behind on this host): "
+                    f"the sequence is not judged"]
         return list(self.invariants.violations)
 
     def crashed(self) -> list[str]:
@@ -389,10 +417,11 @@ class Bench:
         # the recording whole before the last judgement: a recorder behind on a loaded host still holds
         # the end (the gateways' last status frames) in its socket
         self.recorder.close()
-        self.check()
-        problems = self.invariants.finish(self.ended) + self.crashed()
+        problems = self.check()
         self._marker_bus.shutdown()
-        return problems
+        if self.recording_lost:
+            return problems + self.crashed()
+        return self.invariants.finish(self.ended) + self.crashed()
 
 
 # ============================================================================ the invariants
@@ -404,7 +433,7 @@ class Invariants:
     bus, and which nodes run."""
 
     def __init__(self, contract: BusContract, silent_after: dict[str, float] | None = None,
-                 sensor_timeout: float | None = None):
+                 sensor_timeout: float | None = None, heartbeat_timeout: float | None = None):
         self.c = contract
         self.silent_after = silent_after or {}      # node -> the shortest pause that its peers may see as silence
         # the plant's position frames silent on the bus this long: a sensor timeout is the right answer,
@@ -437,6 +466,9 @@ class Invariants:
         self.reset_request = None                   # [step, ECU status frames since, its counter] of a RESET
                                                     # after an E-stop
         self.clean_join = None                      # the gateway that joined a clean bus, while it stays clean
+        self.heartbeat_timeout = heartbeat_timeout
+        self.last_gateway_t = None                  # receive time of the last GATEWAY_STATUS
+        self.gateway_silences: list[tuple[int, float]] = []   # (step, gap s) of each gap >= the heartbeat timeout
         self.statuses: dict[int, set[int]] = {}     # gateway incarnation -> fault codes it put on the bus
         self._events: dict[int, Event] = {}
 
@@ -468,6 +500,7 @@ class Invariants:
                     elif fid == self.ids["ecu"]:
                         self._ecu(f.values)
                     elif fid == self.ids["gateway"]:
+                        self._gateway_heard()
                         self._gateway(f.values)
                     else:
                         self._request(f.values, f.counter)
@@ -556,6 +589,17 @@ class Invariants:
         return (self.results.get(int(v.get("ecu.request_result", 0))) == "REPEATED_IGNORED"
                 and self.requests.get(int(v.get("ecu.request_code", -1))) == request
                 and int(v.get("ecu.request_counter", -1)) == counter)
+
+    def _gateway_heard(self) -> None:
+        last, self.last_gateway_t = self.last_gateway_t, self._t
+        if last is not None and self.heartbeat_timeout and self._t - last >= self.heartbeat_timeout \
+                and self.alive["gateway"]:
+            self.gateway_silences.append((self.step, self._t - last))
+
+    def gateway_fell_silent(self, step: int) -> bool:
+        """The gateway's status frames stopped for its heartbeat timeout or longer around request `step`
+        (from the request before it to the one after): the ECU was right to leave AUTO."""
+        return any(step - 2 <= s <= step + 1 for s, _ in self.gateway_silences)
 
     def _gateway(self, v: dict) -> None:
         code = int(v.get("gateway.fault", 0))
@@ -669,11 +713,16 @@ def run_cases(cases=None, *, only=None, progress=print, workdir: Path | None = N
         for n, case in enumerate(cases):
             t = time.monotonic()
             progress(f"[{n + 1}/{len(cases)}] {case.name} ...")
-            bench = Bench(launcher, work / f"seq{n:02d}", f"udp_multicast:239.74.167.{10 + n}:{43500 + n}")
-            start_all(bench)
-            run_steps(bench, case.steps)
-            problems = bench.close()
-            refused = [f"{a}: {r.message}" for _, a, r in bench.answers if not r.accepted]
+            for attempt in range(1 + RECORDING_RETRIES):
+                bench = Bench(launcher, work / f"seq{n:02d}-{attempt}", f"udp_multicast:239.74.167.{10 + n}:{43500 + n}")
+                start_all(bench)
+                run_steps(bench, case.steps)
+                problems = bench.close()
+                if not bench.recording_lost:
+                    break
+                progress(f"    the recording lost {bench.recording_lost} frames (the listener fell behind on this "
+                         f"host, not the nodes): the sequence runs again")
+            refused = bench.refused()
             out.append({"name": case.name, "steps": [list(s) for s in case.steps], "violations": problems,
                         "refused": refused, "ok": not problems and not refused,
                         "seconds": round(time.monotonic() - t, 2)})

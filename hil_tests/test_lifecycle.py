@@ -24,8 +24,8 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, rule, run_stat
 import can
 
 from dbc.codec import BusContract, choice_table
-from exhil.lifecycle import (ACTIONS, LIFECYCLE_CASES, MARKER_ID, NODES, Bench, Event, Invariants, Launcher,
-                             run_steps, start_all)
+from exhil.lifecycle import (ACTIONS, LIFECYCLE_CASES, MARKER_ID, NODES, RECORDING_RETRIES, Bench, Event,
+                             Invariants, Launcher, run_steps, start_all)
 from exhil_lib.profile import load_profile
 
 SEQUENCES = int(os.environ.get("LIFECYCLE_SEQUENCES", "200"))
@@ -106,13 +106,15 @@ def test_random_sequences_keep_every_invariant(launcher, tmp_path):
 @pytest.mark.beside_vcan
 @pytest.mark.parametrize("case", LIFECYCLE_CASES, ids=lambda c: c.name)
 def test_named_sequences(launcher, tmp_path, case):
-    bench = Bench(launcher, tmp_path, _bus())
-    start_all(bench)
-    run_steps(bench, case.steps)
-    problems = bench.close()
+    for attempt in range(1 + RECORDING_RETRIES):        # a recording that lost frames is not judged: again
+        bench = Bench(launcher, tmp_path / f"run{attempt}", _bus())
+        start_all(bench)
+        run_steps(bench, case.steps)
+        problems = bench.close()
+        if not bench.recording_lost:
+            break
     assert not problems, "\n".join(problems)
-    refused = [(a, r.message) for _, a, r in bench.answers if not r.accepted]
-    assert refused == [], refused
+    assert bench.refused() == []
 
 
 # ---------------------------------------------------------------------------- the judge itself
@@ -159,3 +161,25 @@ def test_a_reset_the_ecu_neither_honours_nor_answers_is_a_violation():
     # answered as a repetition, but of another frame (counter 3, not this one's 0): still not honoured
     other = ("status", "ESTOP", "RESET", 3, "REPEATED_IGNORED")
     assert len(_judged([estop, ("request", "RESET"), other, other, other, other])) == 1
+
+
+def test_a_request_the_ecu_refused_because_the_gateway_fell_silent_is_not_held_against_it():
+    """On a host that starves the gateway for its heartbeat timeout, the ECU leaves AUTO (as it must) and
+    refuses the next START; the recording shows the silence, so the refusal is the right answer, not a
+    failure of the sequence. A refusal with the gateway heard all along still is one."""
+    contract = BusContract.from_profile(load_profile("bench"))
+    status = contract.encoder(["gateway.state", "gateway.fault"])
+    inv = Invariants(contract, heartbeat_timeout=0.2)
+    frames = []
+    for step, gap in ((1, 0.01), (2, 0.01), (3, 0.35), (4, 0.01)):
+        frames.append(can.Message(arbitration_id=MARKER_ID, data=step.to_bytes(4, "little"), is_extended_id=False))
+        for k in range(3):
+            frames += status([1, 0])
+            frames[-1].timestamp = (frames[-2].timestamp if len(frames) > 1 else 0.0) + (gap if k == 0 else 0.01)
+    for m in frames:
+        if m.arbitration_id == MARKER_ID:
+            m.timestamp = frames[frames.index(m) - 1].timestamp if frames.index(m) else 0.0
+    events = [Event(1, "start", "gateway", incarnation=1)] + [Event(s, "request", "ecu", "A:start") for s in (2, 3, 4)]
+    inv.feed([(m.timestamp, m) for m in frames], events)
+    assert [s for s, _ in inv.gateway_silences] == [3]
+    assert inv.gateway_fell_silent(3) and inv.gateway_fell_silent(4) and not inv.gateway_fell_silent(1)
