@@ -334,89 +334,26 @@ class _Procs:
 
 
 def _wait_tick(rec: Recorder, contract: BusContract, clock_joint: str, tick: int, timeout: float) -> bool:
-    """Wait until the recorder has seen the plant's tick number `tick` (its sim.tick frames)."""
+    """Wait until the recorder has seen the plant's tick number `tick` (its sim.tick frames). False once
+    the plant's tick has not moved for `timeout` s (a stalled loop), however long a slow host takes to
+    get there while it moves (a lockstep in user-mode Linux beside a loaded host runs at a few % of real
+    time); at most ten times `timeout` in all."""
     sim_id = contract.frame_id("sim.tick")
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
+    start = time.monotonic()
+    moved, last = start, None
+    while time.monotonic() - moved < timeout and time.monotonic() - start < 10 * timeout:
         for _, msg in reversed(rec.frames[-50:]):
             if msg.arbitration_id == sim_id:
                 f = contract.decode(msg)
-                if f is not None and f.valid and int(f.values["sim.tick"]) >= tick:
-                    return True
+                if f is not None and f.valid:
+                    now_tick = int(f.values["sim.tick"])
+                    if now_tick >= tick:
+                        return True
+                    if now_tick != last:
+                        moved, last = time.monotonic(), now_tick
                 break
         time.sleep(0.001)
     return False
-
-
-def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=None) -> CaseResult:
-    contract = BusContract.from_profile(profile)
-    period = profile.timing.period
-    clock_joint = next(j for j in JOINTS if j != case.joint) if case.joint else "boom"
-    work.mkdir(parents=True, exist_ok=True)
-    procs = _Procs(work, launcher)
-    bus = str(spec)
-    common = ["--bus", bus, "--profile", str(profile.source), "--mode", case.mode]
-    common += [f"--timing={k}={v}" for k, v in profile.timing.overrides().items() if k != "period"]
-    if case.mode == "realtime":
-        # real time on a shared machine: stalls of a few ms must not trip the gateway's own checks
-        # before the kill; the valves keep their 3 ms command timeout, which is what is measured
-        for item in ("sensor_timeout=0.05", "heartbeat_timeout=0.2", "overrun_streak=100", "max_counter_delta=15"):
-            common += ["--timing", item]
-    inject_tick = int(round(case.inject_at / period))
-    recover_tick = int(round((max(case.inject_at, INJECT_AT) + RECOVER_AFTER) / period))
-    end_time = INJECT_AT + RECOVER_AFTER + RUN_AFTER
-    rec = Recorder(spec)
-    sender = open_bus(spec)
-    try:
-        plant_args = ["plant", *common, "--report", str(work / "plant.json")]
-        if case.mode == "lockstep":
-            plant_args.append("--await-start")              # the ECU starts the cycle (--autostart)
-        for f in case.plant_faults:
-            plant_args += ["--fault", f]
-        procs.start("plant", plant_args)
-        ecu_args = ["ecu", "run", "--autostart", *common]
-        if case.action == "mute-ecu":
-            ecu_args += ["--mute", f"{INJECT_AT}+0.2"]
-        procs.start("ecu", ecu_args)
-        gw_args = ["gateway", *common, "--report", str(work / "gateway.json")]
-        if case.mode == "lockstep":
-            # a bound only: the bench stops it (SIGTERM) once the recovery is on the bus, or RUN_AFTER s of
-            # plant time after the requests went out, however late this process got to send them (the
-            # lockstep runs at its own pace, not this process's)
-            gw_args += ["--max-time", str(end_time + 30.0)]
-        else:
-            gw_args += ["--forever"]
-        if case.action == "kill-gateway":
-            gw_args = ["gateway", *common, "--forever"]
-        procs.start("gateway", gw_args)
-        if not _wait_tick(rec, contract, clock_joint, inject_tick, 120):
-            return CaseResult(case.name, case.expect, False, "closed loop did not start", None, False,
-                              procs.log("plant") + procs.log("gateway"))
-        acted_at = time.time()
-        _act(case, procs, sender, contract, common)
-        if case.action == "kill-gateway":
-            _recover_after_kill(procs, rec, sender, contract, common, acted_at)
-        else:
-            _wait_tick(rec, contract, clock_joint, recover_tick, 60)
-            _request(sender, contract, "RESET")
-            _wait_tick(rec, contract, clock_joint, recover_tick + 100, 60)
-            _request(sender, contract, "MODE_AUTO")       # the valves move again only on a new START
-            _request(sender, contract, "START_CYCLE")
-            sent_at = _last_tick(rec, contract)
-            _wait_recovered(rec, contract, sent_at, int(round(RUN_AFTER / period)), procs.procs["gateway"], 120)
-            procs.kill("gateway", signal.SIGTERM)         # a graceful stop: its report is written
-    finally:
-        time.sleep(0.3)
-        procs.stop_all()
-        rec.close()
-        sender.shutdown()
-    tl = build_timeline(rec.frames, contract, period, clock_joint)
-    _keep_timeline(tl, work / "timeline.json")
-    r = judge(case, tl, profile, inject_tick, work)
-    if tl.lost_ticks:
-        r.measures = {**r.measures, "recorder_lost_ticks": tl.lost_ticks}
-        r.detail = (r.detail + "; " if r.detail else "") + f"the recording lost the frames of {tl.lost_ticks} ticks"
-    return r
 
 
 def _keep_timeline(tl: Timeline, path: Path) -> None:
@@ -585,9 +522,15 @@ def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContr
     procs.start("gateway2", ["gateway", *common, "--forever"])
     status_id = contract.frame_id("gateway.state")
     valve_id = contract.frame_id("boom.valve_command")
+    init = choice_table(contract, "gateway.state").get("INIT", 0)
+
+    def running(m) -> bool:       # the new gateway's status, past INIT: it has heard the ECU, its loop runs
+        if m.arbitration_id != status_id or m.timestamp < since:
+            return False
+        f = contract.decode(m)
+        return f is not None and f.valid and int(f.values.get("gateway.state", init)) != init
     t1 = time.monotonic()
-    while time.monotonic() - t1 < 60 and not any(m.arbitration_id == status_id and m.timestamp >= since
-                                                 for _, m in rec.frames[-2000:]):
+    while time.monotonic() - t1 < 120 and not any(running(m) for _, m in rec.frames[-2000:]):
         time.sleep(0.05)
     for _ in range(3):
         since = time.time()
@@ -595,7 +538,7 @@ def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContr
         time.sleep(0.3)
         _request(sender, contract, "MODE_AUTO")
         _request(sender, contract, "START_CYCLE")
-        end = time.monotonic() + 5.0
+        end = time.monotonic() + 20.0
         while time.monotonic() < end:
             frames = [contract.decode(m) for _, m in rec.frames[-5000:] if m.arbitration_id == valve_id
                       and m.timestamp >= since]

@@ -110,6 +110,19 @@ class GatewayNode(NodeRuntime):
     def resync(self) -> None:
         self.inputs.resync()
 
+    def now(self) -> float:
+        """The node's time for stamping frames. In lockstep behind the plant (a gateway that joins a plant
+        running on alone, or one that fell behind and takes its newest tick) a frame read after the
+        plant's tick k belongs to tick k at least, not to the gateway's own last tick: else the positions
+        it reads on its way to the newest tick look as old as the ticks it skipped (a SENSOR_TIMEOUT at
+        the join). In step with the plant the two are the same tick, so nothing changes there."""
+        t = NodeRuntime.now(self)
+        if self.clock is not None and self.clock.kind == "lockstep":
+            tick = self.inputs.sim_tick.value * self.period
+            if tick > t:
+                return tick
+        return t
+
     def lockstep_trigger(self, timeout: float):
         """Block reading the bus until the plant's next tick is complete (its sim.tick frame, sent
         after the positions); returns the tick number. Before the first tick the gateway keeps
