@@ -356,6 +356,77 @@ def _wait_tick(rec: Recorder, contract: BusContract, clock_joint: str, tick: int
     return False
 
 
+def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=None) -> CaseResult:
+    contract = BusContract.from_profile(profile)
+    period = profile.timing.period
+    clock_joint = next(j for j in JOINTS if j != case.joint) if case.joint else "boom"
+    work.mkdir(parents=True, exist_ok=True)
+    procs = _Procs(work, launcher)
+    bus = str(spec)
+    common = ["--bus", bus, "--profile", str(profile.source), "--mode", case.mode]
+    common += [f"--timing={k}={v}" for k, v in profile.timing.overrides().items() if k != "period"]
+    if case.mode == "realtime":
+        # real time on a shared machine: stalls of a few ms must not trip the gateway's own checks
+        # before the kill; the valves keep their 3 ms command timeout, which is what is measured
+        for item in ("sensor_timeout=0.05", "heartbeat_timeout=0.2", "overrun_streak=100", "max_counter_delta=15"):
+            common += ["--timing", item]
+    inject_tick = int(round(case.inject_at / period))
+    recover_tick = int(round((max(case.inject_at, INJECT_AT) + RECOVER_AFTER) / period))
+    end_time = INJECT_AT + RECOVER_AFTER + RUN_AFTER
+    rec = Recorder(spec)
+    sender = open_bus(spec)
+    try:
+        plant_args = ["plant", *common, "--report", str(work / "plant.json")]
+        if case.mode == "lockstep":
+            plant_args.append("--await-start")              # the ECU starts the cycle (--autostart)
+        for f in case.plant_faults:
+            plant_args += ["--fault", f]
+        procs.start("plant", plant_args)
+        ecu_args = ["ecu", "run", "--autostart", *common]
+        if case.action == "mute-ecu":
+            ecu_args += ["--mute", f"{INJECT_AT}+0.2"]
+        procs.start("ecu", ecu_args)
+        gw_args = ["gateway", *common, "--report", str(work / "gateway.json")]
+        if case.mode == "lockstep":
+            # a bound only: the bench stops it (SIGTERM) once the recovery is on the bus, or RUN_AFTER s of
+            # plant time after the requests went out, however late this process got to send them (the
+            # lockstep runs at its own pace, not this process's)
+            gw_args += ["--max-time", str(end_time + 30.0)]
+        else:
+            gw_args += ["--forever"]
+        if case.action == "kill-gateway":
+            gw_args = ["gateway", *common, "--forever"]
+        procs.start("gateway", gw_args)
+        if not _wait_tick(rec, contract, clock_joint, inject_tick, 120):
+            return CaseResult(case.name, case.expect, False, "closed loop did not start", None, False,
+                              procs.log("plant") + procs.log("gateway"))
+        acted_at = time.time()
+        _act(case, procs, sender, contract, common)
+        if case.action == "kill-gateway":
+            _recover_after_kill(procs, rec, sender, contract, common, acted_at)
+        else:
+            _wait_tick(rec, contract, clock_joint, recover_tick, 60)
+            _request(sender, contract, "RESET")
+            _wait_tick(rec, contract, clock_joint, recover_tick + 100, 60)
+            _request(sender, contract, "MODE_AUTO")       # the valves move again only on a new START
+            _request(sender, contract, "START_CYCLE")
+            sent_at = _last_tick(rec, contract)
+            _wait_recovered(rec, contract, sent_at, int(round(RUN_AFTER / period)), procs.procs["gateway"], 120)
+            procs.kill("gateway", signal.SIGTERM)         # a graceful stop: its report is written
+    finally:
+        time.sleep(0.3)
+        procs.stop_all()
+        rec.close()
+        sender.shutdown()
+    tl = build_timeline(rec.frames, contract, period, clock_joint)
+    _keep_timeline(tl, work / "timeline.json")
+    r = judge(case, tl, profile, inject_tick, work)
+    if tl.lost_ticks:
+        r.measures = {**r.measures, "recorder_lost_ticks": tl.lost_ticks}
+        r.detail = (r.detail + "; " if r.detail else "") + f"the recording lost the frames of {tl.lost_ticks} ticks"
+    return r
+
+
 def _keep_timeline(tl: Timeline, path: Path) -> None:
     """What the judge read, for a post-mortem: the ECU's and the gateway's frames and each change of the
     valves' enable (not every valve frame)."""
