@@ -350,8 +350,10 @@ class PlantNode(NodeRuntime):
             self.free_running = True
         return True
 
-    ecu_wait = 1.0           # s (wall clock): an ECU silent this long on its due tick is muted or gone (a
-                             # loaded machine can starve a live ECU process for a good part of a second)
+    ecu_wait = 5.0           # s (wall clock): an ECU silent this long on its due tick is muted or gone (a
+                             # loaded machine can starve a live ECU process for a good part of a second; in
+                             # user-mode Linux beside a loaded host for more than one: at 1 s the plant once
+                             # ran on without a live ECU, and the gateway took its heartbeat for lost)
 
     def _ecu_caught_up(self) -> bool:
         """Lockstep: on every ECU status period, an ECU frame since the previous one (see __init__)."""
