@@ -22,7 +22,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -32,7 +31,7 @@ import pytest
 
 from dbc.codec import BusContract, choice_table
 from exhil_lib.busio import Inbox, kernel_drops, open_bus
-from exhil_lib.enable_chain import SafetySpec, enable_output, valve_supply, wire_dir, wire_name
+from exhil_lib.enable_chain import SafetySpec, valve_supply, wire_dir, wire_name
 from exhil_lib.errors import BadValue
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import BusSpec, load_profile
