@@ -419,6 +419,9 @@ class Bench:
         self.recorder.close()
         problems = self.check()
         self._marker_bus.shutdown()
+        # the enable chain's wire of this bench: an ECU that was killed last (no goodbye) left it behind
+        from exhil_lib.enable_chain import wire_dir, wire_name
+        (wire_dir() / wire_name(self.profile.bus)).unlink(missing_ok=True)
         if self.recording_lost:
             return problems + self.crashed()
         return self.invariants.finish(self.ended) + self.crashed()
