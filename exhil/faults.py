@@ -116,11 +116,13 @@ class Timeline:
     valve: list[tuple[int, bool, list[float]]] = field(default_factory=list)        # tick, enabled, spools
     status: list[tuple[int, int, int]] = field(default_factory=list)               # tick, state, fault
     ecu: list[tuple[int, int, bool, int]] = field(default_factory=list)            # tick, mode, estop, reset_seq
+    ecu_cycle: list[tuple[int, int, bool]] = field(default_factory=list)           # tick, cycle_seq, cycle_request
     positions: dict[str, list[tuple[int, object]]] = field(default_factory=dict)   # joint -> (tick, frame)
     valve_status: list[tuple[int, str, int]] = field(default_factory=list)        # tick, joint, state
     unknown: list[int] = field(default_factory=list)                               # ticks
     bad_valve_frames: list[int] = field(default_factory=list)
     ticks: int = 0
+    auto_mode: int = 2            # the ecu.mode value of AUTO
     lost_ticks: int = 0           # plant ticks whose sim.tick frame the recording lacks (a lossy recording)
 
 
@@ -128,6 +130,7 @@ def build_timeline(frames, contract: BusContract, period: float, clock_joint: st
     """Place each frame on a plant tick. The plant's sim.tick frame closes its tick k: the positions
     before it belong to tick k; the gateway's and the ECU's frames after it answer tick k."""
     tl = Timeline(period, clock_joint, positions={j: [] for j in JOINTS})
+    tl.auto_mode = choice_table(contract, "ecu.mode").get("AUTO", tl.auto_mode)
     sim_msg = contract.message_for_role("sim.tick")
     pos_msg = {contract.message_for_role(r): j for r, j in zip(roles.POSITION, JOINTS)}
     valve_msgs = {contract.message_for_role(r) for r in roles.VALVE_COMMAND}
@@ -163,6 +166,7 @@ def build_timeline(frames, contract: BusContract, period: float, clock_joint: st
             # the gateway takes the ECU's frames into the tick it runs next
             tl.ecu.append((n_sim, int(f.values["ecu.mode"]), bool(f.values.get("ecu.estop", 0)),
                            int(f.values.get("ecu.reset_seq", 0))))
+            tl.ecu_cycle.append((n_sim, int(f.values.get("ecu.cycle_seq", 0)), bool(f.values.get("ecu.cycle_request", 0))))
         elif f.message in vstate and f.valid:
             tl.valve_status.append((k, vstate[f.message], int(f.values.get(f"{vstate[f.message]}.valve_state", 0))))
             tl.valve_status[-1] = (k, vstate[f.message], vnames.get(tl.valve_status[-1][2], "?"))
@@ -331,35 +335,38 @@ class _Procs:
         return path.read_text()[-2000:] if path.exists() else ""
 
 
-def _latest_tick(rec: Recorder, contract: BusContract) -> int:
-    """The newest plant tick number the recorder has seen (-1: none yet)."""
-    sim_id = contract.frame_id("sim.tick")
-    for _, msg in reversed(rec.frames[-50:]):
-        if msg.arbitration_id == sim_id:
-            f = contract.decode(msg)
-            if f is not None and f.valid:
-                return int(f.values["sim.tick"])
-    return -1
-
-
-def _request_spaced(rec: Recorder, sender, contract: BusContract, clock_joint: str, period: float, name: str) -> None:
-    """A request once the ECU's minimum spacing since the one before has passed on the plant's clock (the
-    ECU's own: in lockstep plant time, not this process's wall time), as an operator's client spaces them."""
-    after = _latest_tick(rec, contract) + int(round(REQUEST_MIN_SPACING / period)) + 20
-    _wait_tick(rec, contract, clock_joint, after, 60)
-    _request(sender, contract, name)
+def _operator_requests(profile: Profile, bus, actions=("reset", "auto", "start"), wait: float = 30.0) -> str | None:
+    """The operator's recovery, as `exhil ecu` makes it: each request from one client (its own number in the
+    frames), spaced as the ECU asks and sent again if the ECU still found it too soon (the ECU counts on
+    its own clock: in lockstep plant time, which runs at the host's pace), each waited for until the ECU
+    answers it. None, or the first request the ECU refused or did not answer, in one line."""
+    from ecu_sim.client import EcuClient
+    operator = EcuClient(profile, bus=bus)
+    for action in actions:
+        r = operator.request(action, wait=wait)
+        if not r.accepted:
+            return r.message
+    return None
 
 
 def _wait_tick(rec: Recorder, contract: BusContract, clock_joint: str, tick: int, timeout: float) -> bool:
-    """Wait until the recorder has seen the plant's tick number `tick` (its sim.tick frames)."""
+    """Wait until the recorder has seen the plant's tick number `tick` (its sim.tick frames). False once
+    the plant's tick has not moved for `timeout` s (a stalled loop), however long a slow host takes to
+    get there while it moves (a lockstep in user-mode Linux beside a loaded host runs at a few % of real
+    time); at most ten times `timeout` in all."""
     sim_id = contract.frame_id("sim.tick")
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
+    start = time.monotonic()
+    moved, last = start, None
+    while time.monotonic() - moved < timeout and time.monotonic() - start < 10 * timeout:
         for _, msg in reversed(rec.frames[-50:]):
             if msg.arbitration_id == sim_id:
                 f = contract.decode(msg)
-                if f is not None and f.valid and int(f.values["sim.tick"]) >= tick:
-                    return True
+                if f is not None and f.valid:
+                    now_tick = int(f.values["sim.tick"])
+                    if now_tick >= tick:
+                        return True
+                    if now_tick != last:
+                        moved, last = time.monotonic(), now_tick
                 break
         time.sleep(0.001)
     return False
@@ -397,7 +404,10 @@ def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=N
         procs.start("ecu", ecu_args)
         gw_args = ["gateway", *common, "--report", str(work / "gateway.json")]
         if case.mode == "lockstep":
-            gw_args += ["--max-time", str(end_time)]
+            # a bound only: the bench stops it (SIGTERM) once the recovery is on the bus, or RUN_AFTER s of
+            # plant time after the requests went out, however late this process got to send them (the
+            # lockstep runs at its own pace, not this process's)
+            gw_args += ["--max-time", str(end_time + 30.0)]
         else:
             gw_args += ["--forever"]
         if case.action == "kill-gateway":
@@ -406,27 +416,81 @@ def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=N
         if not _wait_tick(rec, contract, clock_joint, inject_tick, 120):
             return CaseResult(case.name, case.expect, False, "closed loop did not start", None, False,
                               procs.log("plant") + procs.log("gateway"))
+        acted_at = time.time()
+        refused = None
         _act(case, procs, sender, contract, common)
         if case.action == "kill-gateway":
-            _recover_after_kill(procs, rec, sender, contract, common, clock_joint, profile.timing.period)
+            _recover_after_kill(procs, rec, sender, contract, common, acted_at, profile)
         else:
             _wait_tick(rec, contract, clock_joint, recover_tick, 60)
-            _request(sender, contract, "RESET")
-            _wait_tick(rec, contract, clock_joint, recover_tick + 100, 60)
-            _request(sender, contract, "MODE_AUTO")       # the valves move again only on a new START
-            _request_spaced(rec, sender, contract, clock_joint, profile.timing.period, "START_CYCLE")
-            procs.procs["gateway"].wait(timeout=120)
+            refused = _operator_requests(profile, sender)     # RESET, AUTO, then a new START to move again
+            sent_at = _last_tick(rec, contract)
+            _wait_recovered(rec, contract, sent_at, int(round(RUN_AFTER / period)), procs.procs["gateway"], 120)
+            procs.kill("gateway", signal.SIGTERM)         # a graceful stop: its report is written
     finally:
         time.sleep(0.3)
         procs.stop_all()
         rec.close()
         sender.shutdown()
     tl = build_timeline(rec.frames, contract, period, clock_joint)
+    _keep_timeline(tl, work / "timeline.json")
     r = judge(case, tl, profile, inject_tick, work)
     if tl.lost_ticks:
         r.measures = {**r.measures, "recorder_lost_ticks": tl.lost_ticks}
         r.detail = (r.detail + "; " if r.detail else "") + f"the recording lost the frames of {tl.lost_ticks} ticks"
+    if refused is not None and not r.recovered:
+        r.detail = (r.detail + "; " if r.detail else "") + f"the operator's recovery: {refused}"
     return r
+
+
+def _keep_timeline(tl: Timeline, path: Path) -> None:
+    """What the judge read, for a post-mortem: the ECU's and the gateway's frames and each change of the
+    valves' enable (not every valve frame)."""
+    changes, last = [], None
+    for k, en, _ in tl.valve:
+        if en != last:
+            changes.append((k, en))
+            last = en
+    path.write_text(json.dumps({"ecu": tl.ecu, "ecu_cycle": tl.ecu_cycle, "status": tl.status,
+                                "valve_enable_changes": changes, "ticks": tl.ticks, "lost_ticks": tl.lost_ticks}))
+
+
+def _last_tick(rec: Recorder, contract: BusContract) -> int:
+    """The plant's newest tick in the recording so far (-1: none)."""
+    sim_id = contract.frame_id("sim.tick")
+    for _, msg in reversed(rec.frames[-200:]):
+        if msg.arbitration_id == sim_id:
+            f = contract.decode(msg)
+            if f is not None and f.valid:
+                return int(f.values["sim.tick"])
+    return -1
+
+
+def _wait_recovered(rec: Recorder, contract: BusContract, from_tick: int, ticks: int, gateway, timeout: float) -> bool:
+    """Wait until an enabled valve frame is on the bus after the requests (the recovery), or the plant has
+    run `ticks` past `from_tick` (its tick when they went out), or the gateway has ended, or `timeout` s
+    of wall time."""
+    valve_id = contract.frame_id("boom.valve_command")
+    enable = "boom.valve_enable"
+    # what the requests can have caused: frames that arrived after now (by the kernel's receive time; a
+    # listener behind on a loaded host still appends frames from before, the drive before the fault too)
+    since = time.time()
+    start, end = 0, time.monotonic() + timeout
+    while time.monotonic() < end and gateway.poll() is None:
+        frames = rec.frames
+        n = len(frames)
+        for _, msg in frames[start:n]:
+            if msg.arbitration_id == valve_id and msg.timestamp >= since:
+                f = contract.decode(msg)
+                if f is not None and f.valid and f.values.get(enable, 1):
+                    # a little more of it on the record (50 plant ticks), then the bench may stop it
+                    _wait_tick(rec, contract, "", _last_tick(rec, contract) + 50, 30)
+                    return True
+        start = n
+        if _last_tick(rec, contract) > from_tick + ticks:
+            return False
+        time.sleep(0.005)
+    return False
 
 
 def _act(case: Case, procs: _Procs, sender, contract: BusContract, common) -> None:
@@ -473,37 +537,99 @@ def judge(case: Case, tl: Timeline, profile: Profile, inject_tick: int, work: Pa
             detail = "the valves were not driven just before the fault became detectable"
     else:
         detail = "could not locate the moment the fault became detectable in the recording"
-    resets = [k for k, _, _, seq in tl.ecu if seq != (tl.ecu[0][3] if tl.ecu else 0)]
-    recovered = False
-    if resets:
-        r = resets[0]
-        recovered = any(en for k, en, _ in tl.valve if k > r) and any(
-            f == 0 and k > r for k, _, f in tl.status)
+    recovered, why = recovery(tl, fault_names)
+    if not recovered:
+        detail = (detail + "; " if detail else "") + f"no recovery: {why}"
     return CaseResult(case.name, case.expect, detected, detected_as, ttn, recovered, detail)
 
 
-def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContract, common, clock_joint: str,
-                        period: float) -> None:
+def recovery(tl: Timeline, fault_names: dict[int, str] | None = None) -> tuple[bool, str]:
+    """Did the loop come back after the operator's RESET, AUTO and START, and if not, which step of the
+    recovery did not happen: the ECU's reset (its reset sequence), the gateway's fault cleared (its
+    status), the ECU back in AUTO, a START carried out (a new cycle sequence with the request set), the
+    valves driven again (an enabled valve frame)."""
+    fault_names = fault_names or {int(f): f.name for f in Fault}
+    if not tl.ecu:
+        return False, "no ECU status in the recording"
+    first_seq = tl.ecu[0][3]
+    reset = next((k for k, _, _, seq in tl.ecu if seq != first_seq), None)
+    if reset is None:
+        return False, "the ECU never reported the RESET (its reset sequence did not change)"
+    cleared = next((k for k, _, f in tl.status if k >= reset and f == 0), None)
+    if cleared is None:
+        after = [f for k, _, f in tl.status if k >= reset]
+        return False, (f"the gateway's status never cleared its fault after the RESET at tick {reset} "
+                       + (f"(still {fault_names.get(after[-1], after[-1])})" if after else "(no status after it)"))
+    auto = next((k for k, mode, _, _ in tl.ecu if k >= reset and mode == tl.auto_mode), None)
+    if auto is None:
+        return False, f"the ECU never went back to AUTO after the RESET at tick {reset}"
+    seq_at_auto = next((c for k, c, _ in tl.ecu_cycle if k >= auto), None)
+    start = next((k for k, c, req in tl.ecu_cycle if k >= auto and req and c != seq_at_auto), None)
+    if start is None:
+        start = next((k for k, c, req in tl.ecu_cycle if k >= reset and req), None)
+    if start is None:
+        return False, f"the ECU carried out no START after going to AUTO at tick {auto} (no new cycle request)"
+    # a valve frame is placed on the tick it answers, an ECU frame on the next: the first enabled frame
+    # may answer the tick before the one the START is placed on
+    driven = next((k for k, en, _ in tl.valve if k >= start - 1 and en), None)
+    if driven is None:
+        last = tl.valve[-1][0] if tl.valve else None
+        states = sorted({fault_names.get(f, f) for k, _, f in tl.status if k >= start})
+        return False, (f"the gateway never drove the valves after the START at tick {start} (valve frames up to "
+                       f"tick {last}; its faults since: {', '.join(map(str, states)) or 'none'})")
+    return True, f"reset at tick {reset}, fault cleared {cleared}, AUTO {auto}, START {start}, driven {driven}"
+
+
+def _tick_at(rec: Recorder, contract: BusContract, wall: float, timeout: float) -> int | None:
+    """The plant's first tick received at or after wall time `wall` (the kernel's receive time)."""
+    sim_id = contract.frame_id("sim.tick")
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        for _, msg in rec.frames[-20000:]:
+            if msg.arbitration_id == sim_id and msg.timestamp >= wall:
+                f = contract.decode(msg)
+                if f is not None and f.valid:
+                    return int(f.values["sim.tick"])
+        time.sleep(0.05)
+    return None
+
+
+def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContract, common, killed_at: float,
+                        profile: Profile) -> None:
     """After the gateway was killed: the plant runs on alone (its valves time out); a new gateway
     joins, the operator resets and asks for AUTO again (the ECU left AUTO when the heartbeat went)."""
     time.sleep(3.0)                                    # the plant notices, runs on alone for a while
-    n_before = len(rec.frames)
+    # ... long enough in plant time for the drift to be judged (0.2-1.2 s after the neutral), however slowly
+    # it runs alone here (user-mode Linux: a tenth of real time)
+    kill_tick = _tick_at(rec, contract, killed_at, 60)
+    if kill_tick is not None:
+        _wait_tick(rec, contract, "", kill_tick + 1300, 120)
+    # the new gateway's frames and the recovery's are told by their receive times (the kernel's), not by
+    # where they fall in the list: a listener behind on a loaded host appends the old gateway's frames late
+    since = time.time()
     procs.start("gateway2", ["gateway", *common, "--forever"])
     status_id = contract.frame_id("gateway.state")
     valve_id = contract.frame_id("boom.valve_command")
+    init = choice_table(contract, "gateway.state").get("INIT", 0)
+
+    def running(m) -> bool:       # the new gateway's status, past INIT: it has heard the ECU, its loop runs
+        if m.arbitration_id != status_id or m.timestamp < since:
+            return False
+        f = contract.decode(m)
+        return f is not None and f.valid and int(f.values.get("gateway.state", init)) != init
     t1 = time.monotonic()
-    while time.monotonic() - t1 < 60 and not any(m.arbitration_id == status_id for _, m in rec.frames[n_before:]):
+    while time.monotonic() - t1 < 120 and not any(running(m) for _, m in rec.frames[-2000:]):
         time.sleep(0.05)
     for _ in range(3):
-        n_before = len(rec.frames)
-        _request(sender, contract, "RESET")
-        time.sleep(0.3)
-        _request(sender, contract, "MODE_AUTO")
-        _request_spaced(rec, sender, contract, clock_joint, period, "START_CYCLE")
-        time.sleep(1.0)
-        frames = [contract.decode(m) for _, m in rec.frames[n_before:] if m.arbitration_id == valve_id]
-        if any(f is not None and f.valid and f.values.get("boom.valve_enable", 1) for f in frames):
-            break
+        since = time.time()
+        _operator_requests(profile, sender)
+        end = time.monotonic() + 20.0
+        while time.monotonic() < end:
+            frames = [contract.decode(m) for _, m in rec.frames[-5000:] if m.arbitration_id == valve_id
+                      and m.timestamp >= since]
+            if any(f is not None and f.valid and f.values.get("boom.valve_enable", 1) for f in frames):
+                return
+            time.sleep(0.1)
 
 
 def judge_valve(case: Case, work: Path, profile: Profile) -> CaseResult:
@@ -529,7 +655,7 @@ def judge_valve(case: Case, work: Path, profile: Profile) -> CaseResult:
         trace = np.array(plant["trace"])
         after = trace[(trace[:, 0] >= t + 0.2) & (trace[:, 0] <= min(t + 1.2, until))]
         before = trace[(trace[:, 0] >= t - 0.2) & (trace[:, 0] < t)]
-        if after.size > 7 and before.size > 7:
+        if len(after) >= 20 and len(before) >= 5:        # rows of the trace (a sample every 10 ticks)
             speed_before = np.max(np.abs(np.diff(before[:, 1:4], axis=0)) / np.diff(before[:, :1], axis=0), axis=0)
             # a closed cylinder rings on its oil springs after an abrupt stop; the straight line through
             # the window is its drift, what is left around the line its ringing
@@ -550,6 +676,9 @@ def judge_valve(case: Case, work: Path, profile: Profile) -> CaseResult:
                       + ", ".join(f"{j} {v * 1000:.2f}" for j, v in zip(JOINTS, drift))
                       + " (leakage allows " + ", ".join(f"{v * 1000:.2f}" for v in leak) + ")"
                       + ", ringing (mm) " + ", ".join(f"{j} {d:.3f}" for j, d in zip(JOINTS, ringing * 1000)))
+        else:
+            detail = (f"the plant's trace holds {len(after)} samples 0.2-1.2 s after the neutral and {len(before)} "
+                      f"before it: too few to judge the drift (the plant ran {trace[-1, 0] - t:.2f} s after it)")
     else:
         injected = [t for t, what in plant.get("injected", []) if what.startswith("valve-crc")]
         first = min(injected) if injected else None

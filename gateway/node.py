@@ -79,10 +79,49 @@ class GatewayNode(NodeRuntime):
         cap = max_ticks if max_ticks is not None else table.n + int(5.0 / self.period)
         self.stats = LoopStats(self.period, cap)
         self.inputs.route(self.inbox)
+        # its own transmit identifiers, watched: a frame on one that it did not send is a fault
+        if self.transmit:
+            self._echo = self.inputs.watch_own(self.inbox, self.own_frames(), bool(getattr(bus, "exhil_echoes_own", False)))
+
+    def own_frames(self) -> list[tuple[int, bool]]:
+        """(id, extended) of every frame the gateway sends in its loop: valve commands (a CANopen machine's
+        set-point RPDOs), its status, a CANopen SYNC."""
+        out = [(codec.frame_id, codec.message.is_extended_frame) for codec, _, _ in self.outputs.valve_frames]
+        if self.contract.has_role("gateway.state"):
+            codec = self.contract.codec_for_role("gateway.state")
+            out.append((codec.frame_id, codec.message.is_extended_frame))
+        out += [(m.arbitration_id, m.is_extended_id) for m in self.outputs.after_valves]
+        return sorted(set(out))
+
+    _echo = None             # what it sent, by identifier, on a bus that hands it back (watch_own)
+
+    def send(self, msg: can.Message) -> bool:
+        echo = self._echo
+        if echo is not None:                 # an echoing bus (udp_multicast): what comes back is its own
+            sent = echo.get((msg.arbitration_id, msg.is_extended_id))
+            if sent is not None:
+                sent.append(msg.data)
+        return NodeRuntime.send(self, msg)
 
     # ------------------------------------------------------------------ read (gateway/inputs.py)
     def _on_frame(self, frame, msg, now: float) -> None:
         self.inputs.on_frame(frame, msg, now)
+
+    def resync(self) -> None:
+        self.inputs.resync()
+
+    def now(self) -> float:
+        """The node's time for stamping frames. In lockstep behind the plant (a gateway that joins a plant
+        running on alone, or one that fell behind and takes its newest tick) a frame read after the
+        plant's tick k belongs to tick k at least, not to the gateway's own last tick: else the positions
+        it reads on its way to the newest tick look as old as the ticks it skipped (a SENSOR_TIMEOUT at
+        the join). In step with the plant the two are the same tick, so nothing changes there."""
+        t = NodeRuntime.now(self)
+        if self.clock is not None and self.clock.kind == "lockstep":
+            tick = self.inputs.sim_tick.value * self.period
+            if tick > t:
+                return tick
+        return t
 
     def lockstep_trigger(self, timeout: float):
         """Block reading the bus until the plant's next tick is complete (its sim.tick frame, sent
