@@ -6,8 +6,12 @@ implementation (docs/hardware.md 1b says where they come from).
 
 from __future__ import annotations
 
+import ast
+import subprocess
+import sys
 import time
 import uuid
+from pathlib import Path
 
 import can
 import canopen
@@ -137,3 +141,31 @@ def test_after_nmt_reset_node_the_measurements_read_true_at_standstill(bench):
         time.sleep(0.005)
     assert {(SENSOR, 0), (VALVE, 0)} <= set(states)
     assert _read(sensor, 0x6004) == position and _read(valve, 0x6301, 1) == spool
+
+
+def test_durand_is_adapted_in_one_module_and_installed_by_the_device_set_not_on_import():
+    """plant_server/durand_adapter.py is the only module of the project that imports durand, and durand's
+    one scheduler of the process becomes the adapter's when a device set is built, not when it is imported
+    (a fresh interpreter: ~1 s)."""
+    root = Path(__file__).resolve().parent.parent
+    importers = set()
+    for path in root.glob("*/**/*.py"):
+        if "hil_tests" in path.parts or ".git" in path.parts:
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            if any(n == "durand" or n.startswith("durand.") for n in names):
+                importers.add(path.relative_to(root).as_posix())
+    assert importers == {"plant_server/durand_adapter.py"}
+    code = ("import durand\n"
+            "from dbc.canopen_map import canopen_config\n"
+            "from exhil_lib.profile import load_profile\n"
+            "from plant_server import durand_adapter\n"
+            "from plant_server.canopen_devices import CanopenDevices\n"
+            "print(durand.get_scheduler() is durand_adapter._ROUTER)\n"
+            "CanopenDevices(canopen_config(load_profile('canopen')))\n"
+            "print(durand.get_scheduler() is durand_adapter._ROUTER)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=root)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "True"]
