@@ -30,10 +30,10 @@ def add_parser(sub) -> None:
     b.set_defaults(func=_bringup)
     d = cs.add_parser("dbc", help="the DBC of the profile's [canopen] table and EDS files")
     d.add_argument("--profile", default="canopen")
-    d.add_argument("-o", "--output")
-    d.add_argument("--check", action="store_true")
-    d.set_defaults(func=lambda a: __import__("dbc.canopen_map", fromlist=["main"]).main(
-        ["--profile", a.profile] + (["-o", a.output] if a.output else []) + (["--check"] if a.check else [])))
+    d.add_argument("-o", "--output", help="write the DBC here (default: stdout)")
+    d.add_argument("--check", action="store_true", help="exit 1 if the profile's DBC file differs from what "
+                                                        "its [canopen] table and EDS files give")
+    d.set_defaults(func=_dbc)
     add_device_arguments(cs.add_parser("devices", help="the emulated devices of a profile alone on a bus"))
 
 
@@ -57,6 +57,34 @@ def _canopen_profile(args):
     if cfg is None:
         raise BadValue(f"profile {profile.name} has no [canopen] table")
     return profile, cfg
+
+
+def _dbc(args) -> int:
+    """The DBC a profile's [canopen] table and EDS files give (dbc/canopen_dbc.py): to stdout, to a file,
+    or held against the profile's DBC file (--check: exit 1 if it differs)."""
+    import sys
+    from pathlib import Path
+
+    from dbc.canopen_dbc import dbc_text
+    from dbc.canopen_map import canopen_config
+    from exhil_lib.profile import load_profile
+    profile = load_profile(args.profile)
+    cfg = canopen_config(profile)
+    if cfg is None:
+        print(f"profile {profile.name} has no [canopen] table", file=sys.stderr)
+        return 2
+    text = dbc_text(cfg, profile.timing)
+    if args.check:
+        same = Path(profile.dbc_path).read_text() == text
+        print(f"{profile.dbc_path}: " + ("up to date" if same else
+              f"differs from its profile and EDS files: exhil canopen dbc --profile {args.profile} "
+              f"-o {profile.dbc_path}"))
+        return 0 if same else 1
+    if args.output:
+        Path(args.output).write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0
 
 
 def _scan(args) -> int:

@@ -22,9 +22,10 @@ import can
 import canopen
 import pytest
 
-from dbc.canopen_map import (DSM_ACTIVE, INTERLOCK_MESSAGES, bus_ids, canopen_config, main as canopen_map_main,
-                             measuring_step, standard_roles, sync_frame)
+from dbc.canopen_dbc import INTERLOCK_MESSAGES, bus_ids, standard_roles
+from dbc.canopen_map import DSM_ACTIVE, canopen_config, measuring_step, sync_frame
 from dbc.codec import BusContract, choice_table
+from exhil.cli import main as exhil_main
 from exhil_lib.errors import RunFailed, UserError
 from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
@@ -134,7 +135,26 @@ def test_the_emulated_devices_are_their_eds(cfg):
 
 def test_the_shipped_dbcs_are_what_the_profiles_and_eds_give(capsys):
     for name in ("canopen", "canopen-cyclic"):
-        assert canopen_map_main(["--profile", name, "--check"]) == 0, capsys.readouterr().out
+        assert exhil_main(["canopen", "dbc", "--profile", name, "--check"]) == 0, capsys.readouterr().out
+
+
+def test_exhil_canopen_dbc_finds_a_stale_dbc_and_writes_it_anew(tmp_path, capsys):
+    """`exhil canopen dbc`, the one way to make a CANopen machine's DBC: --check exits 1 on a DBC file that
+    is not what the profile gives and names the command that writes it; -o writes it; a profile without
+    [canopen] is a user error (exit 2)."""
+    shipped = load_profile("canopen").dbc_path.read_text()
+    (tmp_path / "stale.dbc").write_text(shipped.replace("SetPoint", "Setpoint"))
+    p = tmp_path / "machine.toml"
+    p.write_text('extends = "canopen"\n[dbc]\nfile = "stale.dbc"\n')
+    assert exhil_main(["canopen", "dbc", "--profile", str(p), "--check"]) == 1
+    out = capsys.readouterr().out
+    assert "differs from its profile and EDS files: exhil canopen dbc --profile" in out and "stale.dbc" in out
+    assert exhil_main(["canopen", "dbc", "--profile", str(p), "-o", str(tmp_path / "stale.dbc")]) == 0
+    written = (tmp_path / "stale.dbc").read_text()          # the shipped one, but for the profile it names
+    assert written.splitlines()[1:] == shipped.splitlines()[1:] and "generated from machine.toml" in written
+    assert exhil_main(["canopen", "dbc", "--profile", str(p), "--check"]) == 0
+    assert exhil_main(["canopen", "dbc", "--profile", "bench"]) == 2
+    assert "profile bench has no [canopen] table" in capsys.readouterr().err
 
 
 def test_the_profile_maps_every_canopen_role(profile, cfg, contract):
