@@ -127,8 +127,8 @@ def test_two_instances_at_once_do_not_clash(kernel):
 def test_boot_failure_is_125_never_success(kernel, tmp_path, capsys):
     (tmp_path / "lib" / "modules").mkdir(parents=True)  # no modules: vcan cannot be loaded
     broken = dataclasses.replace(kernel, modroot=str(tmp_path))
-    r = uml._boot(broken, ["touch", str(tmp_path / "ran")], cwd="/", timeout=30, env=None,
-                  vcan=1, mem="256M", stdout=None, stderr=None, keep_failed=False)
+    r = uml.run_kernel(broken, ["touch", str(tmp_path / "ran")], cwd="/", timeout=30, env=None,
+                       vcan=1, mem="256M", stdout=None, stderr=None, keep_failed=False)
     assert r.code == uml.EXIT_BOOT
     assert "no modules" in r.reason
     assert "exhil-init" in r.kernel_log
