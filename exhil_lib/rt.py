@@ -386,13 +386,15 @@ def realtime_checks() -> list[str]:
     runtime = _read("/proc/sys/kernel/sched_rt_runtime_us")
     period = _read("/proc/sys/kernel/sched_rt_period_us")
     if runtime is not None:
-        r = int(runtime)
-        if r < 0:
-            out.append("[info] kernel.sched_rt_runtime_us = -1: no RT throttling (a runaway RT loop can hang its CPU)")
+        r, per = int(runtime), int(period or 1_000_000)
+        if r < 0 or r >= per:
+            # throttling off: the safety net docs/hardware.md says to keep
+            out.append(f"[warn] kernel.sched_rt_runtime_us = {r}"
+                       + ("" if r < 0 else f" of {per}") + ": no RT throttling, a runaway RT loop can hang its "
+                       "CPU and the machine with it; keep the safety net: sysctl kernel.sched_rt_runtime_us=950000")
         else:
-            share = 100.0 * r / int(period or 1_000_000)
-            out.append(f"[ok] kernel.sched_rt_runtime_us = {r} of {period}: RT tasks get at most {share:.0f} % of "
-                       "each period, the rest stays for the kernel and the shell (leave it)")
+            out.append(f"[ok] kernel.sched_rt_runtime_us = {r} of {per}: RT tasks get at most {100.0 * r / per:.0f} "
+                       "% of each period, the rest stays for the kernel and the shell (leave it)")
 
     cmdline = _read("/proc/cmdline") or ""
     params = {p.split("=", 1)[0]: (p.split("=", 1)[1] if "=" in p else "") for p in cmdline.split() if p}

@@ -348,3 +348,15 @@ def test_the_bench_plant_ticks_plant_lead_before_each_gateway_deadline_and_a_mac
             offset = (clocks["gateway"].t0 - clocks["plant"].t0) % period
             assert offset == pytest.approx(lead, abs=1e-9)
             assert math.remainder(clocks["gateway"].t0, period) == pytest.approx(0.0, abs=1e-9)
+
+
+@linux_only
+@pytest.mark.parametrize("runtime, verdict", [("950000", "[ok]"), ("1000000", "[warn]"), ("-1", "[warn]")])
+def test_rt_throttling_off_is_a_warning_not_ok(monkeypatch, runtime, verdict):
+    # docs/hardware.md: keep the throttle as a safety net; a runtime equal to the period (or -1) turns it off
+    from exhil_lib import rt
+    real = rt._read
+    monkeypatch.setattr(rt, "_read", lambda path: {"/proc/sys/kernel/sched_rt_runtime_us": runtime,
+                                                    "/proc/sys/kernel/sched_rt_period_us": "1000000"}.get(path, real(path)))
+    line = next(x for x in realtime_checks() if "sched_rt_runtime_us" in x)
+    assert line.startswith(verdict), line
