@@ -2,6 +2,7 @@
 Eq. 7, Bode plots, and the closed-valve ring-down of both machines.
 
     python -m exhil.plant_validation [--out docs]
+    python -m exhil.plant_validation --sensitivity     # the realistic boom with its estimates changed
 
 Writes plant-validation-modes.png, plant-validation-bode.png, plant-ringdown.png and
 plant-validation.json into --out, and prints the tables. The math is exhil/plant_linearize.py's;
@@ -57,6 +58,55 @@ def cycle_modes(machine_name=None) -> list[dict]:
                          "printed_hz": printed.natural_frequency / (2 * math.pi), "printed_zeta": printed.damping,
                          "V1_l": eq7.parts["V1"] * 1e3, "V2_l": eq7.parts["V2"] * 1e3, "m_t_kg": eq7.parts["m_t"]})
     return rows
+
+
+#: the estimates of docs/plant-validation.md's "what it does not show", changed one at a time on the
+#: realistic machine: its boom's hydraulic frequency at S1 points where the boom moves (and is reached)
+SENSITIVITY_TIMES = (11.0, 12.0, 21.0)
+SENSITIVITY = {
+    "as estimated (hose wall 5e8 Pa, boom hoses 2.5 m)": {},
+    "hose wall rigid (1e12 Pa)": {"lines": {"hose_wall_bulk_modulus": 1.0e12}},
+    "hose wall 2.5e8 Pa": {"lines": {"hose_wall_bulk_modulus": 2.5e8}},
+    "hose wall 1e9 Pa": {"lines": {"hose_wall_bulk_modulus": 1.0e9}},
+    "boom hoses 1.25 m": {"cylinders": {"boom": {"hose_length": 1.25}}},
+    "boom hoses 5 m": {"cylinders": {"boom": {"hose_length": 5.0}}},
+}
+
+
+def estimate_sensitivity(variants=None, times=SENSITIVITY_TIMES) -> list[dict]:
+    """The realistic boom's linearised hydraulic frequency at `times` of S1, per variant of SENSITIVITY."""
+    from exhil_lib.machine import with_plant_overrides
+
+    cycle = build_cycle(load_scenario("s1"), load_machine())
+    base = load_machine("realistic")
+    rows = []
+    for label in variants or SENSITIVITY:
+        plant = ExcavatorPlant(with_plant_overrides(base, {"machine": SENSITIVITY[label]}))
+        for t in times:
+            ref = cycle.cylinder_reference(t)
+            z, _ = lz.moving_point(plant, ref.position, ref.velocity)
+            mode = lz.numerical_mode(plant, z, 0)
+            rows.append({"variant": label, "t": t, "stroke_fraction": float(ref.position[0] / plant.strokes[0]),
+                         "velocity_mm_s": float(ref.velocity[0] * 1e3),
+                         "reached_mm_s": float(plant.state.velocities[0] * 1e3),
+                         "plant_hz": mode.natural_frequency / (2 * math.pi), "plant_zeta": mode.damping})
+    return rows
+
+
+def print_sensitivity(rows) -> None:
+    base = {r["t"]: r["plant_hz"] for r in rows if r["variant"] == next(iter(SENSITIVITY))}
+    print("realistic machine, boom: hydraulic frequency (Hz) at S1 points, each estimate changed alone")
+    print("| variant | " + " | ".join(f"{t:g} s ({next(r['stroke_fraction'] for r in rows if r['t'] == t):.2f} "
+                                      f"of stroke)" for t in SENSITIVITY_TIMES) + " |")
+    print("|---|" + "---|" * len(SENSITIVITY_TIMES))
+    for label in SENSITIVITY:
+        cells = []
+        for t in SENSITIVITY_TIMES:
+            r = next(r for r in rows if r["variant"] == label and r["t"] == t)
+            cells.append(f"{r['plant_hz']:.2f} ({100 * (r['plant_hz'] / base[t] - 1):+.0f} %)"
+                         + ("" if _reached(r) else f"; driven at {r['reached_mm_s']:.0f} mm/s, not the "
+                                                    f"cycle's {r['velocity_mm_s']:.0f}"))
+        print(f"| {label} | " + " | ".join(cells) + " |")
 
 
 def _reached(row) -> bool:
@@ -162,7 +212,12 @@ def plot_ringdown(traces, path: Path) -> None:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="docs")
+    ap.add_argument("--sensitivity", action="store_true",
+                    help="only print the realistic boom's frequency with its estimates changed (hose wall, hoses)")
     a = ap.parse_args(argv)
+    if a.sensitivity:
+        print_sensitivity(estimate_sensitivity())
+        return
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = cycle_modes()
