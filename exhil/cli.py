@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -32,11 +33,22 @@ from exhil.node_commands import add_node_commands, live_view, print_result
 def cmd_run(args) -> int:
     from exhil.run import check_config, run, write_json
     cfg = _run_config(args)
+    title = None
     if args.sample:                          # a campaign's sample: its scenario, machine and controller
         from exhil.campaign.cli import sample_run_config
-        cfg = sample_run_config(args.sample, cfg)
+        cfg, title = sample_run_config(args.sample, cfg, horizon=args.horizon)
+    elif args.horizon is not None:           # the scenario's first HORIZON s, cut as a campaign cuts it
+        from exhil.engine import scenario_file, shipped_scenario
+        from exhil.tune import truncated_scenario
+        from exhil_lib.scenario import load_scenario
+        try:
+            short = truncated_scenario(load_scenario(cfg.scenario), args.horizon, cfg.scenario)
+        except ValueError as exc:
+            raise BadValue(f"--horizon {args.horizon:g}: {exc}") from None
+        title = f"{Path(str(cfg.scenario)).stem.upper()}, first {args.horizon:g} s"
+        cfg = dataclasses.replace(cfg, scenario=scenario_file(shipped_scenario(short)))
     check_config(cfg)
-    print(f"exhil run: scenario {cfg.scenario}, controller {cfg.controller}, {cfg.mode}, "
+    print(f"exhil run: {title or 'scenario ' + str(cfg.scenario)}, controller {cfg.controller}, {cfg.mode}, "
           f"bus {cfg.bus or 'profile default'}", flush=True)
     from exhil_lib.rt import apply_realtime
     rt = apply_realtime(args.rt_priority, args.cpu, args.mlockall, args.gc_freeze)
@@ -50,10 +62,16 @@ def cmd_run(args) -> int:
     except PeerFailed as exc:
         print(f"exhil run: {exc}", file=sys.stderr)
         return 1
+    if title:
+        result["title"] = title
     if args.json:                        # a run with no result says why in its JSON too
         write_json(result, args.json)
     if not result["completed"]:
         print(f"exhil run: no result: {result['why']}", file=sys.stderr)
+        if result.get("until_fault"):    # what a campaign's row of a faulted sample holds
+            a = result["until_fault"]["average"]
+            print(f"exhil run: the cycle up to the fault at t = {result['fault']['t']:.3f} s: average RMSE "
+                  f"{a['rmse_mm']:.3f} mm, MAXE {a['maxe_mm']:.3f} mm (not a whole cycle)", file=sys.stderr)
         timing = ("SENSOR_TIMEOUT", "OVERRUN_STREAK", "ECU_HEARTBEAT_LOST", "E2E_SEQUENCE")
         if cfg.mode == "realtime" and result["fault"]["code"] in timing:
             # the supervisor did its job; on a shared or loaded machine the simulated nodes stall too
@@ -217,6 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", help="write the results as JSON to this file")
     r.add_argument("--sample", metavar="CAMPAIGN:K", help="run sample K of a campaign (exhil campaign): its "
                                                          "scenario, machine tolerances and controller")
+    r.add_argument("--horizon", type=positive(float),
+                   help="only the scenario's waypoints up to HORIZON s, as `exhil campaign --horizon` and "
+                        "`exhil tune --horizon` cut it (with --sample: a campaign run with --horizon)")
     _add_log_args(r)
     from exhil_lib.rt import add_realtime_args
     add_realtime_args(r)

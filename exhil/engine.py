@@ -10,7 +10,8 @@ The embedded cluster runs worker processes of one thread each (the plant model a
 hold the GIL), its scheduler on a free port (several of them may run on one machine). A worker that dies has its
 task run again on another: a job must be a pure function of its arguments, which every closed-loop
 run here is (seeded, simulated time). A task whose workers died `distributed.scheduler.allowed-failures`
-(3) times comes back as `Done(lost=True)`.
+(3) times comes back as `Done(lost=True)`. `workers_lost()` says which workers left the cluster since
+the last `stream` started (from the scheduler's own events) and which of its jobs each was running.
 
 A job carries what it needs: scenarios travel as their parsed content (`shipped_scenario`), not as a
 path on this machine, and a worker writes them to a file of its own (`scenario_file`).
@@ -45,6 +46,8 @@ class Engine:
         self.workers = workers
         self.cluster = None
         self.client = None
+        self._since = None          # the scheduler's clock when the last stream started
+        self._names: dict = {}      # task key -> job name, of the last stream
 
     # ------------------------------------------------------------------ life
     def start(self) -> "Engine":
@@ -91,6 +94,39 @@ class Engine:
     def wait_for_workers(self, n: int, timeout: float = 60.0) -> None:
         self.client.wait_for_workers(n, timeout=timeout)
 
+    def on_every_worker(self, fn, *args):
+        """fn(*args) on every worker now, all at once; {worker address: result}."""
+        return self.client.run(fn, *args)
+
+    def quiet_node_logs(self) -> None:
+        """The nodes' warnings (a latched fault, an aborted cycle) are not printed by the workers, those
+        started later included: a campaign's rows carry them, and hundreds of them would bury its progress."""
+        from distributed.diagnostics.plugin import WorkerPlugin
+
+        class QuietNodeLogs(WorkerPlugin):
+            name = "exhil-quiet-node-logs"
+
+            def setup(self, worker):
+                for name in ("exhil", "gateway", "plant_server", "ecu_sim"):
+                    logging.getLogger(name).setLevel(logging.ERROR)
+
+        self.client.register_plugin(QuietNodeLogs())
+
+    def workers_lost(self) -> list[dict]:
+        """Workers that left the cluster since the last `stream` started, from the scheduler's events:
+        [{"worker": address, "at": scheduler time (s since the epoch), "expected": bool (retired on
+        purpose, not died), "running": [names of that stream's jobs it was running]}]. Their jobs were
+        (or are being) run again on other workers."""
+        if self._since is None:
+            return []
+        out = []
+        for at, msg in self.client.get_events("all"):
+            if at >= self._since and isinstance(msg, dict) and msg.get("action") == "remove-worker":
+                keys = msg.get("processing-tasks") or ()
+                out.append({"worker": msg.get("worker"), "at": at, "expected": bool(msg.get("expected")),
+                            "running": sorted((self._names[k] for k in keys if k in self._names), key=str)})
+        return out
+
     # ------------------------------------------------------------------ work
     def map_ordered(self, fn, jobs):
         """fn(job) for every job, spread over the workers; the results in the order of `jobs`."""
@@ -109,11 +145,16 @@ class Engine:
         from dask.distributed import as_completed
         from distributed.scheduler import KilledWorker
 
+        import time
+
         token = uuid.uuid4().hex[:8]
         futures = {}
+        self._since = self.client.run_on_scheduler(time.time)
+        self._names = {}
         for job, name in zip(jobs, names):
             f = self.client.submit(fn, job, key=f"{fn.__name__}-{name}-{token}", pure=False)
             futures[f.key] = (f, name)
+            self._names[f.key] = name
         try:
             for f in as_completed([f for f, _ in futures.values()]):
                 _, name = futures.pop(f.key)

@@ -88,7 +88,7 @@ def print_result(result: dict) -> None:
     from exhil_lib.metrics import format_table
     loop = result["loop"]
     print()
-    print(format_table(result, f"{result['scenario'].upper()} with {result['controller']} over "
+    print(format_table(result, f"{result.get('title') or result['scenario'].upper()} with {result['controller']} over "
                                f"{result['bus']['interface']}:{result['bus']['channel']} ({result['mode']}, "
                                f"{result['processes']} process{'es' if result['processes'] == 'multi' else ''})"))
     print()

@@ -303,8 +303,14 @@ def result_dict(cfg: RunConfig, profile: Profile, gateway: GatewayNode, clock, w
         metrics = gateway.metrics()
         out.update(joints=metrics["joints"], average=metrics["average"], samples=metrics["samples"])
     else:
-        out.update(why=why, fault={"code": sup.fault.name, "joint": sup.fault_joint, "reason": sup.fault_reason},
+        out.update(why=why, fault={"code": sup.fault.name, "joint": sup.fault_joint, "reason": sup.fault_reason,
+                                   "t": sup.fault_time if sup.fault_code else None},
                    phase=gateway.phase)
+        if sup.fault_code and gateway.record.samples:
+            # the cycle up to the fault: not a result, but what a campaign's row of this sample holds
+            metrics = gateway.metrics()
+            out["until_fault"] = {"joints": metrics["joints"], "average": metrics["average"],
+                                  "samples": metrics["samples"]}
     return out
 
 

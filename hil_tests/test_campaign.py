@@ -331,7 +331,7 @@ value = 0.02
     c = load_campaign(tmp_path / "noisy.toml")
     row = run_sample(make_job(c, 0, base_scenarios(c), gain_dicts(c), over_bus=True))
     assert row["mode"] == "bus" and row["status"] == "failed"
-    assert row["reason"].startswith("fault latched: IMPLAUSIBLE_RATE")
+    assert row["reason"].startswith("fault latched at t = ") and ": IMPLAUSIBLE_RATE: " in row["reason"]
 
 
 def test_a_lost_sensor_frame_fails_a_bus_free_sample_as_it_fails_over_the_bus(tmp_path):
@@ -357,7 +357,7 @@ value = {loss}
     sim = run_sample(make_job(c, 0, sc, gains))
     bus = run_sample(make_job(c, 0, sc, gains, over_bus=True))
     # the bus-free run has the gateway's own supervisor and counter check: the same fault, said the same way
-    assert bus["status"] == "failed" and bus["reason"].startswith("fault latched: E2E_SEQUENCE")
+    assert bus["status"] == "failed" and ": E2E_SEQUENCE: " in bus["reason"]
     assert (sim["status"], sim["reason"]) == (bus["status"], bus["reason"])
 
 
@@ -377,8 +377,19 @@ def test_a_worker_killed_mid_campaign_costs_no_sample_and_duplicates_none(tmp_pa
         os.kill(pids[victim], signal.SIGKILL)
 
     with Engine(2) as engine:
+        addresses = {pid: addr for addr, pid in engine.worker_pids().items()}
         s = run_campaign(c, out, engine=engine, on_row=kill_a_busy_worker)
     assert killed and s["lost"] == 0
+    # the death is said: in the summary, in campaign.json's account of the run, and in the report
+    lost = [w for w in s["workers_lost"] if w["worker"] == addresses[killed["pid"]]]
+    assert len(lost) == 1 and not lost[0]["expected"]
+    assert lost[0]["running"] == sorted(int(key.split("-")[-2]) for key in killed["keys"])
+    run = json.loads((out / "campaign.json").read_text())["runs"][-1]
+    assert run["workers_lost"][0]["worker"] == addresses[killed["pid"]] and run["ran"] == c.size
+    from exhil.campaign.report import write_report
+    write_report(c, out)
+    md = (out / "report.md").read_text()
+    assert f"worker {addresses[killed['pid']]} died" in md
     rows = read_rows(out / "samples.csv")
     assert sorted(r["sample"] for r in rows) == list(range(c.size))       # every sample, exactly once
     # what the dead worker was running was run again by another
@@ -421,3 +432,109 @@ def test_tune_gives_the_same_result_in_this_process_and_on_the_engine(engine):
     there = tune("fo-astsmc", workers=2, engine=engine, **kw)
     assert [h["objective"] for h in here.history] == [h["objective"] for h in there.history]
     assert here.values == there.values and here.objective == there.objective
+
+
+# ---------------------------------------------------------------------------- issue 21: streams, versions, usability
+LOSSY = """
+name = "lossy"
+seed = 3
+draws = 2
+scenarios = ["s1"]
+controllers = ["pid", "fo-astsmc"]
+horizon = 1.95
+[[parameter]]
+path = "machine.sensors.frame_loss"
+dist = "fixed"
+value = 1.0e-3
+"""
+
+
+def test_every_sample_has_random_streams_of_its_own_and_its_lost_frames_rerun_alone(tmp_path, engine):
+    path = tmp_path / "lossy.toml"
+    path.write_text(LOSSY)
+    c = load_campaign(path)
+    run_campaign(c, tmp_path / "out", engine=engine)
+    rows = {r["sample"]: r for r in read_rows(tmp_path / "out" / "samples.csv")}
+    # every machine loses frames (one in 1000), each sample its own: the faults are not one event counted 4 times
+    assert all(": E2E_SEQUENCE: " in r["reason"] for r in rows.values())
+    assert len({r["reason"] for r in rows.values()}) == c.size, [r["reason"] for r in rows.values()]
+    seeds = [c.sample(k).seed for k in range(c.size)]
+    assert [rows[k]["seed"] for k in range(c.size)] == seeds and len(set(seeds)) == c.size
+    assert seeds == [load_campaign(path).sample(k).seed for k in range(c.size)]     # seed and index alone
+    assert seeds[:2] == [dataclasses.replace(c, draws=9).sample(k).seed for k in range(2)]
+    assert parse_campaign({**_raw_text(LOSSY), "seed": 4}).sample(0).seed != seeds[0]
+    assert c.sample(1).plant["machine"]["sensors"]["seed"] == seeds[1]
+    # a lost-frame row reruns alone over the bus: the same fault at the same time, the same figures up to it
+    from exhil.cli import main
+    k = 3
+    js = tmp_path / "run.json"
+    assert main(["run", "--sample", f"{path}:{k}", "--json", str(js)]) == 1
+    r = json.loads(js.read_text())
+    f = r["fault"]
+    assert rows[k]["reason"] == f"fault latched at t = {f['t']:.3f} s: {f['code']}: {f['reason']}"
+    assert r["until_fault"]["average"] == {"rmse_mm": rows[k]["rmse_mm"], "maxe_mm": rows[k]["maxe_mm"]}
+    # a campaign that draws the seed itself keeps its draws
+    own = parse_campaign({**_raw_text(LOSSY), "parameter": [{"path": "machine.sensors.seed", "dist": "fixed",
+                                                              "value": 11}]})
+    assert own.sample(2).seed is None and own.sample(2).plant["machine"]["sensors"]["seed"] == 11
+
+
+def _raw_text(text):
+    import tomllib
+    return tomllib.loads(text)
+
+
+def test_a_table_computed_by_other_code_is_not_resumed(tmp_path, engine, monkeypatch):
+    from exhil.campaign import version
+    from exhil.campaign.report import write_report
+
+    # comments, docstrings and layout are not the code; a statement is
+    src = 'X = 1\n\n\ndef f(a):\n    """Doc."""\n    return a + X\n'
+    same = '# a comment\nX = 1\ndef f(a):\n    """Another doc."""\n    return a + X  # why\n'
+    assert version.source_digest(src) == version.source_digest(same)
+    assert version.source_digest(src) != version.source_digest(src.replace("a + X", "a - X"))
+    assert version.source_digest(src, ("X",)) == version.source_digest(src.replace("a + X", "a - X"), ("X",))
+    c = load_campaign(write_campaign(tmp_path, draws=1, horizon=0.7))
+    out = tmp_path / "out"
+    assert run_campaign(c, out, engine=engine)["ran"] == c.size
+    meta = json.loads((out / "campaign.json").read_text())
+    assert meta["definition"]["code"] == version.code_version() and meta["definition"]["data"]
+    monkeypatch.setattr(version, "code_version", lambda: "0123456789abcdef")
+    with pytest.raises(BadValue, match=r"computed by other code \(version .* there, 0123456789abcdef here"):
+        run_campaign(c, out, engine=engine)
+    # its report is still written, and says that its rows may not reproduce
+    write_report(c, out)
+    assert "its rows may not reproduce" in (out / "report.md").read_text()
+
+
+def test_a_campaign_says_how_long_it_will_take_asks_before_a_long_one_and_states_its_rule(
+        tmp_path, monkeypatch, capsys):
+    from exhil.campaign import cli as campaign_cli
+    from exhil.cli import main
+
+    path = tmp_path / "quick.toml"
+    path.write_text("\n".join(line for line in SMALL.format(draws=2, horizon=1.0).splitlines()
+                              if not line.startswith("horizon")))          # the horizon comes from the command
+    out = tmp_path / "out"
+    monkeypatch.setattr(campaign_cli, "LONG_S", 0)                          # every campaign is long
+    monkeypatch.setattr("sys.stdin.isatty", lambda: True)
+    monkeypatch.setattr("builtins.input", lambda prompt: "n")
+    assert main(["campaign", str(path), "--out", str(out), "--horizon", "0.7", "--workers", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "estimated time here: about" in text and "on 2 workers" in text and "not run further" in text
+    first = len(read_rows(out / "samples.csv"))
+    assert 1 <= first < 8 and not (out / "report.md").exists()
+    assert json.loads((out / "campaign.json").read_text())["definition"]["horizon"] == 0.7
+    # --yes: no question; it resumes from the table, with the estimate from the rows there before it starts
+    assert main(["campaign", str(path), "--out", str(out), "--horizon", "0.7", "--workers", "2", "--yes"]) == 0
+    text = capsys.readouterr().out
+    flat = " ".join(text.split())
+    assert f"the median of the {first} samples in the table" in flat
+    assert "fail %: a sample fails when its run raises, when the gateway's supervisor latches a fault" in flat
+    assert "largest single cylinder's MAXE exceeds 10 mm" in flat
+    md = (out / "report.md").read_text()
+    assert "over the bus only" not in md and "bus-free as over the bus" in md and "--horizon 0.7" in md
+    # a sample's title names the sample, not a temporary file
+    assert main(["run", "--sample", f"{path}:5", "--horizon", "0.7"]) == 0
+    text = capsys.readouterr().out
+    assert "sample 5 of small (S1, first 0.7 s) with fo-astsmc" in text and "/TMP/" not in text

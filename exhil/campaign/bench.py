@@ -98,7 +98,7 @@ def measure(campaign, *, samples: int = 16, repeats: int = 3, over_bus: bool = F
                 t0 = time.perf_counter()
                 rows = []
                 s = run_campaign(campaign, Path(tmp) / f"r{r}-w{w}", engine=e, over_bus=over_bus, samples=ks,
-                                 on_row=lambda row, _: rows.append(row))
+                                 on_row=lambda row, _: rows.append(row), warm_up=False)
                 t = time.perf_counter() - t0
                 busy1, ours1 = _cpu_now()
                 if s["ran"] != n:

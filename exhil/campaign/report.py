@@ -48,7 +48,9 @@ def summarize(campaign, rows: list[dict]) -> dict:
             worst = max(with_metrics, key=lambda r: r["maxe_mm"], default=None)
             failed = sum(r["status"] == "failed" for r in g)
             errors = sum(r["status"] == "error" for r in g)
+            faults = sum(r["status"] == "failed" and str(r["reason"]).startswith("fault latched") for r in g)
             groups.append({"controller": c, "scenario": s, "n": len(g), "failed": failed, "errors": errors,
+                           "faults": faults, "over_limit": failed - faults,
                            "failure_rate": (failed + errors) / len(g) if g else math.nan,
                            "rmse": _stats(r["rmse_mm"] for r in g), "maxe": _stats(r["maxe_mm"] for r in g),
                            "cylinder_maxe": _stats(worst_cylinder_maxe(r) for r in g),
@@ -108,18 +110,35 @@ def _value(p, v) -> str:
     return f"{v:.4g}"
 
 
+FAILURE_RULE = (f"a sample fails when its run raises, when the gateway's supervisor latches a fault (bus-free as "
+                f"over the bus: the same supervisor and E2E counter check; the run stops there), or when its "
+                f"largest single cylinder's MAXE exceeds {MAXE_LIMIT_MM:g} mm (or is not finite)")
+
+
 def text_table(summary: dict) -> str:
-    lines = [f"{'controller':<11}{'scenario':<10}{'n':>5}{'fail %':>8}   {'RMSE mm: median':>15}{'p95':>8}{'worst':>8}"
-             f"   {'MAXE mm: median':>15}{'p95':>8}{'worst':>8}"]
+    lines = [f"{'controller':<11}{'scenario':<10}{'n':>5}{'fail %':>8}{'fault/>lim/err':>16}   "
+             f"{'RMSE mm: median':>15}{'p95':>8}{'worst':>8}   {'MAXE mm: median':>15}{'p95':>8}{'worst':>8}"
+             f"   {'largest cyl. MAXE worst':>23}"]
     for g in summary["groups"]:
-        lines.append(f"{g['controller']:<11}{g['scenario']:<10}{g['n']:>5}{_f(100 * g['failure_rate'], 1):>8}   "
+        kinds = f"{g['faults']}/{g['over_limit']}/{g['errors']}"
+        lines.append(f"{g['controller']:<11}{g['scenario']:<10}{g['n']:>5}{_f(100 * g['failure_rate'], 1):>8}"
+                     f"{kinds:>16}   "
                      f"{_f(g['rmse']['median']):>15}{_f(g['rmse']['p95']):>8}{_f(g['rmse']['worst']):>8}   "
-                     f"{_f(g['maxe']['median']):>15}{_f(g['maxe']['p95']):>8}{_f(g['maxe']['worst']):>8}")
-    return "\n".join(lines)
+                     f"{_f(g['maxe']['median']):>15}{_f(g['maxe']['p95']):>8}{_f(g['maxe']['worst']):>8}"
+                     f"   {_f(g['cylinder_maxe']['worst']):>23}")
+    import textwrap
+
+    note = (f"fail %: {FAILURE_RULE}; fault/>lim/err: how many failed by a latched fault, by a cylinder over "
+            f"{MAXE_LIMIT_MM:g} mm, by raising. RMSE and MAXE: the average of the three cylinders (the paper's "
+            f"figures); the limit is checked on the largest single cylinder (last column).")
+    return "\n".join(lines + [""] + textwrap.wrap(note, 110))
 
 
-def markdown(campaign, rows: list[dict], summary: dict, *, command: str = "", png: str | None = None) -> str:
+def markdown(campaign, rows: list[dict], summary: dict, *, command: str = "", png: str | None = None,
+             meta: dict | None = None) -> str:
     name = campaign.name
+    here = campaign.definition()
+    there = (meta or {}).get("definition") or here
     out = [f"# Campaign `{name}`", ""]
     if campaign.description:
         out += [campaign.description, ""]
@@ -127,25 +146,35 @@ def markdown(campaign, rows: list[dict], summary: dict, *, command: str = "", pn
     out += [f"- {len(rows)} of {campaign.size} samples in the table ({campaign.draws} machines x "
             f"{len(campaign.scenarios)} scenarios x {len(campaign.controllers)} controllers)"
             + ("" if len(rows) >= campaign.size else ": **incomplete**, run the command again to finish it"),
-            f"- seed {campaign.seed}, fingerprint `{campaign.fingerprint()}`, run "
+            f"- seed {campaign.seed}"
+            + (" (each sample's random streams its own, seeded from it and the sample's index)"
+               if not campaign.draws_own_seed() else " (the campaign draws the sensors' seed itself)")
+            + f", fingerprint `{campaign.fingerprint()}`, run "
             + ("bus-free (exhil.sim, bit-identical to the lockstep bus run)" if modes == ["sim"] else
                "over the embedded bus" if modes == ["bus"] else "partly bus-free, partly over the bus")
             + (f", first {campaign.horizon:g} s of each scenario" if campaign.horizon is not None else ""),
+            f"- computed by code version `{there.get('code', '?')}` and data version `{there.get('data', '?')}` "
+            f"(exhil/campaign/version.py)"
+            + ("" if (there.get("code"), there.get("data")) == (here["code"], here["data"]) else
+               f"; **this code is `{here['code']}`, data `{here['data']}`: its rows may not reproduce**"),
             f"- feedforward {campaign.feedforward}; gains: "
             + ", ".join(f"{c} {campaign.gain_set(c)}" for c in campaign.controllers),
-            f"- a sample fails when its run raises, the supervisor latches a fault (over the bus only), or a "
-            f"cylinder's MAXE exceeds {MAXE_LIMIT_MM:g} mm (or is not finite)"]
+            f"- {FAILURE_RULE}"]
     if command:
-        out.append(f"- produced by `{command}`; any sample K alone: `exhil run --sample {name}:K`")
+        out.append(f"- produced by `{command}`; any sample K alone: `exhil run --sample {name}:K`"
+                   + (f" (its first {campaign.horizon:g} s: `--horizon {campaign.horizon:g}`)"
+                      if campaign.horizon is not None else ""))
     out += ["", "## RMSE and MAXE per controller and scenario", "",
             "RMSE and MAXE: averages over boom, arm and bucket (the paper's figures), in mm, over the samples "
             "with metrics. The last MAXE columns are the largest single cylinder's, which the "
             f"{MAXE_LIMIT_MM:g} mm failure limit is checked against.", "",
-            "| controller | scenario | samples | failed | RMSE median | p95 | worst | MAXE median | p95 | worst "
-            "| largest cylinder MAXE median | p95 | worst sample |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "| controller | scenario | samples | failed | of which fault / over the limit / raised | RMSE median "
+            "| p95 | worst | MAXE median | p95 | worst | largest cylinder MAXE median | p95 | worst sample |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for g in summary["groups"]:
         fail = f"{g['failed'] + g['errors']} ({_f(100 * g['failure_rate'], 1)} %)"
-        out.append(f"| {g['controller']} | {g['scenario']} | {g['n']} | {fail} | {_f(g['rmse']['median'])} | "
+        out.append(f"| {g['controller']} | {g['scenario']} | {g['n']} | {fail} | "
+                   f"{g['faults']} / {g['over_limit']} / {g['errors']} | {_f(g['rmse']['median'])} | "
                    f"{_f(g['rmse']['p95'])} | {_f(g['rmse']['worst'])} | {_f(g['maxe']['median'])} | "
                    f"{_f(g['maxe']['p95'])} | {_f(g['maxe']['worst'])} | {_f(g['cylinder_maxe']['median'])} | "
                    f"{_f(g['cylinder_maxe']['p95'])} | {g['worst_sample']} |")
@@ -172,6 +201,18 @@ def markdown(campaign, rows: list[dict], summary: dict, *, command: str = "", pn
             out.append(f"- sample {r['sample']} ({r['controller']}, {r['scenario']}): {r['status']}: {r['reason']}")
         if len(fails) > 50:
             out.append(f"- ... and {len(fails) - 50} more (the table has them all)")
+    runs = (meta or {}).get("runs") or []
+    if runs:
+        out += ["", "## Runs", "", "| started | engine | workers | mode | samples run | failed | lost | wall | "
+                "workers that left |", "|---|---|---|---|---|---|---|---|---|"]
+        for r in runs:
+            left = "; ".join(_worker_loss(w) for w in r.get("workers_lost") or []) or "none"
+            out.append(f"| {r['started']} | {r['engine']} | {r.get('workers')} | {r.get('mode')} | {r['ran']}"
+                       + ("" if r.get("finished", True) else " (stopped)")
+                       + f" | {r['failed']} | {r['lost']} | {r['wall_s']:.0f} s | {left} |")
+        if any(r.get("workers_lost") for r in runs):
+            out += ["", "A worker that left while running samples had them run again on another by Dask: each "
+                    "sample is in the table once, with the numbers any rerun gives."]
     sens = summary["sensitivity"]
     out += ["", "## Which tolerance goes with a large MAXE", "",
             "Spearman's rank correlation of each parameter with MAXE, per controller (ranked within each "
@@ -184,6 +225,13 @@ def markdown(campaign, rows: list[dict], summary: dict, *, command: str = "", pn
         dist = p.dist.describe() + (" x the machine file's value" if p.relative else "")
         out.append(f"| {p.path} | {dist} | {p.source} |")
     return "\n".join(out) + "\n"
+
+
+def _worker_loss(w: dict) -> str:
+    how = "was retired" if w.get("expected") else "died"
+    held = (f" while running sample{'s' if len(w['running']) > 1 else ''} {', '.join(map(str, w['running']))}"
+            if w.get("running") else "")
+    return f"worker {w['worker']} {how} at {w['at']}{held}"
 
 
 def plot(campaign, rows: list[dict], path: str | Path) -> None:
@@ -232,7 +280,10 @@ def write_report(campaign, out: str | Path, *, command: str = "") -> dict:
     if not table.exists():
         raise NotFound(f"no results table {table}: run the campaign first")
     meta = json.loads((out / "campaign.json").read_text()) if (out / "campaign.json").exists() else {}
-    if meta.get("fingerprint") != campaign.fingerprint():
+    there, here = meta.get("definition") or {}, campaign.definition()
+    if {k: v for k, v in there.items() if k not in ("code", "data")} != \
+            {k: v for k, v in here.items() if k not in ("code", "data")}:
+        # a table of other code is still reported, and the report says so; of another definition, not
         raise BadValue(f"{table} was written by another campaign definition (fingerprint "
                        f"{meta.get('fingerprint')}, this one {campaign.fingerprint()})")
     rows = [r for r in read_rows(table) if r["sample"] < campaign.size]
@@ -240,5 +291,5 @@ def write_report(campaign, out: str | Path, *, command: str = "") -> dict:
     png = out / "report.png"
     plot(campaign, rows, png)
     md = out / "report.md"
-    md.write_text(markdown(campaign, rows, summary, command=command, png=png.name))
+    md.write_text(markdown(campaign, rows, summary, command=command, png=png.name, meta=meta))
     return {"markdown": str(md), "png": str(png), "text": text_table(summary), "summary": summary}

@@ -10,13 +10,13 @@ over_bus the lockstep run over the embedded bus (exhil.run.run_embedded_lockstep
 
 A sample fails, with its reason, when
 - its run raises (status "error": the exception), or
-- over the bus, the gateway's supervisor latched a fault (status "failed": its code and reason; the
-  bus-free simulation has no supervisor, so this only happens with over_bus), or the cycle gave no
-  result for another reason (status "failed": the gateway's why_no_result), or
-- the gateway's supervisor latched a fault (status "failed"), over the bus or bus-free (exhil/sim.py runs
-  the same supervisor and E2E counter check: a lost sensor frame under max_counter_delta = 1 is an
-  E2E_SEQUENCE fault in both), or checks on the run's own outputs fail: a non-finite position or
-  command (bus-free), or a cylinder's MAXE over MAXE_LIMIT_MM.
+- the gateway's supervisor latched a fault (status "failed": its code and reason), over the bus or
+  bus-free (exhil/sim.py runs the same supervisor and E2E counter check: a lost sensor frame under
+  max_counter_delta = 1 is an E2E_SEQUENCE fault in both; the run stops there, and its metrics are those
+  of the cycle up to the fault), or over the bus the cycle gave no result for another reason (the
+  gateway's why_no_result), or
+- checks on the run's own outputs fail: a non-finite position or command (bus-free), or a cylinder's
+  MAXE over MAXE_LIMIT_MM.
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def sample_scenario(base: dict, sample, campaign_name: str) -> dict:
 def make_job(campaign, k: int, scenarios: dict, gains: dict, *, over_bus: bool = False) -> dict:
     s = campaign.sample(k)
     return {"sample": s.index, "draw": s.draw, "scenario": s.scenario, "controller": s.controller,
-            "values": s.values, "scenario_content": sample_scenario(scenarios[s.scenario], s, campaign.name),
+            "seed": s.seed, "values": s.values, "scenario_content": sample_scenario(scenarios[s.scenario], s, campaign.name),
             "gains": gains[s.controller], "feedforward": campaign.feedforward, "profile": campaign.profile,
             "over_bus": bool(over_bus)}
 
@@ -108,11 +108,16 @@ def _judge(metrics: dict) -> str | None:
     return None
 
 
+def fault_reason(code: str, reason: str, t: float) -> str:
+    """A latched fault as a row's reason; its time, so that `exhil run --sample` can be checked against it."""
+    return f"fault latched at t = {t:.3f} s: {code}: {reason}"
+
+
 def run_sample(job: dict) -> dict:
     """The row of one sample: its identity, values, status, reason and metrics (mm), and how long it took."""
     t0 = time.perf_counter()
     row = {"sample": job["sample"], "draw": job["draw"], "scenario": job["scenario"],
-           "controller": job["controller"], "mode": "bus" if job["over_bus"] else "sim",
+           "controller": job["controller"], "seed": job.get("seed"), "mode": "bus" if job["over_bus"] else "sim",
            "status": "ok", "reason": ""}
     metrics = None
     folder = tempfile.TemporaryDirectory(prefix="exhil-sample-")    # the sample's scenario file, gone after
@@ -123,7 +128,8 @@ def run_sample(job: dict) -> dict:
             gateway, _, _, _ = run_embedded_lockstep(cfg, resolve_profile(cfg))
             sup, why = gateway.supervisor, gateway.why_no_result()
             if sup.fault_code:
-                row["status"], row["reason"] = "failed", f"fault latched: {sup.fault.name}: {sup.fault_reason}"
+                row["status"], row["reason"] = "failed", fault_reason(sup.fault.name, sup.fault_reason,
+                                                                      sup.fault_time)
             elif why is not None:
                 row["status"], row["reason"] = "failed", f"no result: {why}"
             if gateway.record.samples:
@@ -133,7 +139,8 @@ def run_sample(job: dict) -> dict:
             r = simulate(cfg)             # the gateway's own supervisor judges it, as over the bus
             metrics = r.metrics
             if r.fault is not None:
-                row["status"], row["reason"] = "failed", f"fault latched: {r.fault['fault']}: {r.fault['reason']}"
+                row["status"], row["reason"] = "failed", fault_reason(r.fault["fault"], r.fault["reason"],
+                                                                      r.fault["t"])
             elif not (np.all(np.isfinite(r.position)) and np.all(np.isfinite(r.command))):
                 row["status"], row["reason"] = "failed", "non-finite position or command"
         if metrics is not None and row["status"] == "ok":

@@ -51,6 +51,15 @@ comes from numpy.random.SeedSequence(seed, spawn_key=(d, crc32(path))) alone: fr
 and the sample's index, independent of the other parameters (adding one changes no other's values) and
 of where or in which order samples run.
 
+Random streams. Every sample's random streams are its own: its sensors' noise, latency jitter and frame
+loss (plant_server/sensor_model.py, the plant's only random stream) are seeded with
+Campaign.sample_seed(k), from numpy.random.SeedSequence(seed, spawn_key=(STREAMS, k)), set as the
+sample's machine.sensors.seed (over the machine file's and the scenario's). So two machines that draw
+the same frame-loss rate do not lose the same frames, and neither do two controllers on one machine:
+a failure rate counts independent events. A campaign that draws the seed itself (a parameter
+machine.sensors.seed or plant.noise_seed) keeps its draws instead. A plain `exhil run` keeps the
+machine file's and the scenario's seed.
+
 Pure but for reading the campaign file and the scenarios, gain sets and machine it names.
 """
 
@@ -75,6 +84,10 @@ PLANT_KEYS = ("valve_flow_scale", "cylinders", "sensor_noise", "noise_seed", "ma
 CAMPAIGN_KEYS = {"name", "description", "seed", "draws", "scenarios", "controllers", "feedforward", "horizon",
                  "profile", "gains", "parameter", "notes"}
 FEEDFORWARDS = ("velocity", "none")
+# the parameter that seeds a sample's random streams (the sensors'), and the paths that draw it instead
+STREAM_SEED = "machine.sensors.seed"
+SEED_PATHS = (STREAM_SEED, "plant.noise_seed")
+STREAMS = zlib.crc32(b"sample random streams")     # the spawn key that sets them apart from the draws
 
 
 # ---------------------------------------------------------------------------- distributions
@@ -190,6 +203,7 @@ class Sample:
     controller: str
     values: dict               # path -> value, in the campaign's order
     plant: dict                # the [plant] table these values give (merged over the scenario's by the runner)
+    seed: int | None = None    # the seed of its random streams (None: the campaign draws it as a parameter)
 
 
 # ---------------------------------------------------------------------------- the campaign
@@ -224,7 +238,9 @@ class Campaign:
     def definition(self) -> dict:
         """What decides every sample's numbers (not the number of draws, nor the words). The gain sets:
         the campaign's own, and those its profile's machine was tuned with (a table written with other
-        gains does not resume)."""
+        gains does not resume); the versions of the code and the data a row's figures come from
+        (exhil/campaign/version.py)."""
+        from exhil.campaign.version import code_version, data_version
         from gateway.controllers.base import default_gain_set
 
         gains = dict(self.gains)
@@ -232,14 +248,16 @@ class Campaign:
             picked = self.gain_set(c)
             if c not in gains and picked != default_gain_set(c, self.feedforward):
                 gains[c] = picked
-        return {"seed": self.seed, "scenarios": list(self.scenarios), "controllers": list(self.controllers),
+        return {"seed": self.seed, "sample_seeds": not self.draws_own_seed(),
+                "scenarios": list(self.scenarios), "controllers": list(self.controllers),
                 "feedforward": self.feedforward, "horizon": self.horizon, "profile": self.profile,
                 "gains": dict(sorted(gains.items())),
                 "parameters": [{"path": p.path, "dist": p.dist.kind, **p.dist.args, "relative": p.relative}
-                               for p in self.parameters]}
+                               for p in self.parameters],
+                "code": code_version(), "data": data_version(self)}
 
-    def fingerprint(self) -> str:
-        text = json.dumps(self.definition(), sort_keys=True, default=str)
+    def fingerprint(self, definition: dict | None = None) -> str:
+        text = json.dumps(definition or self.definition(), sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def locate(self, k: int) -> tuple[int, str, str]:
@@ -258,20 +276,33 @@ class Campaign:
             out[p.path] = p.value(np.random.default_rng(ss))
         return out
 
+    def draws_own_seed(self) -> bool:
+        """True when a parameter of the campaign draws the sensors' seed (then no sample seed is set)."""
+        return any(p.path in SEED_PATHS for p in self.parameters)
+
+    def sample_seed(self, k: int) -> int:
+        """Sample k's seed of its random streams: from the campaign's seed and k alone."""
+        ss = np.random.SeedSequence(self.seed, spawn_key=(STREAMS, int(k)))
+        return int(ss.generate_state(1)[0])
+
     def sample(self, k: int) -> Sample:
         d, scenario, controller = self.locate(k)
         values = self.draw_values(d)
-        return Sample(int(k), d, scenario, controller, values, plant_table(values))
+        seed = None if self.draws_own_seed() else self.sample_seed(k)
+        return Sample(int(k), d, scenario, controller, values, plant_table(values, seed), seed)
 
 
-def plant_table(values: dict) -> dict:
-    """{path: value} -> the [plant] table it sets: plant.x.y -> [plant] x.y, machine.p -> [plant.machine] p."""
+def plant_table(values: dict, seed: int | None = None) -> dict:
+    """{path: value} -> the [plant] table it sets: plant.x.y -> [plant] x.y, machine.p -> [plant.machine] p;
+    a sample's seed -> [plant.machine.sensors] seed (applied last: over the scenario's own)."""
     from exhil.machine_paths import nest
 
     flat = {}
     for path, v in values.items():
         root, _, rest = path.partition(".")
         flat[rest if root == "plant" else f"machine.{rest}"] = v
+    if seed is not None:
+        flat[STREAM_SEED] = int(seed)
     return nest(flat)
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from exhil_lib.errors import BadValue
 
-IDENTITY = ("sample", "draw", "scenario", "controller", "mode", "status", "reason")
+IDENTITY = ("sample", "draw", "scenario", "controller", "seed", "mode", "status", "reason")
 TRAILER = ("wall_s", "worker")
 _INTS = ("sample", "draw")
 _STRINGS = ("scenario", "controller", "mode", "status", "reason", "worker")
@@ -88,13 +88,14 @@ class ResultTable:
     def open(self) -> dict[int, dict]:
         """Start or resume: {sample index: row} of the samples already done."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        fp = self.campaign.fingerprint()
+        definition = self.campaign.definition()
+        fp = self.campaign.fingerprint(definition)
+        runs = []
         if self.meta_path.exists():
             meta = json.loads(self.meta_path.read_text())
             if meta.get("fingerprint") != fp:
-                raise BadValue(f"{self.folder} holds the results of another campaign definition "
-                               f"({meta.get('name')}, fingerprint {meta.get('fingerprint')}; this one is {fp}): "
-                               f"give another --out, or delete it")
+                raise BadValue(mismatch(self.folder, meta, fp, definition))
+            runs = meta.get("runs", [])
         done: dict[int, dict] = {}
         if self.path.exists() and self.path.stat().st_size:
             text = self.path.read_text()
@@ -105,10 +106,10 @@ class ResultTable:
                 self.path.write_text(text[: text.rfind("\n") + 1])
             for row in read_rows(self.path):
                 done.setdefault(row["sample"], row)
-        meta = {"name": self.campaign.name, "fingerprint": fp, "source": self.campaign.source,
-                "description": self.campaign.description, "definition": self.campaign.definition(),
-                "columns": self.columns}
-        self.meta_path.write_text(json.dumps(meta, indent=2, default=str) + "\n")
+        self._meta = {"name": self.campaign.name, "fingerprint": fp, "source": _shown(self.campaign.source),
+                      "description": self.campaign.description, "definition": definition,
+                      "columns": self.columns, "runs": runs}
+        self._write_meta()
         new = not self.path.exists() or self.path.stat().st_size == 0
         self._fh = open(self.path, "a", newline="")
         self._writer = csv.writer(self._fh)
@@ -116,6 +117,14 @@ class ResultTable:
             self._writer.writerow(self.columns)
             self._fh.flush()
         return done
+
+    def _write_meta(self) -> None:
+        self.meta_path.write_text(json.dumps(self._meta, indent=2, default=str) + "\n")
+
+    def record_run(self, run: dict) -> None:
+        """Append one invocation's account (samples run, workers lost) to campaign.json's `runs`."""
+        self._meta["runs"].append(run)
+        self._write_meta()
 
     def append(self, row: dict) -> None:
         self._writer.writerow([_text(row.get(c)) for c in self.columns])
@@ -125,6 +134,32 @@ class ResultTable:
         if self._fh is not None:
             self._fh.close()
             self._fh = None
+
+
+def _shown(source: str) -> str:
+    """A campaign file's path as written down: relative to the working directory when it is under it."""
+    try:
+        return str(Path(source).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return source
+
+
+def mismatch(folder, meta: dict, fp: str, definition: dict) -> str:
+    """Why a folder's table is not this campaign's, in one line."""
+    there = meta.get("definition") or {}
+    tail = "its rows would not reproduce with this code: give another --out, or delete the folder to recompute"
+    if {k: v for k, v in there.items() if k not in ("code", "data")} == \
+            {k: v for k, v in definition.items() if k not in ("code", "data")}:
+        if "code" not in there:
+            return f"{folder} was computed before campaigns recorded their code version: {tail}"
+        what = [f"other code (version {there['code']} there, {definition['code']} here: the simulation path, "
+                f"exhil/campaign/version.py)"] if there.get("code") != definition["code"] else []
+        if there.get("data") != definition["data"]:
+            what.append(f"other data (version {there.get('data')} there, {definition['data']} here: its "
+                        f"scenarios, gains, profile or machine)")
+        return f"{folder} was computed by {' and '.join(what)}: {tail}"
+    return (f"{folder} holds the results of another campaign definition ({meta.get('name')}, fingerprint "
+            f"{meta.get('fingerprint')}; this one is {fp}): give another --out, or delete it")
 
 
 def finite(v) -> bool:
