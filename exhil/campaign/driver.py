@@ -73,9 +73,9 @@ class Progress:
 def worker_loss_line(w: dict) -> str:
     """One worker that left, in words."""
     how = "was retired" if w["expected"] else "died"
-    held = (f" while running sample{'s' if len(w['running']) > 1 else ''} "
-            f"{', '.join(map(str, w['running']))}: run again on another worker" if w["running"]
-            else " (it was running no sample of this campaign)")
+    held = (f" holding sample{'s' if len(w['running']) > 1 else ''} {', '.join(map(str, w['running']))} "
+            f"(running or queued on it): run again on another worker" if w["running"]
+            else " (it held no sample of this campaign)")
     return f"worker {w['worker']} {how} at {time.strftime('%H:%M:%S', time.localtime(w['at']))}{held}"
 
 

@@ -211,7 +211,7 @@ def markdown(campaign, rows: list[dict], summary: dict, *, command: str = "", pn
                        + ("" if r.get("finished", True) else " (stopped)")
                        + f" | {r['failed']} | {r['lost']} | {r['wall_s']:.0f} s | {left} |")
         if any(r.get("workers_lost") for r in runs):
-            out += ["", "A worker that left while running samples had them run again on another by Dask: each "
+            out += ["", "A worker that left while holding samples had them run again on another by Dask: each "
                     "sample is in the table once, with the numbers any rerun gives."]
     sens = summary["sensitivity"]
     out += ["", "## Which tolerance goes with a large MAXE", "",
@@ -229,8 +229,8 @@ def markdown(campaign, rows: list[dict], summary: dict, *, command: str = "", pn
 
 def _worker_loss(w: dict) -> str:
     how = "was retired" if w.get("expected") else "died"
-    held = (f" while running sample{'s' if len(w['running']) > 1 else ''} {', '.join(map(str, w['running']))}"
-            if w.get("running") else "")
+    held = (f" holding sample{'s' if len(w['running']) > 1 else ''} {', '.join(map(str, w['running']))} "
+            f"(running or queued on it)" if w.get("running") else "")
     return f"worker {w['worker']} {how} at {w['at']}{held}"
 
 
