@@ -458,6 +458,10 @@ def test_every_sample_has_random_streams_of_its_own_and_its_lost_frames_rerun_al
     # every machine loses frames (one in 1000), each sample its own: the faults are not one event counted 4 times
     assert all(": E2E_SEQUENCE: " in r["reason"] for r in rows.values())
     assert len({r["reason"] for r in rows.values()}) == c.size, [r["reason"] for r in rows.values()]
+    # their figures are a part of the cycle: in the table, not in the report's statistics
+    from exhil.campaign.report import write_report
+    groups = write_report(c, tmp_path / "out")["summary"]["groups"]
+    assert all(g["faults"] == g["n"] == 2 and g["whole"] == 0 and math.isnan(g["rmse"]["median"]) for g in groups)
     seeds = [c.sample(k).seed for k in range(c.size)]
     assert [rows[k]["seed"] for k in range(c.size)] == seeds and len(set(seeds)) == c.size
     assert seeds == [load_campaign(path).sample(k).seed for k in range(c.size)]     # seed and index alone
@@ -538,3 +542,41 @@ def test_a_campaign_says_how_long_it_will_take_asks_before_a_long_one_and_states
     assert main(["run", "--sample", f"{path}:5", "--horizon", "0.7"]) == 0
     text = capsys.readouterr().out
     assert "sample 5 of small (S1, first 0.7 s) with fo-astsmc" in text and "/TMP/" not in text
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, folder", [("realistic-tolerances", "campaign-realistic"),
+                                          ("tolerances", "campaign-tolerances")])
+def test_the_committed_campaign_rows_reproduce(name, folder, tmp_path):
+    # docs/campaign-*/ are regenerated with the command docs/results-*.md give; their rows (a lost-frame
+    # one included) rerun alone to the same figures, bus-free and with `exhil run --sample` over the bus
+    from pathlib import Path
+    docs = Path(__file__).resolve().parents[1] / "docs" / folder
+    rows = read_rows(docs / "samples.csv")
+    c = dataclasses.replace(load_campaign(name), draws=max(r["draw"] for r in rows) + 1)
+    meta = json.loads((docs / "campaign.json").read_text())
+    assert {k: v for k, v in meta["definition"].items() if k not in ("code", "data")} == \
+        {k: v for k, v in c.definition().items() if k not in ("code", "data")}
+    assert len(rows) == c.size and sorted(r["sample"] for r in rows) == list(range(c.size))
+    by = {r["sample"]: r for r in rows}
+    faulted = [r for r in rows if r["reason"].startswith("fault latched")]
+    over = [r for r in rows if r["status"] == "failed" and not r["reason"].startswith("fault latched")]
+    picked = {0, max(rows, key=lambda r: r["maxe_mm"])["sample"]}
+    picked |= {faulted[0]["sample"]} if faulted else set()
+    picked |= {over[0]["sample"]} if over else set()
+    scen, gains = base_scenarios(c), gain_dicts(c)
+    for k in sorted(picked):
+        again = run_sample(make_job(c, k, scen, gains))
+        assert (again["status"], again["reason"], again["seed"]) == (by[k]["status"], by[k]["reason"], by[k]["seed"])
+        assert metrics_of(again) == metrics_of(by[k]), k
+    # over the bus, as the docs tell a reader to rerun it: a lost-frame row if there is one, else the worst
+    from exhil.cli import main
+    k = faulted[0]["sample"] if faulted else max(picked)
+    js = tmp_path / "run.json"
+    main(["run", "--sample", f"{name}:{k}", "--json", str(js)])
+    r = json.loads(js.read_text())
+    got = r["until_fault"] if faulted else r
+    assert got["average"] == {"rmse_mm": by[k]["rmse_mm"], "maxe_mm": by[k]["maxe_mm"]}
+    if faulted:
+        f = r["fault"]
+        assert by[k]["reason"] == f"fault latched at t = {f['t']:.3f} s: {f['code']}: {f['reason']}"

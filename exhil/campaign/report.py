@@ -5,9 +5,10 @@ cylinders, in mm), the failure rate, and the worst sample. Then the worst sample
 and the command that reruns each, the reasons of the failures, and how strongly each parameter goes with
 each controller's MAXE (Spearman's rank correlation).
 
-Statistics are over the samples that gave metrics: "ok" and "failed" ones (a MAXE over the limit, a fault
-latched over the bus: their numbers are part of the spread). "error" samples (the run raised) have none;
-they count in the failure rate only.
+Statistics are over the samples that ran the whole cycle: "ok" ones and those that failed on their
+figures (a MAXE over the limit: their numbers are part of the spread). A sample whose supervisor latched a
+fault stopped there: its figures are a part of the cycle (what `exhil run --sample` reruns), not comparable
+with a whole one, so it counts in the failure rate only, as an "error" sample (the run raised) does.
 """
 
 from __future__ import annotations
@@ -22,6 +23,14 @@ from exhil.campaign.table import finite, read_rows
 from exhil_lib.machine import JOINTS
 
 WORST = 8            # samples listed with their parameters
+
+
+PARTIAL = ("fault latched", "no result")      # reasons of a row whose figures are a part of the cycle
+
+
+def whole_cycle(row) -> bool:
+    """The row's figures are a whole cycle's (not a run that stopped at a fault, nor one that raised)."""
+    return finite(row["maxe_mm"]) and not str(row["reason"]).startswith(PARTIAL)
 
 
 def worst_cylinder_maxe(row) -> float:
@@ -44,7 +53,8 @@ def summarize(campaign, rows: list[dict]) -> dict:
     for c in campaign.controllers:
         for s in campaign.scenarios:
             g = [r for r in rows if r["controller"] == c and r["scenario"] == s]
-            with_metrics = [r for r in g if finite(r["maxe_mm"])]
+            whole = [r for r in g if whole_cycle(r)]
+            with_metrics = whole
             worst = max(with_metrics, key=lambda r: r["maxe_mm"], default=None)
             failed = sum(r["status"] == "failed" for r in g)
             errors = sum(r["status"] == "error" for r in g)
@@ -52,10 +62,11 @@ def summarize(campaign, rows: list[dict]) -> dict:
             groups.append({"controller": c, "scenario": s, "n": len(g), "failed": failed, "errors": errors,
                            "faults": faults, "over_limit": failed - faults,
                            "failure_rate": (failed + errors) / len(g) if g else math.nan,
-                           "rmse": _stats(r["rmse_mm"] for r in g), "maxe": _stats(r["maxe_mm"] for r in g),
-                           "cylinder_maxe": _stats(worst_cylinder_maxe(r) for r in g),
+                           "whole": len(whole),
+                           "rmse": _stats(r["rmse_mm"] for r in whole), "maxe": _stats(r["maxe_mm"] for r in whole),
+                           "cylinder_maxe": _stats(worst_cylinder_maxe(r) for r in whole),
                            "worst_sample": worst["sample"] if worst else None})
-    ranked = sorted((r for r in rows if finite(r["maxe_mm"])), key=lambda r: -r["maxe_mm"])
+    ranked = sorted((r for r in rows if whole_cycle(r)), key=lambda r: -r["maxe_mm"])
     failures = [r for r in rows if r["status"] != "ok"]
     return {"groups": groups, "worst": ranked[:WORST], "failures": sorted(failures, key=lambda r: r["sample"]),
             "sensitivity": sensitivity(campaign, rows)}
@@ -89,7 +100,7 @@ def sensitivity(campaign, rows: list[dict]) -> dict:
             xs, ys = [], []
             for s in campaign.scenarios:
                 g = [r for r in rows if r["controller"] == c and r["scenario"] == s
-                     and finite(r["maxe_mm"]) and finite(r.get(p.path))]
+                     and whole_cycle(r) and finite(r.get(p.path))]
                 if len(g) >= 3:
                     xs.extend(_ranks(np.array([r[p.path] for r in g], dtype=float)) / len(g))
                     ys.extend(_ranks(np.array([r["maxe_mm"] for r in g], dtype=float)) / len(g))
@@ -130,7 +141,8 @@ def text_table(summary: dict) -> str:
 
     note = (f"fail %: {FAILURE_RULE}; fault/>lim/err: how many failed by a latched fault, by a cylinder over "
             f"{MAXE_LIMIT_MM:g} mm, by raising. RMSE and MAXE: the average of the three cylinders (the paper's "
-            f"figures); the limit is checked on the largest single cylinder (last column).")
+            f"figures), over the samples that ran the whole cycle; the limit is checked on the largest single cylinder (last "
+            f"column).")
     return "\n".join(lines + [""] + textwrap.wrap(note, 110))
 
 
@@ -166,27 +178,30 @@ def markdown(campaign, rows: list[dict], summary: dict, *, command: str = "", pn
                       if campaign.horizon is not None else ""))
     out += ["", "## RMSE and MAXE per controller and scenario", "",
             "RMSE and MAXE: averages over boom, arm and bucket (the paper's figures), in mm, over the samples "
-            "with metrics. The last MAXE columns are the largest single cylinder's, which the "
-            f"{MAXE_LIMIT_MM:g} mm failure limit is checked against.", "",
-            "| controller | scenario | samples | failed | of which fault / over the limit / raised | RMSE median "
-            "| p95 | worst | MAXE median | p95 | worst | largest cylinder MAXE median | p95 | worst sample |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "that ran the whole cycle (a sample stopped by a latched fault counts in the failure rate only: its "
+            "figures, in the table, are those of the cycle up to the fault). The last MAXE columns are the "
+            f"largest single cylinder's, which the {MAXE_LIMIT_MM:g} mm failure limit is checked against.", "",
+            "| controller | scenario | samples | failed | of which fault / over the limit / raised | whole cycles "
+            "| RMSE median | p95 | worst | MAXE median | p95 | worst | largest cylinder MAXE median | p95 | worst "
+            "| worst sample |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for g in summary["groups"]:
         fail = f"{g['failed'] + g['errors']} ({_f(100 * g['failure_rate'], 1)} %)"
         out.append(f"| {g['controller']} | {g['scenario']} | {g['n']} | {fail} | "
-                   f"{g['faults']} / {g['over_limit']} / {g['errors']} | {_f(g['rmse']['median'])} | "
+                   f"{g['faults']} / {g['over_limit']} / {g['errors']} | {g['whole']} | {_f(g['rmse']['median'])} | "
                    f"{_f(g['rmse']['p95'])} | {_f(g['rmse']['worst'])} | {_f(g['maxe']['median'])} | "
                    f"{_f(g['maxe']['p95'])} | {_f(g['maxe']['worst'])} | {_f(g['cylinder_maxe']['median'])} | "
-                   f"{_f(g['cylinder_maxe']['p95'])} | {g['worst_sample']} |")
+                   f"{_f(g['cylinder_maxe']['p95'])} | {_f(g['cylinder_maxe']['worst'])} | {g['worst_sample']} |")
     if png:
         out += ["", f"![RMSE and MAXE per controller and scenario]({png})"]
     worst = summary["worst"]
+    horizon = f" --horizon {campaign.horizon:g}" if campaign.horizon is not None else ""
     if worst:
         out += ["", f"## The {len(worst)} worst samples (by MAXE)", "",
                 "| sample | controller | scenario | status | RMSE | MAXE | rerun |", "|---|---|---|---|---|---|---|"]
         for r in worst:
             out.append(f"| {r['sample']} | {r['controller']} | {r['scenario']} | {r['status']} | {_f(r['rmse_mm'])} | "
-                       f"{_f(r['maxe_mm'])} | `exhil run --sample {name}:{r['sample']}` |")
+                       f"{_f(r['maxe_mm'])} | `exhil run --sample {name}:{r['sample']}{horizon}` |")
         out += ["", "Their parameters (relative ones with the factor on the machine file's value):", "",
                 "| parameter | " + " | ".join(str(r["sample"]) for r in worst) + " |",
                 "|---|" + "---|" * len(worst)]
@@ -247,7 +262,7 @@ def plot(campaign, rows: list[dict], path: str | Path) -> None:
         for i, (label, metric) in enumerate(panels):
             ax = axes[i][j]
             groups = [[r for r in rows if r["controller"] == c and r["scenario"] == s] for c in campaign.controllers]
-            data = [[metric(r) for r in g if finite(metric(r))] for g in groups]
+            data = [[metric(r) for r in g if whole_cycle(r) and finite(metric(r))] for g in groups]
             shown = [d if d else [math.nan] for d in data]
             ax.boxplot(shown, whis=(5, 95), showfliers=True, flierprops={"markersize": 3})
             ticks = [f"{c}\n{100 * sum(r['status'] != 'ok' for r in g) / len(g):.0f} % failed" if g else c
