@@ -8,13 +8,12 @@ worker without this package) is not written: the summary counts it as lost and t
 again. A sample whose own run fails is a row with its reason (exhil/campaign/runner.py).
 
 Before the samples, each worker runs the first one up to its scenario's first waypoint (loading the
-compiled code),
-and once each has run a sample the time the whole will take is estimated from their times
-(`on_estimate`; `exhil campaign` says it, and asks before a long one).
+compiled code), and once each has run a sample the time the whole will take is estimated from their
+times (`on_estimate`; `exhil campaign` says it, and asks before a long one).
 
 A worker that leaves the cluster mid-campaign (killed, out of memory, its machine gone) is said as soon
 as it is seen (the progress line after it) and in the summary (`workers_lost`: which worker, when, the
-samples it was running, which Dask ran again elsewhere); each invocation's account, those included, is
+samples it held, which Dask ran again elsewhere); each invocation's account, those included, is
 kept in campaign.json's `runs`, which the report lists.
 """
 
@@ -146,8 +145,8 @@ def run_campaign(campaign: Campaign, out: str | Path, *, engine=None, workers: i
     progress(Progress) is called after the first sample and then at most every `every_s` s, and at the
     end; on_row(row, engine) after each row is written. on_estimate(Estimate), once each worker has
     run one sample: the time the whole will take here; if it returns False the campaign stops there
-    (the samples done are in the table; the next call resumes). warm_up: each worker runs the first sample up
-    to its first waypoint first, its node logs quieted.
+    (the samples done are in the table; the next call resumes). warm_up: each worker first runs the
+    first sample up to its first waypoint, its node logs quieted.
     Returns {"total", "already", "ran", "failed", "lost", "engine_errors", "wall_s", "table", "workers_lost"}."""
     from exhil.engine import Engine
 
