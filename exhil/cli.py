@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -39,9 +40,20 @@ from exhil.node_commands import add_node_commands, live_view, print_result
 def cmd_run(args) -> int:
     from exhil.run import check_config, run, write_json
     cfg = _run_config(args)
+    title = None
     if args.sample:                          # a campaign's sample: its scenario, machine and controller
         from exhil.campaign.cli import sample_run_config
-        cfg = sample_run_config(args.sample, cfg)
+        cfg, title = sample_run_config(args.sample, cfg, horizon=args.horizon)
+    elif args.horizon is not None:           # the scenario's first HORIZON s, cut as a campaign cuts it
+        from exhil.engine import scenario_file, shipped_scenario
+        from exhil.tune import truncated_scenario
+        from exhil_lib.scenario import load_scenario
+        try:
+            short = truncated_scenario(load_scenario(cfg.scenario), args.horizon, cfg.scenario)
+        except ValueError as exc:
+            raise BadValue(f"--horizon {args.horizon:g}: {exc}") from None
+        title = f"{Path(str(cfg.scenario)).stem.upper()}, first {args.horizon:g} s"
+        cfg = dataclasses.replace(cfg, scenario=scenario_file(shipped_scenario(short)))
     profile = check_config(cfg)
     from exhil.telemetry.cli import telemetry_from_args
     telemetry = telemetry_from_args(args)         # its Zenoh settings checked before anything starts
@@ -50,7 +62,8 @@ def cmd_run(args) -> int:
         print(f"exhil run: the plant's FMU {profile.plant.name} runs in this one process with the gateway and "
               f"the ECU: a crash in its library ends the whole run (it cannot protect them); with --bus "
               f"udp_multicast:239.74.163.2 the plant runs in a process of its own", file=sys.stderr, flush=True)
-    print(f"exhil run: scenario {cfg.scenario}, controller {cfg.controller}, {cfg.mode}, profile {profile.name}, "
+    print(f"exhil run: {title or 'scenario ' + str(cfg.scenario)}, controller {cfg.controller}, {cfg.mode}, "
+          f"profile {profile.name}, "
           f"bus {profile.bus}" + ("" if cfg.bus else " (the profile's)"), flush=True)
     from exhil.run import warm_up
     warm_up(cfg, profile, lambda line: print(line, flush=True))
@@ -65,6 +78,8 @@ def cmd_run(args) -> int:
     except PeerFailed as exc:
         print(f"exhil run: {exc}", file=sys.stderr)
         return 1
+    if title:
+        result["title"] = title
     if args.json:                        # a run with no result says why in its JSON too
         write_json(result, args.json)
     if not result["completed"]:
@@ -73,6 +88,10 @@ def cmd_run(args) -> int:
                  else result.get("node_exited"))
         print(f"exhil run: no result: {cause}; the gateway: {result['why']} (valves neutral)" if cause
               else f"exhil run: no result: {result['why']}", file=sys.stderr)
+        if result.get("until_fault"):    # what a campaign's row of a faulted sample holds
+            a = result["until_fault"]["average"]
+            print(f"exhil run: the cycle up to the fault at t = {result['fault']['t']:.3f} s: average RMSE "
+                  f"{a['rmse_mm']:.3f} mm, MAXE {a['maxe_mm']:.3f} mm (not a whole cycle)", file=sys.stderr)
         timing = ("SENSOR_TIMEOUT", "OVERRUN_STREAK", "ECU_HEARTBEAT_LOST", "E2E_SEQUENCE")
         if cfg.mode == "realtime" and result["fault"]["code"] in timing and not cause:
             # the supervisor did its job; on a shared or loaded machine the simulated nodes stall too
@@ -314,6 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", type=output_file, help="write the results as JSON to this file")
     r.add_argument("--sample", metavar="CAMPAIGN:K", help="run sample K of a campaign (exhil campaign): its "
                                                          "scenario, machine tolerances and controller")
+    r.add_argument("--horizon", type=positive(float),
+                   help="only the scenario's waypoints up to HORIZON s, as `exhil campaign --horizon` and "
+                        "`exhil tune --horizon` cut it (with --sample: a campaign run with --horizon)")
     _add_log_args(r)
     r.add_argument("--strict", action="store_true",
                    help="exit status 1 when the result is not valid: a real-time loop that missed more than 1 %% "
