@@ -232,6 +232,15 @@ class Sensors:
 
 
 @dataclass(frozen=True)
+class Integration:
+    """How the plant model integrates one control period (docs/plant.md, "Integration"): substeps of
+    at most max_substep seconds, by the scheme named (plant_server.hydraulics.SCHEMES)."""
+
+    max_substep: float = 50e-6           # s: 20 substeps per 1 ms period
+    scheme: str = "euler"                # "euler" (linearly implicit Euler), "trapezoidal"
+
+
+@dataclass(frozen=True)
 class Machine:
     name: str
     links: dict[str, Link]
@@ -254,6 +263,7 @@ class Machine:
     payload: Payload = Payload()
     soil: Soil = Soil()
     sensors: Sensors = Sensors()
+    integration: Integration = Integration()
 
     def cylinder(self, joint: str) -> Cylinder:
         return self.cylinders[joint]
@@ -291,8 +301,8 @@ def flatten_overrides(overrides: dict | None, prefix: str = "") -> dict[str, obj
 def _coerce(current, value, path: str):
     """value as the type of the field it replaces (TOML gives ints for floats, lists for tuples)."""
     try:
-        if isinstance(current, bool):
-            if not isinstance(value, bool):
+        if isinstance(current, (bool, str)):
+            if type(value) is not type(current):
                 raise TypeError
             return value
         if isinstance(current, int) and not isinstance(current, bool):
@@ -493,6 +503,7 @@ def _parse(d: dict, source: str) -> Machine:
         payload=_table(Payload, d.get("payload"), "payload"),
         soil=_table(Soil, d.get("soil"), "soil"),
         sensors=_table(Sensors, d.get("sensors"), "sensors"),
+        integration=_table(Integration, d.get("integration"), "integration"),
     )
 
 

@@ -171,7 +171,10 @@ P_HOSES = 103      # 1: some hose is modelled
 P_LUGRE = 104      # 1: some cylinder has LuGre friction
 P_DRIVE = 105      # 1: current lag or hysteresis between command and spool
 P_PAYLOAD = 106    # 1: the bucket link carries a payload or soil (its inertia changes)
-N_P = 107
+P_SCHEME = 107     # integration scheme (docs/plant.md "Integration"): 0 euler, 1 trapezoidal
+N_P = 108
+
+SCHEMES = ("euler", "trapezoidal")
 
 # outputs out[...]
 O_Y = 0            # 0..2 cylinder positions, m
@@ -619,6 +622,14 @@ def _solve_sym3(a11, a12, a13, a22, a23, a33, b1, b2, b3):
 
 # ------------------------------------------------------------------------------ the integrator
 @njit(cache=True, nogil=True)
+def _damping_weight(x):
+    """theta of the implicit damping in the trapezoidal scheme, x = h D / M: 1/2 (the trapezoid,
+    second order) while x <= 2, then 1 - 1/x, which takes a stiff damper's velocity to rest in one
+    substep instead of flipping its sign (1/2 would give the factor (1 - x/2) / (1 + x/2) -> -1)."""
+    return 0.5 if x <= 2.0 else 1.0 - 1.0 / x
+
+
+@njit(cache=True, nogil=True)
 def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
     """Advance the state z in place by nsub substeps of h seconds (one control period).
 
@@ -635,6 +646,9 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
       3. pressures: linearly implicit Euler on each pressure's own flow terms (the stiff part:
          orifice conductance over a small chamber volume), chamber motion from the updated velocity,
          coupling between nodes (supply <-> chambers, cap <-> rod) taken from the start of the substep.
+    The trapezoidal scheme (par[P_SCHEME] = 1) meters the flows at the spool's mean over the substep
+    instead of its end, and weighs the implicit damping (friction, end stops, digging) by theta = 1/2
+    where it is not stiff (h D / M <= 2), rising towards 1 - 1/x where it is (no ringing).
     """
     g = geometry_from_array(ga)
     beta = par[P_BETA]
@@ -665,6 +679,7 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
     pump_ext = engine_on or par[P_CPLEAK] > 0.0
     hw = par[P_HYST]
     acur = par[P_ACUR]
+    trapezoidal = par[P_SCHEME] > 0.0
     dig = 0.0
 
     ue0 = dead_zone(u[0], dz)
@@ -686,6 +701,9 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
 
     for k in range(nsub):
         # 1. spools
+        x_start0 = z[Z_X]
+        x_start1 = z[Z_X + 1]
+        x_start2 = z[Z_X + 2]
         for i in range(3):
             if k < n_prev:
                 ue = up0 if i == 0 else (up1 if i == 1 else up2)
@@ -772,6 +790,8 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
                 tau2 += tn2 - cs * (q12 * w1 + q22 * w2 + q23 * w3)
                 tau3 += tn3 - cs * (q13 * w1 + q23 * w2 + q33 * w3)
                 hc = h * cs
+                if trapezoidal:
+                    hc *= _damping_weight(hc * max(q11 / M11, q22 / M22, q33 / M33))
                 M11 += hc * q11
                 M12 += hc * q12
                 M13 += hc * q13
@@ -787,7 +807,15 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
             if a3 > par[P_DUMP] and ms > 0.0:
                 ms -= h * ms / par[P_TDUMP]
             z[Z_SOIL] = ms
-        dw1, dw2, dw3 = _solve_sym3(M11 + h * dmp1, M12, M13, M22 + h * dmp2, M23, M33 + h * dmp3,
+        if trapezoidal:
+            hd1 = h * _damping_weight(h * dmp1 / M11)
+            hd2 = h * _damping_weight(h * dmp2 / M22)
+            hd3 = h * _damping_weight(h * dmp3 / M33)
+        else:
+            hd1 = h
+            hd2 = h
+            hd3 = h
+        dw1, dw2, dw3 = _solve_sym3(M11 + hd1 * dmp1, M12, M13, M22 + hd2 * dmp2, M23, M33 + hd3 * dmp3,
                                     h * (tau1 - b1), h * (tau2 - b2), h * (tau3 - b3))
         w1 += dw1
         w2 += dw2
@@ -839,12 +867,15 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
                 vol2 = vminf * v0r
             p1 = z[Z_P1 + i]
             p2 = z[Z_P2 + i]
+            xv = z[Z_X + i]
+            if trapezoidal:       # the spool's mean over the substep (its ends: trapezoid)
+                xv = 0.5 * (xv + (x_start0 if i == 0 else (x_start1 if i == 1 else x_start2)))
             if valvex:
-                q_pa, q_at, q_pb, q_bt, g1, g2, gsi = valve_flows_ext(z[Z_X + i], ps, p1, p2, pt,
+                q_pa, q_at, q_pb, q_bt, g1, g2, gsi = valve_flows_ext(xv, ps, p1, p2, pt,
                                                                       kv * cyl[CY_KVS, i], plam, eps, par,
                                                                       cyl[CY_RL, i])
             else:
-                q_pa, q_at, q_pb, q_bt, g1, g2, gsi = valve_flows(z[Z_X + i], ps, p1, p2, pt, kv * cyl[CY_KVS, i],
+                q_pa, q_at, q_pb, q_bt, g1, g2, gsi = valve_flows(xv, ps, p1, p2, pt, kv * cyl[CY_KVS, i],
                                                                   plam, eps)
             cint = cyl[CY_CINT, i]
             cext = cyl[CY_CEXT, i]

@@ -17,12 +17,12 @@ import numpy as np
 
 from exhil_lib.errors import BadValue
 from exhil_lib.linkage import Linkage
-from exhil_lib.machine import JOINTS, Machine
+from exhil_lib.machine import JOINTS, Integration, Machine
 from plant_server import hydraulics as hy
 
-#: largest integration substep, s (docs/plant.md, "Integration": stable far beyond this, the size is
-#: set by accuracy; 20 substeps per 1 ms control period)
-MAX_SUBSTEP = 50e-6
+#: largest integration substep by default, s (docs/plant.md, "Integration": stable far beyond this, the
+#: size is set by accuracy; 20 substeps per 1 ms control period); a machine's [integration] sets its own
+MAX_SUBSTEP = Integration.max_substep
 #: the end-stop damper ramps in over this overtravel, m
 END_STOP_DAMPING_RAMP = 1.0e-4
 #: width of the relief valve's rounded opening corner, as a fraction of relief_override
@@ -225,6 +225,10 @@ def pack_parameters(machine: Machine) -> tuple[np.ndarray, np.ndarray]:
     par[hy.P_VMINF] = MIN_VOLUME_FRACTION
     par[hy.P_WN] = 2.0 * math.pi * v.natural_frequency
     par[hy.P_ZETA] = v.damping_ratio
+    scheme = machine.integration.scheme
+    if scheme not in hy.SCHEMES:
+        raise BadValue(f"integration.scheme must be one of {', '.join(hy.SCHEMES)}, got {scheme!r}")
+    par[hy.P_SCHEME] = hy.SCHEMES.index(scheme)
     _pack_nonidealities(machine, oil, cyl, par)
     return cyl, par
 
@@ -302,13 +306,17 @@ def _pack_nonidealities(machine: Machine, oil: OilState, cyl: np.ndarray, par: n
 
 
 class ExcavatorPlant:
-    """The nonlinear plant; one `step` per control period, substepped inside one compiled call."""
+    """The nonlinear plant; one `step` per control period, substepped inside one compiled call (the
+    machine's `integration`: substep size and scheme)."""
 
-    def __init__(self, machine: Machine, max_substep: float = MAX_SUBSTEP):
+    def __init__(self, machine: Machine, max_substep: float | None = None):
         self.machine = machine
         self.linkage = Linkage(machine.linkage_geometry)
         self.strokes = np.array(machine.strokes, dtype=float)
-        self.max_substep = float(max_substep)
+        # the machine's own substep (its [integration] table) unless the caller gives one
+        self.max_substep = float(machine.integration.max_substep if max_substep is None else max_substep)
+        if not self.max_substep > 0.0:
+            raise BadValue(f"integration.max_substep must be positive, got {self.max_substep!r}")
         self._g = np.array(machine.linkage_geometry, dtype=np.float64)
         self._cyl, self._par = pack_parameters(machine)
         self._z = np.zeros(hy.NZ)
@@ -477,6 +485,18 @@ class ExcavatorPlant:
     def state_vector(self) -> np.ndarray:
         """A copy of the integrator's state (layout in plant_server.hydraulics)."""
         return self._z.copy()
+
+    def load_state(self, z) -> PlantState:
+        """Continue from the integrator state z, a `state_vector()` of a plant of the same machine (time
+        and the valve drivers' command history stay this plant's): to restart one integration from
+        another's state (exhil/plant_accuracy.py)."""
+        z = np.asarray(z, dtype=np.float64)
+        if z.shape != self._z.shape:
+            raise ValueError(f"state vector must have {self._z.size} values, got shape {z.shape}")
+        self._z[:] = z
+        hy.outputs(self._z, self._cyl, self._par, self._g, self._out)
+        self.state = self._make_state()
+        return self.state
 
     def derivatives(self, z, spool_commands, external_forces=None) -> np.ndarray:
         """Continuous-time dz/dt of the same model (for checking the integrator)."""
