@@ -409,8 +409,13 @@ def test_the_bench_prints_and_writes_speedup_and_overhead(tmp_path, capsys):
     assert r["samples"] == 4 and r["speedup"] > 0 and r["speedup"] == r["speedup_each"][0]
     assert r["overhead_fraction"] == r["overhead_each"][0] and math.isfinite(r["overhead_fraction"])
     assert r["machine_ceiling"] > 0 and len(r["other_cores_2_workers"]) == 1
+    for profile in ("bench", "realistic"):         # a whole S1 sample against the plant kernel's share of it
+        c = r["per_sample"][profile]
+        assert c["scenario"] == "s1" and c["periods"] > 20000 and c["same_result"]
+        assert c["kernel_replay_equals_sample"]       # the replay did the sample's own kernel work
+        assert 0 < c["kernel_cpu_s"] < c["sample_cpu_s"]
     text = capsys.readouterr().out
-    assert "speedup" in text and "engine overhead" in text
+    assert "speedup" in text and "engine overhead" in text and "the plant kernel's" in text
 
 
 # ---------------------------------------------------------------------------- tune on the engine

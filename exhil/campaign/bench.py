@@ -16,6 +16,17 @@
   cluster at once: `machine_ceiling` = 2 T(bare) / T(both at once), what the machine's two cores give by
   themselves with no engine between the samples, the most any engine could reach.
 
+- per sample (`per_sample.<profile>`), in the 1-worker cluster's worker: the CPU time of one bus-free
+  S1 sample (FO-ASTSMC; the first such sample of `tolerances` on the bench, of `realistic-tolerances` on
+  the realistic machine), from its job to its row (`run_sample`), and the plant kernel's own CPU time for
+  the same periods: the sample's plant inputs (each period's valve commands and rod loads, recorded in one
+  more run of it) replayed through the compiled kernel alone (`plant_server.bench_plant.kernel_replay`),
+  which must end in the sample's own final plant state, bit for bit (`kernel_replay_equals_sample`): the
+  kernel did exactly the sample's work. The kernel alone runs with its data in cache, so this is the
+  least the kernel could cost inside the sample and `sample_over_kernel` the most the rest costs
+  against it. Both are the worker thread's CPU time (`time.thread_time`: the worker's other threads and
+  the machine's other processes do not count), alternated `--bench-repeats` times, medians.
+
 The machine is shared and noisy: medians of `--bench-repeats` repetitions; for every run, how many
 cores the rest of the machine used meanwhile (the machine's busy CPU time, steal included, less this
 process's and its workers', over the run's time), and the load average before and after.
@@ -33,6 +44,9 @@ from pathlib import Path
 SPEEDUP_TARGET = 1.7
 OVERHEAD_TARGET = 0.05
 QUIET = 0.15        # cores: a run during which the rest of the machine used less than this was left alone
+#: per_sample: profile -> the shipped campaign whose first S1 FO-ASTSMC sample is measured
+PER_SAMPLE_CAMPAIGNS = (("bench", "tolerances"), ("realistic", "realistic-tolerances"))
+SAMPLE_OVER_KERNEL_TARGET = 2.0     # issue 24: a sample's CPU time at most 2x the plant kernel's
 
 
 def _bare_loop(jobs: list) -> float:
@@ -63,13 +77,73 @@ def _cpu_now() -> tuple[float, float]:
     return busy, ours
 
 
+def _sample_and_kernel(job: dict, repeats: int) -> dict:
+    """On a worker: the sample's own CPU time and the plant kernel's for the same periods (the module's
+    docstring), alternated `repeats` times."""
+    import numpy as np
+
+    from exhil.campaign.runner import run_sample
+    from exhil.plant_accuracy import recorded_plants
+    from plant_server.bench_plant import kernel_replay
+    from plant_server.model import ExcavatorPlant
+
+    with recorded_plants() as plants:              # one more run of the sample: its plant's inputs
+        row = run_sample(job)
+    if not plants or plants[-1].recorded["dt"] is None:
+        raise RuntimeError("the sample stepped no plant built through exhil.sim.ExcavatorPlant")
+    recorded = plants[-1]
+    r = recorded.recorded
+    fresh = ExcavatorPlant(recorded.machine)
+    fresh.reset(r["start"], r["start_forces"])
+    commands, forces = np.array(r["commands"]), np.array(r["forces"])
+    sample, kernel = [], []
+    for _ in range(repeats):
+        t0 = time.thread_time()
+        again = run_sample(job)
+        sample.append(time.thread_time() - t0)
+        k = kernel_replay(fresh, r["dt"], commands, forces, clock=time.thread_time)
+        kernel.append(k["cpu_s"][0])
+    return {"sample": job["sample"], "scenario": job["scenario"], "controller": job["controller"],
+            "status": row["status"], "same_result": again["rmse_mm"] == row["rmse_mm"],
+            "periods": len(commands), "substeps": k["substeps"], "scheme": recorded.machine.integration.scheme,
+            "sample_cpu_s_each": sample, "kernel_cpu_s_each": kernel,
+            "kernel_replay_equals_sample": bool(np.array_equal(k["state"], recorded.state_vector()))}
+
+
+def per_sample(engine, repeats: int, progress=print) -> dict:
+    """per_sample.<profile> (the module's docstring), run in one worker of `engine`."""
+    from exhil.campaign.runner import base_scenarios, gain_dicts, make_job
+    from exhil.campaign.spec import load_campaign
+
+    out = {}
+    for profile, name in PER_SAMPLE_CAMPAIGNS:
+        c = load_campaign(name)
+        k = next(k for k in range(c.size) if c.locate(k)[1:] == ("s1", "fo-astsmc"))
+        job = make_job(c, k, base_scenarios(c), gain_dicts(c))
+        worker = next(iter(engine.client.scheduler_info()["workers"]))
+        r = engine.client.submit(_sample_and_kernel, job, repeats, workers=[worker], pure=False).result()
+        ratios = [a / b for a, b in zip(r["sample_cpu_s_each"], r["kernel_cpu_s_each"])]
+        r.update(campaign=name, sample_cpu_s=statistics.median(r["sample_cpu_s_each"]),
+                 kernel_cpu_s=statistics.median(r["kernel_cpu_s_each"]), sample_over_kernel=statistics.median(ratios),
+                 sample_over_kernel_each=ratios, clock="time.thread_time in the worker")
+        r["kernel_us_per_period"] = 1e6 * r["kernel_cpu_s"] / r["periods"]
+        out[profile] = r
+        progress(f"  per sample, {profile}: {name} sample {k} (S1, fo-astsmc, {r['periods']} periods): "
+                 f"{r['sample_cpu_s']:.3f} s CPU, the plant kernel alone {r['kernel_cpu_s']:.3f} s "
+                 f"({r['kernel_us_per_period']:.1f} us a period, {r['substeps']} substeps): "
+                 f"x{r['sample_over_kernel']:.2f}; the kernel's replay ends in the sample's state: "
+                 f"{r['kernel_replay_equals_sample']}")
+    return out
+
+
 def _warm(job) -> float:
     from exhil.campaign.runner import run_sample
 
     return run_sample(job)["wall_s"]
 
 
-def measure(campaign, *, samples: int = 16, repeats: int = 3, over_bus: bool = False, progress=print) -> dict:
+def measure(campaign, *, samples: int = 16, repeats: int = 3, over_bus: bool = False, sample_repeats: int = 3,
+            progress=print) -> dict:
     from exhil.campaign.driver import run_campaign
     from exhil.campaign.runner import base_scenarios, gain_dicts, make_job
     from exhil.campaign.spec import check_campaign
@@ -124,6 +198,7 @@ def measure(campaign, *, samples: int = 16, repeats: int = 3, over_bus: bool = F
         ceiling = 2.0 * t_bare / max(pair)
         progress(f"  bare loops in both workers at once {', '.join(f'{x:.2f}' for x in pair)} s: 2 cores give "
                  f"{ceiling:.2f} x one with no engine at all (the rest of the machine used {others_pair:.2f} cores)")
+        costs = per_sample(e1, sample_repeats, progress) if sample_repeats else {}
     t1, t2 = statistics.median(runs[1]), statistics.median(runs[2])
     ratios = [a / b for a, b in zip(runs[1], runs[2])]
     # the repetitions in which the rest of the machine left both runs alone (under QUIET cores)
@@ -145,7 +220,9 @@ def measure(campaign, *, samples: int = 16, repeats: int = 3, over_bus: bool = F
         "other_cores_1_worker": others[1], "other_cores_2_workers": others[2],
         "other_cores_median": statistics.median(others[1] + others[2]),
         "load_average_before": load_before, "load_average_after": os.getloadavg(),
-        "targets": {"speedup": SPEEDUP_TARGET, "overhead_fraction": OVERHEAD_TARGET},
+        "per_sample": costs,
+        "targets": {"speedup": SPEEDUP_TARGET, "overhead_fraction": OVERHEAD_TARGET,
+                    "sample_over_kernel": SAMPLE_OVER_KERNEL_TARGET},
     }
 
 
@@ -155,7 +232,7 @@ def main(campaign, args) -> int:
           f"({'over the bus' if args.over_bus else 'bus-free'}), {args.bench_repeats} repetitions, "
           f"embedded clusters of 1 and 2 workers; load average {os.getloadavg()[0]:.2f}", flush=True)
     r = measure(campaign, samples=n, repeats=args.bench_repeats, over_bus=args.over_bus,
-                progress=lambda line: print(line, flush=True))
+                sample_repeats=args.bench_repeats, progress=lambda line: print(line, flush=True))
     print(f"1 worker:  {r['samples_per_s_1_worker']:.3f} samples/s (a sample takes {r['sample_s']:.2f} s)")
     print(f"2 workers: {r['samples_per_s_2_workers']:.3f} samples/s")
     print(f"speedup {r['speedup']:.2f} (median of {', '.join(f'{x:.2f}' for x in r['speedup_each'])}; "
@@ -173,6 +250,10 @@ def main(campaign, args) -> int:
           f"(median over the runs): the speedup is only the engine's when that is near 0")
     print(f"the samples' own times under the engine / the same samples in a bare loop: "
           f"{r['samples_under_engine_vs_bare_loop']:.3f}")
+    for profile, c in r["per_sample"].items():
+        print(f"a bus-free S1 sample, {profile}: {c['sample_cpu_s']:.3f} s CPU against the plant kernel's "
+              f"{c['kernel_cpu_s']:.3f} s for the same periods: x{c['sample_over_kernel']:.2f} (median of "
+              f"{', '.join(f'{x:.2f}' for x in c['sample_over_kernel_each'])}; target <= {SAMPLE_OVER_KERNEL_TARGET:g})")
     print(f"load average before {r['load_average_before'][0]:.2f}, after {r['load_average_after'][0]:.2f} "
           f"({r['cpu_count']} cores)")
     if args.json:
