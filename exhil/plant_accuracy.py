@@ -4,8 +4,9 @@ fine reference over the same command history, and the choice of the leanest one 
     python -m exhil.plant_accuracy [--json docs/plant-accuracy.json] [--no-closed-loop]
 
 For the paper's machine (profile bench) and the realistic machine (profile realistic), on S1 and S2:
-- the closed loop (FO-ASTSMC, the bus-free simulation, the machine's own integration) gives the command
-  history: every period's valve commands and rod loads, as the plant received them;
+- the closed loop (FO-ASTSMC, the bus-free simulation, the plant at euler with 20 substeps: the
+  machines' integration before this study) gives the command history: every period's valve commands
+  and rod loads, as the plant received them;
 - that history is replayed open loop through the plant at each integration and compared with the
   reference (the trapezoidal scheme at 400 substeps per 1 ms period, itself checked against 800): the
   cylinder positions (um) and the chamber and supply pressures (bar), over the whole run (an open-loop
@@ -16,9 +17,10 @@ For the paper's machine (profile bench) and the realistic machine (profile reali
   CPU time of the compiled calls, medians of interleaved repetitions);
 - the choice, per machine: the cheapest integration whose worst position error over the 100 ms windows
   (S1 and S2) is within one step of the position signal's resolution (the DBC's 5 um);
-- with the closed loop (default): every controller's S1 and S2 tracking figures at the reference, at the
-  machine's present integration and at the chosen one, beside their spread under a change no one would
-  call a change (the arm's Coulomb friction x (1 +- 1e-5)).
+- with the closed loop (default): every controller's S1 and S2 tracking figures at the reference, at
+  euler with 20 substeps and at the chosen integration, beside their spread under a change no one would
+  call a change (the arm's Coulomb friction x (1 +- 1e-5), at the chosen integration).
+Every figure but the costs is deterministic and independent of the integration the machine files set.
 docs/plant.md ("Integration") has the figures and the choice.
 """
 
@@ -42,6 +44,7 @@ MACHINES = (("bench", None), ("realistic", "realistic"))     # (label, profile)
 SCENARIOS = ("s1", "s2")
 CONTROLLERS = ("fo-astsmc", "tsmc", "afsmc", "pid")
 HISTORY_CONTROLLER = "fo-astsmc"
+HISTORY_INTEGRATION = ("euler", 20)
 REFERENCE = ("trapezoidal", 400)
 REFERENCE_CHECK = (("trapezoidal", 800), ("euler", 400))
 INTEGRATIONS = ([("euler", n) for n in (200, 100, 40, 20, 10, 5, 2)]
@@ -107,17 +110,26 @@ def recorded_plants():
         sim.ExcavatorPlant = original
 
 
-def record(label: str, profile_name, scenario: str, controller: str = HISTORY_CONTROLLER, cfg=None) -> History:
-    """The command history of one bus-free closed-loop run."""
+def record(label: str, profile_name, scenario: str, controller: str = HISTORY_CONTROLLER, cfg=None,
+           integration=None) -> History:
+    """The command history of one bus-free closed-loop run (the plant at `integration`, (scheme, substeps);
+    None: the machine's own)."""
     from dbc.codec import BusContract
+    from exhil.plant_study import scenario_with
     from exhil.run import RunConfig, resolve_profile
     from exhil.sim import simulate
     from exhil_lib import roles
 
-    cfg = cfg or RunConfig(scenario=scenario, controller=controller, profile=profile_name)
-    profile = resolve_profile(cfg)
-    with recorded_plants() as plants:
-        result = simulate(cfg, profile=profile)
+    name = scenario
+    with tempfile.TemporaryDirectory() as tmp:
+        if integration is not None:
+            scheme, n = integration
+            scenario = str(scenario_with(name, {"integration.scheme": scheme, "integration.max_substep": 1e-3 / n},
+                                         Path(tmp), f"{scheme}-{n}"))
+        cfg = cfg or RunConfig(scenario=scenario, controller=controller, profile=profile_name)
+        profile = resolve_profile(cfg)
+        with recorded_plants() as plants:
+            result = simulate(cfg, profile=profile)
     if not plants or plants[-1].recorded["dt"] is None:
         raise RuntimeError("the simulation stepped no plant built through exhil.sim.ExcavatorPlant: "
                            "update exhil.plant_accuracy.recorded_plants")
@@ -125,7 +137,7 @@ def record(label: str, profile_name, scenario: str, controller: str = HISTORY_CO
     r = p.recorded
     contract = BusContract.from_profile(profile)
     integ = p.machine.integration
-    return History(label, scenario, p.machine, (integ.scheme, p.substeps), r["dt"], r["start"], r["start_forces"],
+    return History(label, name, p.machine, (integ.scheme, p.substeps), r["dt"], r["start"], r["start_forces"],
                    np.array(r["commands"]), np.array(r["forces"]), np.array(r["positions"]), p.state_vector(),
                    max(contract.resolution(role) for role in roles.POSITION), result.metrics)
 
@@ -172,10 +184,23 @@ def errors(y, p, y_ref, p_ref) -> dict:
             "supply_pressure_max_bar": float(es.max()) / 1e5}
 
 
+def reference(h: History, every: int = math.gcd(*WINDOWS)):
+    """The reference's replay of h: positions, pressures, and its states every `every` periods."""
+    return replay(h, *REFERENCE, keep_states_every=every)
+
+
+def window_errors(h: History, scheme: str, substeps: int, window: int, ref, every: int = math.gcd(*WINDOWS)) -> dict:
+    """The errors of one integration over windows of `window` periods, each restarted from the reference's
+    state (ref: `reference(h, every)`)."""
+    y_ref, p_ref, states = ref
+    y, p, _ = replay(h, scheme, substeps, restart_every=window, restart_states=states[::window // every])
+    return errors(y, p, y_ref, p_ref)
+
+
 def accuracy(h: History, progress=print) -> dict:
     """Every integration of INTEGRATIONS (and the reference's checks) against the reference, over h."""
-    step = math.gcd(*WINDOWS)
-    y_ref, p_ref, states = replay(h, *REFERENCE, keep_states_every=step)
+    ref = reference(h)
+    y_ref, p_ref, _ = ref
     out = {"periods": len(h.commands), "rows": []}
     # the replay at the run's own integration is the run itself, to the bit (the history is complete)
     y_own, _, _ = replay(h, *h.integration)
@@ -186,8 +211,7 @@ def accuracy(h: History, progress=print) -> dict:
         y, p, _ = replay(h, scheme, n)
         row = {"scheme": scheme, "substeps": n, "substep_us": h.dt / n * 1e6, "whole_run": errors(y, p, y_ref, p_ref)}
         for w in WINDOWS:
-            yw, pw, _ = replay(h, scheme, n, restart_every=w, restart_states=states[::w // step])
-            row[f"window_{w}ms"] = errors(yw, pw, y_ref, p_ref)
+            row[f"window_{w}ms"] = window_errors(h, scheme, n, w, ref)
         row["reference_check"] = (scheme, n) in REFERENCE_CHECK
         out["rows"].append(row)
         wd = row[f"window_{DECIDING_WINDOW}ms"]
@@ -241,8 +265,8 @@ def choose(label: str, acc: list[dict], costs: dict, bound_um: float) -> dict:
             "worst_position_error_um": worst[best], "kernel_us_per_period": costs[best], "worst_um": worst}
 
 
-def closed_loop(label: str, profile_name, integrations, controllers, progress=print) -> list[dict]:
-    """Each controller's S1 and S2 figures at each integration, and at the machine's own integration with the
+def closed_loop(label: str, profile_name, integrations, spread_at, controllers, progress=print) -> list[dict]:
+    """Each controller's S1 and S2 figures at each integration, and at the integration spread_at with the
     arm's Coulomb friction x (1 +- PERTURBATION)."""
     from exhil.plant_study import scenario_with
     from exhil.run import RunConfig
@@ -256,8 +280,10 @@ def closed_loop(label: str, profile_name, integrations, controllers, progress=pr
         for scenario in SCENARIOS:
             cases = [(f"{s}:{n}", {"integration.scheme": s, "integration.max_substep": 1e-3 / n})
                      for s, n in integrations]
-            cases += [(f"friction x (1 {'+' if sign > 0 else '-'} {PERTURBATION:g})",
-                       {"cylinders.arm.coulomb_friction": friction * (1.0 + sign * PERTURBATION)}) for sign in (1, -1)]
+            scheme, n = spread_at
+            cases += [(f"{scheme}:{n}, friction x (1 {'+' if sign > 0 else '-'} {PERTURBATION:g})",
+                       {"integration.scheme": scheme, "integration.max_substep": 1e-3 / n,
+                        "cylinders.arm.coulomb_friction": friction * (1.0 + sign * PERTURBATION)}) for sign in (1, -1)]
             for key, overrides in cases:
                 path = scenario_with(scenario, overrides, Path(tmp), f"{label}-{len(rows)}")
                 for controller in controllers:
@@ -273,10 +299,12 @@ def closed_loop(label: str, profile_name, integrations, controllers, progress=pr
 
 def run_study(closed: bool = True, controllers=CONTROLLERS, progress=print) -> dict:
     t0 = time.perf_counter()
-    histories = {(label, sc): record(label, prof, sc) for label, prof in MACHINES for sc in SCENARIOS}
+    histories = {(label, sc): record(label, prof, sc, integration=HISTORY_INTEGRATION)
+                 for label, prof in MACHINES for sc in SCENARIOS}
     bound_um = max(h.resolution for h in histories.values()) * 1e6
     result = {"reference": {"scheme": REFERENCE[0], "substeps": REFERENCE[1]}, "bound_um": bound_um,
-              "deciding_window_ms": DECIDING_WINDOW, "history_controller": HISTORY_CONTROLLER, "cases": []}
+              "deciding_window_ms": DECIDING_WINDOW, "history_controller": HISTORY_CONTROLLER,
+              "history_integration": list(HISTORY_INTEGRATION), "cases": []}
     acc = {}
     for (label, sc), h in histories.items():
         a = accuracy(h, progress)
@@ -290,12 +318,14 @@ def run_study(closed: bool = True, controllers=CONTROLLERS, progress=print) -> d
     if closed:
         rows = []
         for label, prof in MACHINES:
-            own = histories[label, "s1"].integration
             chosen = result["choice"][label]
-            integ = [REFERENCE, tuple(own)]
-            if chosen["choice"] and (chosen["scheme"], chosen["substeps"]) not in integ:
-                integ.append((chosen["scheme"], chosen["substeps"]))
-            rows += closed_loop(label, prof, integ, controllers, progress)
+            integ = [REFERENCE, HISTORY_INTEGRATION]
+            spread_at = HISTORY_INTEGRATION
+            if chosen["choice"]:
+                spread_at = (chosen["scheme"], chosen["substeps"])
+                if spread_at not in integ:
+                    integ.append(spread_at)
+            rows += closed_loop(label, prof, integ, spread_at, controllers, progress)
         result["closed_loop"] = rows
     result["wall_s"] = time.perf_counter() - t0
     return result
