@@ -360,30 +360,27 @@ def report(r: dict) -> str:
         out.append(f"choice: {ch['choice']} ({ch['worst_position_error_um']:.2f} um, {ch['kernel_us_per_period']:.2f} us "
                    f"per period)" if ch["choice"] else f"choice: none within {r['bound_um']:g} um")
     if r.get("closed_loop"):
-        out += ["", "Closed loop, average RMSE / MAXE (um):", "",
-                "| machine | scenario | controller | " + " | ".join(_cases(r)) + " |",
-                "|---|---|---|" + "---|" * len(_cases(r))]
-        seen = []
+        hist = "{}:{}".format(*r["history_integration"])
+        refk = "{}:{}".format(ref["scheme"], ref["substeps"])
+        out += ["", f"Closed loop, average RMSE / MAXE (um): at the reference, at {hist}, at the machine's chosen "
+                f"integration, and at that one with the arm's Coulomb friction x (1 + {PERTURBATION:g}) and "
+                f"x (1 - {PERTURBATION:g}).", "",
+                f"| machine | scenario | controller | {refk} | {hist} | chosen | chosen, friction +- |",
+                "|---|---|---|---|---|---|---|"]
+        rows = {}
         for row in r["closed_loop"]:
-            k = (row["machine"], row["scenario"], row["controller"])
-            if k in seen:
-                continue
-            seen.append(k)
-            cells = []
-            for case in _cases(r):
-                x = next((y for y in r["closed_loop"] if (y["machine"], y["scenario"], y["controller"]) == k
-                          and y["case"] == case), None)
-                cells.append("" if x is None else f"{x['rmse_mm'] * 1e3:.2f} / {x['maxe_mm'] * 1e3:.1f}")
-            out.append(f"| {k[0]} | {k[1]} | {k[2]} | " + " | ".join(cells) + " |")
+            rows.setdefault((row["machine"], row["scenario"], row["controller"]), {})[row["case"]] = row
+
+        def cell(x):
+            return "" if x is None else f"{x['rmse_mm'] * 1e3:.2f} / {x['maxe_mm'] * 1e3:.1f}"
+
+        for (machine, scenario, controller), cases in rows.items():
+            chosen = r["choice"][machine]["choice"] or hist
+            spread = [x for k, x in cases.items() if k.startswith(f"{chosen}, friction")]
+            out.append(f"| {machine} | {scenario} | {controller} | {cell(cases.get(refk))} | {cell(cases.get(hist))} | "
+                       f"{chosen}: {cell(cases.get(chosen, cases.get(hist)))} | "
+                       + "; ".join(cell(x) for x in spread) + " |")
     return "\n".join(out)
-
-
-def _cases(r: dict) -> list[str]:
-    out = []
-    for row in r["closed_loop"]:
-        if row["case"] not in out:
-            out.append(row["case"])
-    return out
 
 
 def main(argv=None) -> None:
