@@ -255,16 +255,12 @@ def _positions(group: str, port: int, seconds: float) -> np.ndarray:
     return np.array(rows)
 
 
-@pytest.mark.slow
-def test_can_player_plays_a_log_of_valve_commands_that_the_plant_follows(tmp_path):
-    """A log of VALVE_CMD frames (+0.3 on the arm for 1 s) played onto a bench with can.player: the
-    plant's arm valve takes each frame as a gateway's (DBC, E2E) and its cylinder extends; the boom and
-    the bucket, commanded neutral, stay where they are."""
-    group, port = "239.74.199.94", PORT + 2           # a bench of its own: no gateway there
+def _play_onto_a_plant(tmp_path, group: str, port: int, profile: str) -> np.ndarray:
+    """The arm-out log played by can.player onto a plant alone (`profile`): how far each cylinder moved, mm."""
     log = tmp_path / "arm-out.log"
-    _valve_log(log, joint=1, command=0.3, seconds=1.0)
-    bus = f"udp_multicast:{group}:{port}"
-    plant = _node("plant", "--bus", bus, "--mode", "realtime")
+    if not log.exists():
+        _valve_log(log, joint=1, command=0.3, seconds=1.0)
+    plant = _node("plant", "--profile", profile, "--bus", f"udp_multicast:{group}:{port}", "--mode", "realtime")
     try:
         assert _heard(group, port, 0x102)
         before = _positions(group, port, 0.5)[-1]
@@ -275,7 +271,21 @@ def test_can_player_plays_a_log_of_valve_commands_that_the_plant_follows(tmp_pat
     finally:
         _stop(plant)
     assert player.returncode == 0, player.stderr
-    moved = (after - before) * 1000.0                  # mm
+    return (after - before) * 1000.0
+
+
+@pytest.mark.slow
+def test_can_player_plays_a_log_of_valve_commands_that_the_plant_follows(tmp_path):
+    """A log of VALVE_CMD frames (+0.3 on the arm for 1 s) played onto a plant alone with can.player. On the
+    bench profile its enable chain is open (no ECU in AUTO): the valves have no supply and the arm stays.
+    On a profile without the chain (docs/field-tools.md) the arm valve takes each frame as a gateway's (DBC,
+    E2E) and its cylinder extends; the boom and the bucket, commanded neutral, stay where they are."""
+    group, port = "239.74.199.94", PORT + 2           # a bench of its own: no gateway there, no ECU
+    unsupplied = _play_onto_a_plant(tmp_path, group, port, "bench")
+    assert np.all(np.abs(unsupplied) < 0.5), unsupplied   # the chain open: the frames move nothing
+    stimulus = tmp_path / "stimulus.toml"
+    stimulus.write_text('extends = "bench"\n[safety]\nenable_chain = "none"\n')
+    moved = _play_onto_a_plant(tmp_path, group, port, str(stimulus))
     assert moved[1] > 20.0, moved                      # the arm extended (+0.3 for 1 s: tens of mm)
     assert abs(moved[0]) < 2.0 and abs(moved[2]) < 2.0, moved
 
