@@ -208,6 +208,8 @@ class Profile:
     supervision: dict = field(default_factory=dict)   # [supervision]: the supervisor's limits (gateway)
     plant: FmuPlantSpec | None = None   # [plant]: what emulates the machine on the bench (None: the built-in
                                         # model of `machine`; exhil_lib/plant_spec.py)
+    adapter: str = "can"    # the machine adapter, by name in the entry-point groups exhil.gateway_adapters and
+                            # exhil.plant_adapters: "can" (frames of the DBC), "canopen" (a [canopen] table)
 
     def with_bus(self, bus: BusSpec | str | None) -> "Profile":
         if bus is None:
@@ -268,7 +270,11 @@ def _parse_profile(d: dict, path: Path) -> Profile:
     timing = _table(Timing, d.get("timing", {}), "[timing]")
     if not isinstance(spec.bitrate, int) or spec.bitrate <= 0:
         raise BadValue(f"[bus] bitrate = {spec.bitrate!r} must be a positive number of bit/s")
-    known = {"name", "description", "machine", "gains", "supervision", "bus", "dbc", "timing", "e2e", "signals", "calibration", "valves", "plant"}
+    known = {"name", "description", "machine", "gains", "supervision", "bus", "dbc", "timing", "e2e", "signals",
+             "calibration", "valves", "plant", "adapter"}
+    adapter = d.get("adapter", "canopen" if "canopen" in d else "can")
+    if not isinstance(adapter, str) or not adapter:
+        raise BadValue(f"adapter = {adapter!r}: the name of a machine adapter (\"can\", \"canopen\", or a plug-in's)")
     return Profile(
         name=d.get("name", path.stem), description=d.get("description", ""),
         machine=d.get("machine", "mini_excavator"), bus=spec, dbc_path=dbc_file,
@@ -276,5 +282,5 @@ def _parse_profile(d: dict, path: Path) -> Profile:
         calibration=cal, valves=valves, source=path,
         extra={k: v for k, v in d.items() if k not in known}, gains=d.get("gains"),
         supervision=dict(d.get("supervision", {})),
-        plant=parse_plant(d.get("plant"), path.name),
+        plant=parse_plant(d.get("plant"), path.name), adapter=adapter,
     )
