@@ -16,7 +16,11 @@ Modes (the values of role ecu.mode in the DBC): OFF, MANUAL, AUTO, ESTOP.
   tick, on only in the modes the profile's [safety] `enabled_in` names (AUTO). It switches the valves'
   supply (pilot pressure or coil power) out of band, whatever CAN frames say; off when the ECU stops.
 - `autostart` (bench runs): AUTO once the gateway is alive, then one START once the gateway has heard the
-  ECU (its status has left INIT), so that the gateway sees the START happen.
+  ECU (its status has left INIT), so that the gateway sees the START happen. A START the gateway never
+  takes (it was not listening yet: a gateway that read the START as its first ECU frame after a startup
+  stall takes it for one made before it joined) is made again once it lapses (START_TAKE_TIMEOUT), while
+  the gateway stands by, up to AUTOSTART_TRIES times. An E-stop or a reset ends the autostart: from then on
+  the operator starts the machine.
 - Operator requests (bench request frames, role bench.request, E2E protected; and the same requests over
   Zenoh, through `operator_request`) follow one set of rules. An E-stop is honoured in every state,
   whatever its counter, at once. Any other request closer than the DBC's minimum spacing (100 ms) to the
@@ -50,6 +54,7 @@ log = logging.getLogger("exhil.ecu")
 REQUEST_MIN_SPACING = 0.1
 # a START the gateway has not begun (its status ACTIVE) within this long was not taken: another may be made
 START_TAKE_TIMEOUT = 1.0
+AUTOSTART_TRIES = 3          # STARTs an autostart makes before it gives up (the gateway never took one)
 
 # what the ECU did with a request: the names of role ecu.request_result's value table
 DONE, REFUSED_ESTOP, REFUSED_NO_GATEWAY, REFUSED_NOT_AUTO, UNKNOWN, TOO_SOON, CYCLE_RUNNING = (
@@ -85,6 +90,7 @@ class EcuNode(NodeRuntime):
         self._gateway_ready = False      # the current gateway has left INIT (a later INIT: it restarted)
         self.autostart = autostart
         self._autostart_pending = autostart          # AUTO, then START: see _autostart_if_due
+        self._autostart_tries = 0                    # STARTs the autostart has made
         self.gateway_time = -math.inf
         self.gateway_state: int | None = None
         self.events: list[tuple[float, str]] = []
@@ -190,6 +196,7 @@ class EcuNode(NodeRuntime):
         if self._start == "pending":
             if state == "ACTIVE":
                 self._start_seen_active = True
+                self._autostart_pending = False       # the gateway took it: the autostart's one cycle is under way
                 if cycle_time > 0.0:
                     self._start = "cycle"
             elif self._start_seen_active:
@@ -199,9 +206,11 @@ class EcuNode(NodeRuntime):
 
     def _carry_out(self, name: str) -> str:
         if name == "ESTOP":
+            self._autostart_pending = False           # after an E-stop only the operator starts the machine
             self._set_mode("ESTOP", "E-stop")
             return DONE
         if name == "RESET":
+            self._autostart_pending = False
             self.reset_seq = (self.reset_seq + 1) & 0x0F
             self._send_now = True
             self._clear_cycle_request("reset")
@@ -353,8 +362,19 @@ class EcuNode(NodeRuntime):
             return
         if self.mode != "AUTO":
             self.request("MODE_AUTO")
-        if self._gw_states.get(self.gateway_state, "INIT") != "INIT":     # it has heard us: it sees the START
-            self._autostart_pending = False
+        state = self._gw_states.get(self.gateway_state, "INIT")
+        if self._autostart_tries == 0:
+            if state != "INIT":                       # it has heard us: it sees the START
+                self._autostart_tries = 1
+                self.request("START_CYCLE")
+        elif not self._start_under_way() and state == "STANDBY":
+            # the last START lapsed untaken: the gateway was not listening when it came
+            if self._autostart_tries >= AUTOSTART_TRIES:
+                self._autostart_pending = False
+                log.warning("ECU: autostart gave up: the gateway took none of %d STARTs", self._autostart_tries)
+                return
+            self._autostart_tries += 1
+            log.info("ECU: autostart: START %d (the gateway did not take the last one)", self._autostart_tries)
             self.request("START_CYCLE")
 
     def step(self, t: float) -> None:

@@ -7,8 +7,12 @@ that port that joined any group (IP_MULTICAST_ALL). Every bus the project opens 
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import can
 import pytest
@@ -16,6 +20,7 @@ import pytest
 from exhil_lib.busio import open_bus
 from exhil_lib.profile import BusSpec
 
+ROOT = Path(__file__).resolve().parent.parent
 PORT = 46000 + os.getpid() % 2000        # this run's own port: another run's benches stay out of it
 
 
@@ -55,3 +60,53 @@ def test_without_isolation_linux_delivers_across_groups():
     finally:
         tx.shutdown()
         rx.shutdown()
+
+
+def _bench(group: str, port: int, out: Path) -> subprocess.Popen:
+    """`exhil run` in real time on udp_multicast GROUP:PORT: the gateway here, plant and ECU as its children."""
+    return subprocess.Popen([sys.executable, "-m", "exhil.cli", "run", "--mode", "realtime",
+                             "--bus", f"udp_multicast:{group}:{port}", "--json", str(out)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONWARNINGS="ignore", EXHIL_TELEMETRY="0"))
+
+
+def _result(proc: subprocess.Popen, out: Path) -> dict:
+    said, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 0, said[-2000:]
+    result = json.loads(out.read_text())
+    assert result["completed"], said[-2000:]
+    return result
+
+
+@pytest.mark.slow
+def test_two_benches_on_two_groups_of_one_port_run_S1_in_real_time_at_once(tmp_path):
+    """Two benches (gateway, plant, ECU each) on two groups of one port, S1 in real time at the same time:
+    each completes its dig cycle with no fault and an RMSE within the real-time spread of the same run
+    alone; a listener on a third group of that port hears nothing, and one on the first group hears
+    that bench's position frames at its own rate, not at two benches' (two senders' frames interleaved
+    would also latch the gateway's E2E_SEQUENCE fault, so "no fault" is the first check of isolation)."""
+    port = PORT + 7
+    alone = _result(_bench("239.74.180.1", port, tmp_path / "alone.json"), tmp_path / "alone.json")
+    benches = [(_bench(g, port, tmp_path / f"{g}.json"), tmp_path / f"{g}.json")
+               for g in ("239.74.180.1", "239.74.180.2")]
+    quiet = open_bus(BusSpec.parse(f"udp_multicast:239.74.180.3:{port}"))
+    first = open_bus(BusSpec.parse(f"udp_multicast:239.74.180.1:{port}"))
+    try:
+        time.sleep(6.0)                                  # both benches up and in their cycle
+        on_quiet = _heard(quiet, 0.5)
+        boom_pos = [m.timestamp for m in _heard(first, 2.0) if m.arbitration_id == 0x101]
+    finally:
+        quiet.shutdown()
+        first.shutdown()
+    together = [_result(p, out) for p, out in benches]
+    assert on_quiet == [], f"a listener on a group with no bench heard {len(on_quiet)} frames"
+    # the boom sensor sends at 1 kHz on the bench; the rate by the frames' receive times (a backlog read at once
+    # still counts at the rate it arrived)
+    rate = (len(boom_pos) - 1) / (boom_pos[-1] - boom_pos[0])
+    assert 500.0 < rate < 1200.0, f"{rate:.0f} BOOM_POS frames/s on the first group: not one bench's 1 kHz"
+    for result in together:
+        faults = result["loop"]["faults"]
+        assert faults["latched"] == "NONE" and not faults["events"], faults
+        ratio = result["average"]["rmse_mm"] / alone["average"]["rmse_mm"]
+        assert 0.5 < ratio < 2.0, (f"RMSE {result['average']['rmse_mm']:.3f} mm beside another bench, "
+                                   f"{alone['average']['rmse_mm']:.3f} mm alone")

@@ -301,3 +301,75 @@ def test_an_estop_leaves_before_the_client_reads_anything_even_with_a_full_recei
     leaves = stamp - t_call
     print(f"\nthe E-stop left {leaves * 1000:.2f} ms after the call, its client's socket holding {queued} bytes")
     assert leaves < 0.05
+
+
+# ---------------------------------------------------------------------------- the autostart
+class _StandbyGateway:
+    """A gateway on the bench's bus that stands by (STANDBY in its status every 10 ms) and takes no START
+    unless told: what the ECU sees of a gateway that read the START as its first ECU frame after a
+    startup stall (it took it for one made before it joined, and ignores it)."""
+
+    def __init__(self, b: _Bench):
+        self.b = b
+        self.states = {k: v for k, v in choice_table(b.tool, "gateway.state").items()}
+        self.state = "STANDBY"
+
+    def step(self, k: int) -> None:
+        if k % 10 == 0:
+            for m in self.b.tool.encode_roles({"gateway.state": self.states[self.state], "gateway.fault": 0,
+                                               "gateway.cycle_time": 0.0}, CanFrame.build):
+                self.b.tool_bus.send(m)
+
+
+def _autostart_ticks(b: _Bench, gateway: _StandbyGateway, seconds: float, start_k: int = 0, on_tick=None) -> int:
+    for k in range(start_k, start_k + int(round(seconds / PERIOD))):
+        gateway.step(k)
+        if on_tick is not None:
+            on_tick(k)
+        b.ecu.step(k * PERIOD)
+        while b.tool_bus.recv(0.0) is not None:       # the ECU's own status frames: not read here
+            pass
+    return start_k + int(round(seconds / PERIOD))
+
+
+def test_an_autostart_makes_its_start_again_when_the_gateway_never_took_it_and_gives_up_after_three():
+    """Two benches started at once on a loaded host: the ECU's START came as the gateway's first ECU frame
+    after its 0.55 s startup stall, the gateway took it for one made before it joined, and the run ended
+    'no START from the ECU' (before the fix the autostart made one START only). Now it makes it again once
+    it lapses (1 s untaken), while the gateway stands by, at most three times."""
+    from ecu_sim.node import AUTOSTART_TRIES, START_TAKE_TIMEOUT
+    with _bench("autostart") as b:
+        b.ecu.autostart = b.ecu._autostart_pending = True
+        gateway = _StandbyGateway(b)
+        k = _autostart_ticks(b, gateway, 0.1)
+        assert b.ecu.mode == "AUTO" and b.ecu.cycle_seq == 1          # AUTO, then the first START
+        k = _autostart_ticks(b, gateway, START_TAKE_TIMEOUT + 0.05, k)
+        assert b.ecu.cycle_seq == 2, "the untaken START was not made again once it lapsed"
+        _autostart_ticks(b, gateway, 4.0, k)
+        assert b.ecu.cycle_seq == AUTOSTART_TRIES == 3, f"{b.ecu.cycle_seq} STARTs: the autostart must give up"
+
+
+def test_an_autostart_whose_start_the_gateway_took_makes_no_other_and_an_estop_ends_it():
+    from ecu_sim.node import START_TAKE_TIMEOUT
+    with _bench("autostart-taken") as b:
+        b.ecu.autostart = b.ecu._autostart_pending = True
+        gateway = _StandbyGateway(b)
+        k = _autostart_ticks(b, gateway, 0.1)
+        gateway.state = "ACTIVE"                                      # it took the START: its approach
+        k = _autostart_ticks(b, gateway, 0.2, k)
+        gateway.state = "STANDBY"                                     # ... aborted, or the cycle over
+        _autostart_ticks(b, gateway, 3 * START_TAKE_TIMEOUT, k)
+        assert b.ecu.cycle_seq == 1, "an autostart runs one cycle: the gateway took the first START"
+    with _bench("autostart-estop") as b:
+        b.ecu.autostart = b.ecu._autostart_pending = True
+        gateway = _StandbyGateway(b)
+        k = _autostart_ticks(b, gateway, 0.1)
+        assert b.ecu.cycle_seq == 1
+        b.send("ESTOP")
+        k = _autostart_ticks(b, gateway, 0.2, k)
+        assert b.ecu.mode == "ESTOP"
+        b.send("RESET")
+        k = _autostart_ticks(b, gateway, 0.2, k)
+        assert b.ecu.mode == "OFF"
+        _autostart_ticks(b, gateway, 3 * START_TAKE_TIMEOUT, k)
+        assert b.ecu.mode == "OFF" and b.ecu.cycle_seq == 1, "after an E-stop only the operator starts the machine"
