@@ -95,6 +95,18 @@ def test_the_readme_quick_start_installs_the_tests_in_a_virtual_environment():
     assert "python3 -m venv" in dev and "pip install -e '.[test]'" in dev
 
 
+
+def test_the_docs_point_to_nothing_outside_the_repository():
+    """A user's clone has only the repository: a doc that names a file of the developers' machine (the
+    paper's notes under /work/shared) or links a path above the repository is a dead end."""
+    outside = re.compile(r"/work/|\]\(\.\./\.\./|\]\(/(?!/)")
+    found = []
+    for doc in [ROOT / "README.md", ROOT / "DEVELOPERS.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for n, line in enumerate(doc.read_text().splitlines(), 1):
+            if outside.search(line):
+                found.append(f"{doc.relative_to(ROOT)}:{n}: {line.strip()[:100]}")
+    assert not found, "\n".join(found)
+
 # ---------------------------------------------------------------------------- figures that cannot be trusted
 def test_the_validity_rule():
     from exhil.run import validity
