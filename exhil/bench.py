@@ -211,9 +211,9 @@ class Listener:
     def __init__(self, bus: str, work: Path):
         self.out = work / "listener.npz"
         ready = work / "listener.ready"
-        from exhil.run import _die_with_parent
-        self.proc = subprocess.Popen([sys.executable, "-m", "exhil.bench", "--listen", bus, str(self.out), str(ready)],
-                                     preexec_fn=_die_with_parent)
+        from exhil.launch import python
+        self.proc = python("-m", "exhil.bench", "--listen", bus, str(self.out), str(ready), name="listener",
+                           session=False)
         end = time.monotonic() + 60
         while not ready.exists():
             if self.proc.poll() is not None or time.monotonic() > end:

@@ -15,21 +15,15 @@ The recording is the measurement, and it must be complete: the listener has a la
 numbers reveal any frames it lost anyway, and a case whose recording lost frames runs again
 (RECORDER_RETRIES) instead of being judged on a partial record.
 
-"Becomes detectable" follows the documented rules of gateway/supervisor.py, recomputed here from the
-recorded frames: the tick of the faulty frame; for a timeout, the first tick at which the newest good
-frame is older than the timeout; for a frozen sensor, the tick at which it has been constant for
-`frozen_time` while its valve was driven; and so on.
+The recording is judged by exhil/judge.py: "becomes detectable" is the tick at which the gateway's own
+supervisor, built from the profile as the gateway builds it, sees the fault in the recorded frames.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import os
 import signal
-import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -38,15 +32,13 @@ from pathlib import Path
 import numpy as np
 
 from dbc.codec import BusContract, choice_table
-from dbc.e2e import SequenceChecker, SequenceStatus
-from ecu_sim.node import REQUEST_MIN_SPACING
+from exhil import launch
 from exhil.bus_recorder import Recorder
+from exhil.judge import CaseResult, Timeline, build_timeline, judge_case
 from exhil_lib.busio import open_bus
 from exhil_lib.frames import CanFrame
-from exhil_lib.machine import JOINTS, load_machine
+from exhil_lib.machine import JOINTS
 from exhil_lib.profile import MACHINE_TIMING, BusSpec, Profile, load_profile
-from gateway.supervisor import Fault, Limits
-from exhil_lib import roles
 
 INJECT_AT = 1.0       # s of plant time: the cycle (from 0.1 s) is in its first phase, every cylinder moving
 RECOVER_AFTER = 0.6   # s after the injection: RESET, then AUTO
@@ -107,234 +99,7 @@ def _driven_window(profile: Profile) -> tuple[str, float]:
     return "arm", INJECT_AT
 
 
-@dataclass
-class Timeline:
-    """The recorded frames, each placed on a plant tick (lockstep)."""
-
-    period: float
-    clock_joint: str
-    valve: list[tuple[int, bool, list[float]]] = field(default_factory=list)        # tick, enabled, spools
-    status: list[tuple[int, int, int]] = field(default_factory=list)               # tick, state, fault
-    ecu: list[tuple[int, int, bool, int]] = field(default_factory=list)            # tick, mode, estop, reset_seq
-    ecu_cycle: list[tuple[int, int, bool]] = field(default_factory=list)           # tick, cycle_seq, cycle_request
-    positions: dict[str, list[tuple[int, object]]] = field(default_factory=dict)   # joint -> (tick, frame)
-    valve_status: list[tuple[int, str, int]] = field(default_factory=list)        # tick, joint, state
-    unknown: list[int] = field(default_factory=list)                               # ticks
-    bad_valve_frames: list[int] = field(default_factory=list)
-    ticks: int = 0
-    auto_mode: int = 2            # the ecu.mode value of AUTO
-    lost_ticks: int = 0           # plant ticks whose sim.tick frame the recording lacks (a lossy recording)
-
-
-def build_timeline(frames, contract: BusContract, period: float, clock_joint: str) -> Timeline:
-    """Place each frame on a plant tick. The plant's sim.tick frame closes its tick k: the positions
-    before it belong to tick k; the gateway's and the ECU's frames after it answer tick k."""
-    tl = Timeline(period, clock_joint, positions={j: [] for j in JOINTS})
-    tl.auto_mode = choice_table(contract, "ecu.mode").get("AUTO", tl.auto_mode)
-    sim_msg = contract.message_for_role("sim.tick")
-    pos_msg = {contract.message_for_role(r): j for r, j in zip(roles.POSITION, JOINTS)}
-    valve_msgs = {contract.message_for_role(r) for r in roles.VALVE_COMMAND}
-    status_msg = contract.message_for_role("gateway.state")
-    ecu_msg = contract.message_for_role("ecu.mode")
-    vstate = {contract.message_for_role(r): j for r, j in zip(roles.VALVE_STATE, JOINTS)}
-    vnames = {v: k for k, v in choice_table(contract, roles.VALVE_STATE[0]).items()}
-    n_sim = 0                     # sim.tick frames seen so far
-    for _, msg in frames:
-        f = contract.decode(msg)
-        if f is None:
-            if not msg.is_error_frame:
-                tl.unknown.append(n_sim)
-            continue
-        if f.message == sim_msg:
-            tick = int(f.values["sim.tick"])
-            if n_sim and tick > n_sim:
-                tl.lost_ticks += tick - n_sim
-            n_sim = tick + 1
-            continue
-        k = max(n_sim - 1, 0)         # an answer to the last closed tick
-        if f.message in pos_msg:
-            tl.positions[pos_msg[f.message]].append((n_sim, f))
-        elif f.message in valve_msgs:
-            if not f.valid:
-                tl.bad_valve_frames.append(k)
-                continue
-            en = all(bool(f.values[r]) for r in roles.VALVE_ENABLE if r in f.values)
-            tl.valve.append((k, en, [f.values.get(r, 0.0) for r in roles.VALVE_COMMAND]))
-        elif f.message == status_msg and f.valid:
-            tl.status.append((k, int(f.values.get("gateway.state", 0)), int(f.values.get("gateway.fault", 0))))
-        elif f.message == ecu_msg and f.valid:
-            # the gateway takes the ECU's frames into the tick it runs next
-            tl.ecu.append((n_sim, int(f.values["ecu.mode"]), bool(f.values.get("ecu.estop", 0)),
-                           int(f.values.get("ecu.reset_seq", 0))))
-            tl.ecu_cycle.append((n_sim, int(f.values.get("ecu.cycle_seq", 0)), bool(f.values.get("ecu.cycle_request", 0))))
-        elif f.message in vstate and f.valid:
-            tl.valve_status.append((k, vstate[f.message], int(f.values.get(f"{vstate[f.message]}.valve_state", 0))))
-            tl.valve_status[-1] = (k, vstate[f.message], vnames.get(tl.valve_status[-1][2], "?"))
-    tl.ticks = n_sim
-    return tl
-
-
-# ---------------------------------------------------------------------------- detectability
-def detectable_tick(case: Case, tl: Timeline, profile: Profile, inject_tick: int) -> int | None:
-    """The first tick at which the supervisor's documented rules can see the fault."""
-    lim = Limits.from_profile(profile)
-    timing = profile.timing
-    T = tl.period
-    if case.expect == "ESTOP":
-        return next((k for k, _, estop, _ in tl.ecu if estop), None)
-    if case.expect == "ECU_HEARTBEAT_LOST":
-        before = [k for k, *_ in tl.ecu if k <= inject_tick + 5]
-        if not before:
-            return None
-        last = max(before)
-        later = [k for k, *_ in tl.ecu if k > last]
-        if later and later[0] - last <= timing.heartbeat_timeout / T:
-            return None                                  # the ECU was not silent long enough
-        return last + int(math.floor(timing.heartbeat_timeout / T + 1e-9)) + 1
-    if case.expect == "BUS_FLOOD":
-        window = max(1, int(round(lim.flood_window / T)))
-        ticks = [k for k in tl.unknown if k >= inject_tick - 5]
-        for n in range(lim.flood_frames, len(ticks)):
-            if ticks[n] - ticks[n - lim.flood_frames] <= window:
-                return ticks[n]
-        return None
-    if case.expect.startswith("valve:"):
-        return tl.bad_valve_frames[0] if tl.bad_valve_frames else None
-    frames = tl.positions[case.joint]
-    # the gateway's own rule: a sensor silent for longer than its timeout starts a new sequence
-    seq = SequenceChecker(max_delta=timing.max_counter_delta, resync_after=timing.sensor_timeout)
-    stroke = load_machine(profile.machine).cylinders[case.joint].stroke
-    last_good_tick, last_value, prev_step = None, None, None
-    unchanged_since, d2 = None, []
-    for k, f in frames:
-        if k < inject_tick - 1:
-            if f.valid:
-                seq.check(f.counter, k * T)
-                v = f.values[f"{case.joint}.position"]
-                if last_value is not None:
-                    prev_step = v - last_value
-                if last_value is None or v != last_value:
-                    unchanged_since = k
-                last_value, last_good_tick = v, k
-            continue
-        if case.expect == "SENSOR_TIMEOUT" and last_good_tick is not None:
-            limit_ticks = int(math.floor(timing.sensor_timeout / T + 1e-9))
-            if k - last_good_tick > limit_ticks:
-                return last_good_tick + limit_ticks + 1
-        if not f.length_ok:
-            if case.expect == "BAD_DLC":
-                return k
-            continue
-        if not f.crc_ok:
-            if case.expect == "E2E_CRC":
-                return k
-            continue
-        status = seq.check(f.counter, k * T)
-        if status is SequenceStatus.WRONG_SEQUENCE and case.expect == "E2E_SEQUENCE":
-            return k
-        if status is SequenceStatus.REPEATED and case.expect == "E2E_REPEATED":
-            return k
-        if status in (SequenceStatus.WRONG_SEQUENCE, SequenceStatus.REPEATED):
-            continue
-        v = f.values[f"{case.joint}.position"]
-        if case.expect == "SENSOR_STATUS" and int(f.values.get(f"{case.joint}.sensor_status", 0)) >= 2:
-            return k
-        if case.expect == "OUT_OF_RANGE" and (v < -lim.range_margin or v > stroke + lim.range_margin):
-            return k
-        if case.expect == "IMPLAUSIBLE_RATE" and last_value is not None and \
-                abs(v - last_value) > lim.max_speed * T * max(1, k - last_good_tick) + lim.rate_allowance:
-            return k
-        if case.expect == "SENSOR_NOISE" and last_value is not None:
-            step = v - last_value
-            if prev_step is not None:
-                d2 = (d2 + [(step - prev_step) ** 2])[-lim.noise_window:]
-                if len(d2) == lim.noise_window and math.sqrt(sum(d2) / len(d2)) > lim.noise_rms:
-                    return k
-            prev_step = step
-        if case.expect == "FROZEN_SENSOR":
-            if v != last_value:
-                unchanged_since = k
-            driven = _driven_since(tl, JOINTS.index(case.joint), k, lim.frozen_command)
-            if driven is not None and unchanged_since is not None:
-                need = int(round(lim.frozen_time / T))
-                if k - driven >= need and k - unchanged_since >= need:
-                    return k
-        last_value, last_good_tick = v, k
-    return None
-
-
-def _driven_since(tl: Timeline, j: int, k: int, threshold: float) -> int | None:
-    """Since which tick the valve of joint j has been commanded at or above the threshold (commands up to k-1)."""
-    since = None
-    for tick, enabled, spools in tl.valve:
-        if tick >= k:
-            break
-        if enabled and abs(spools[j]) >= threshold:
-            since = tick if since is None else since
-        else:
-            since = None
-    return since
-
-
 # ---------------------------------------------------------------------------- running a case
-@dataclass
-class CaseResult:
-    name: str
-    code: str
-    detected: bool
-    detected_as: str
-    time_to_neutral_ms: float | None
-    recovered: bool
-    detail: str = ""
-    measures: dict = field(default_factory=dict)   # figures behind the verdict, by name (SI or named unit)
-    crashed: list = field(default_factory=list)     # nodes whose log shows an exception that escaped
-
-    def as_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-
-class _Procs:
-    """A case's node processes: `exhil plant|ecu|gateway`, each a process of its own, forked from a warm
-    launcher where one is given (exhil/lifecycle.py: 0.1 s a start instead of 2), else started afresh."""
-
-    def __init__(self, log_dir: Path, launcher=None):
-        self.log_dir = log_dir
-        self.launcher = launcher
-        self.procs: dict = {}
-
-    def start(self, name: str, args: list[str]):
-        log = self.log_dir / f"{name}.log"
-        if self.launcher is not None:
-            p = self.launcher.popen(args, log)
-        else:
-            from exhil.run import _die_with_parent
-            p = subprocess.Popen([sys.executable, "-m", "exhil.cli", *args], stdout=open(log, "w"),
-                                 stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
-        self.procs[name] = p
-        return p
-
-    def kill(self, name: str, sig=signal.SIGKILL) -> None:
-        p = self.procs.get(name)
-        if p is not None and p.poll() is None:
-            os.killpg(p.pid, sig)
-            p.wait(timeout=10)
-
-    def stop_all(self) -> None:
-        for name in list(self.procs):
-            p = self.procs[name]
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
-                    p.wait()
-
-    def log(self, name: str) -> str:
-        path = self.log_dir / f"{name}.log"
-        return path.read_text()[-2000:] if path.exists() else ""
-
-
 def _operator_requests(profile: Profile, bus, actions=("reset", "auto", "start"), wait: float = 30.0) -> str | None:
     """The operator's recovery, as `exhil ecu` makes it: each request from one client (its own number in the
     frames), spaced as the ECU asks and sent again if the ECU still found it too soon (the ECU counts on
@@ -377,7 +142,7 @@ def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=N
     period = profile.timing.period
     clock_joint = next(j for j in JOINTS if j != case.joint) if case.joint else "boom"
     work.mkdir(parents=True, exist_ok=True)
-    procs = _Procs(work, launcher)
+    procs = launch.Group(work, launcher)
     bus = str(spec)
     common = ["--bus", bus, "--profile", str(profile.source), "--mode", case.mode]
     common += [f"--timing={k}={v}" for k, v in profile.timing.overrides().items() if k != "period"]
@@ -434,7 +199,7 @@ def run_case(case: Case, profile: Profile, spec: BusSpec, work: Path, launcher=N
         sender.shutdown()
     tl = build_timeline(rec.frames, contract, period, clock_joint)
     _keep_timeline(tl, work / "timeline.json")
-    r = judge(case, tl, profile, inject_tick, work)
+    r = judge_case(case, tl, profile, inject_tick, work)
     if tl.lost_ticks:
         r.measures = {**r.measures, "recorder_lost_ticks": tl.lost_ticks}
         r.detail = (r.detail + "; " if r.detail else "") + f"the recording lost the frames of {tl.lost_ticks} ticks"
@@ -493,7 +258,7 @@ def _wait_recovered(rec: Recorder, contract: BusContract, from_tick: int, ticks:
     return False
 
 
-def _act(case: Case, procs: _Procs, sender, contract: BusContract, common) -> None:
+def _act(case: Case, procs: launch.Group, sender, contract: BusContract, common) -> None:
     if case.action == "estop":
         _request(sender, contract, "ESTOP")
     elif case.action == "kill-gateway":
@@ -515,71 +280,6 @@ def _request(bus, contract: BusContract, name: str) -> None:
             pass
 
 
-def judge(case: Case, tl: Timeline, profile: Profile, inject_tick: int, work: Path) -> CaseResult:
-    fault_names = {int(f): f.name for f in Fault}
-    T = tl.period
-    detail = ""
-    if case.expect.startswith("valve:"):
-        return judge_valve(case, work, profile)
-    code = int(Fault[case.expect])
-    faults_after = [(k, f) for k, _, f in tl.status if k >= inject_tick - 2 and f != 0]
-    first = faults_after[0] if faults_after else None
-    detected_as = fault_names.get(first[1], str(first[1])) if first else "none"
-    detected = first is not None and first[1] == code
-    det = detectable_tick(case, tl, profile, inject_tick)
-    ttn = None
-    if det is not None:
-        neutral = next((k for k, en, _ in tl.valve if k >= det and not en), None)
-        driving_before = any(en for k, en, _ in tl.valve if det - 20 <= k < det)
-        if neutral is not None:
-            ttn = (neutral - det) * T * 1000.0
-        if not driving_before:
-            detail = "the valves were not driven just before the fault became detectable"
-    else:
-        detail = "could not locate the moment the fault became detectable in the recording"
-    recovered, why = recovery(tl, fault_names)
-    if not recovered:
-        detail = (detail + "; " if detail else "") + f"no recovery: {why}"
-    return CaseResult(case.name, case.expect, detected, detected_as, ttn, recovered, detail)
-
-
-def recovery(tl: Timeline, fault_names: dict[int, str] | None = None) -> tuple[bool, str]:
-    """Did the loop come back after the operator's RESET, AUTO and START, and if not, which step of the
-    recovery did not happen: the ECU's reset (its reset sequence), the gateway's fault cleared (its
-    status), the ECU back in AUTO, a START carried out (a new cycle sequence with the request set), the
-    valves driven again (an enabled valve frame)."""
-    fault_names = fault_names or {int(f): f.name for f in Fault}
-    if not tl.ecu:
-        return False, "no ECU status in the recording"
-    first_seq = tl.ecu[0][3]
-    reset = next((k for k, _, _, seq in tl.ecu if seq != first_seq), None)
-    if reset is None:
-        return False, "the ECU never reported the RESET (its reset sequence did not change)"
-    cleared = next((k for k, _, f in tl.status if k >= reset and f == 0), None)
-    if cleared is None:
-        after = [f for k, _, f in tl.status if k >= reset]
-        return False, (f"the gateway's status never cleared its fault after the RESET at tick {reset} "
-                       + (f"(still {fault_names.get(after[-1], after[-1])})" if after else "(no status after it)"))
-    auto = next((k for k, mode, _, _ in tl.ecu if k >= reset and mode == tl.auto_mode), None)
-    if auto is None:
-        return False, f"the ECU never went back to AUTO after the RESET at tick {reset}"
-    seq_at_auto = next((c for k, c, _ in tl.ecu_cycle if k >= auto), None)
-    start = next((k for k, c, req in tl.ecu_cycle if k >= auto and req and c != seq_at_auto), None)
-    if start is None:
-        start = next((k for k, c, req in tl.ecu_cycle if k >= reset and req), None)
-    if start is None:
-        return False, f"the ECU carried out no START after going to AUTO at tick {auto} (no new cycle request)"
-    # a valve frame is placed on the tick it answers, an ECU frame on the next: the first enabled frame
-    # may answer the tick before the one the START is placed on
-    driven = next((k for k, en, _ in tl.valve if k >= start - 1 and en), None)
-    if driven is None:
-        last = tl.valve[-1][0] if tl.valve else None
-        states = sorted({fault_names.get(f, f) for k, _, f in tl.status if k >= start})
-        return False, (f"the gateway never drove the valves after the START at tick {start} (valve frames up to "
-                       f"tick {last}; its faults since: {', '.join(map(str, states)) or 'none'})")
-    return True, f"reset at tick {reset}, fault cleared {cleared}, AUTO {auto}, START {start}, driven {driven}"
-
-
 def _tick_at(rec: Recorder, contract: BusContract, wall: float, timeout: float) -> int | None:
     """The plant's first tick received at or after wall time `wall` (the kernel's receive time)."""
     sim_id = contract.frame_id("sim.tick")
@@ -594,7 +294,7 @@ def _tick_at(rec: Recorder, contract: BusContract, wall: float, timeout: float) 
     return None
 
 
-def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContract, common, killed_at: float,
+def _recover_after_kill(procs: launch.Group, rec: Recorder, sender, contract: BusContract, common, killed_at: float,
                         profile: Profile) -> None:
     """After the gateway was killed: the plant runs on alone (its valves time out); a new gateway
     joins, the operator resets and asks for AUTO again (the ECU left AUTO when the heartbeat went)."""
@@ -632,61 +332,6 @@ def _recover_after_kill(procs: _Procs, rec: Recorder, sender, contract: BusContr
             time.sleep(0.1)
 
 
-def judge_valve(case: Case, work: Path, profile: Profile) -> CaseResult:
-    """Faults the valves handle on their own, judged from what the valves did (the plant's report)."""
-    want = case.expect.split(":", 1)[1]
-    plant = json.loads((work / "plant.json").read_text()) if (work / "plant.json").exists() else {}
-    if not plant:
-        return CaseResult(case.name, case.expect, False, "no plant report", None, False)
-    spans = []                      # (start, end, last good command) of each span in state `want`
-    for v in plant["valves"].values():
-        events = v["events"]
-        for n, (t, state, last_good) in enumerate(events):
-            if state == want:
-                until = next((tt for tt, s2, _ in events[n + 1:] if s2 == "ACTIVE"), math.inf)
-                spans.append((t, until, last_good))
-    if not spans:
-        return CaseResult(case.name, case.expect, False, "not seen", None, False)
-    detail, measures = "", {}
-    if want == "NEUTRAL_TIMEOUT":
-        # the kill: the longest neutral-by-timeout (until the new gateway drives the valves again)
-        t, until, last_good = max(spans, key=lambda x: x[1] - x[0])
-        ttn = (t - last_good) * 1000.0
-        trace = np.array(plant["trace"])
-        after = trace[(trace[:, 0] >= t + 0.2) & (trace[:, 0] <= min(t + 1.2, until))]
-        before = trace[(trace[:, 0] >= t - 0.2) & (trace[:, 0] < t)]
-        if len(after) >= 20 and len(before) >= 5:        # rows of the trace (a sample every 10 ticks)
-            speed_before = np.max(np.abs(np.diff(before[:, 1:4], axis=0)) / np.diff(before[:, :1], axis=0), axis=0)
-            # a closed cylinder rings on its oil springs after an abrupt stop; the straight line through
-            # the window is its drift, what is left around the line its ringing
-            tt = after[:, 0] - after[0, 0]
-            fits = [np.polyfit(tt, after[:, 1 + i], 1) for i in range(3)]
-            drift = np.array([abs(f[0]) for f in fits])
-            ringing = np.array([np.max(np.abs(after[:, 1 + i] - np.polyval(f, tt))) for i, f in enumerate(fits)])
-            machine = load_machine(profile.machine)
-            # the fastest creep that internal leakage allows: the cap <-> rod leak at the relief pressure,
-            # over the rod's cross-section (what a differential cylinder's volume change needs)
-            leak = np.array([c.internal_leakage * machine.supply.relief_pressure / (c.cap_area - c.rod_area)
-                             for c in (machine.cylinders[j] for j in JOINTS)])
-            measures = {name: [float(x) for x in v * 1000] for name, v in
-                        (("speed_before_mm_s", speed_before), ("drift_mm_s", drift),
-                         ("leakage_drift_mm_s", leak), ("ringing_mm", ringing))}
-            detail = ("speed before (mm/s): " + ", ".join(f"{j} {v * 1000:.1f}" for j, v in zip(JOINTS, speed_before))
-                      + "; 0.2-1.2 s after neutral: drift (mm/s) "
-                      + ", ".join(f"{j} {v * 1000:.2f}" for j, v in zip(JOINTS, drift))
-                      + " (leakage allows " + ", ".join(f"{v * 1000:.2f}" for v in leak) + ")"
-                      + ", ringing (mm) " + ", ".join(f"{j} {d:.3f}" for j, d in zip(JOINTS, ringing * 1000)))
-        else:
-            detail = (f"the plant's trace holds {len(after)} samples 0.2-1.2 s after the neutral and {len(before)} "
-                      f"before it: too few to judge the drift (the plant ran {trace[-1, 0] - t:.2f} s after it)")
-    else:
-        injected = [t for t, what in plant.get("injected", []) if what.startswith("valve-crc")]
-        first = min(injected) if injected else None
-        t, until, _ = min(spans)
-        ttn = (t - first) * 1000.0 if first is not None else None
-    return CaseResult(case.name, case.expect, True, want, ttn, math.isfinite(until), detail, measures)
-
-
 # ---------------------------------------------------------------------------- the matrix
 def run_matrix(profile: Profile | None = None, bus: str | None = None, cases: list[Case] | None = None,
                only: list[str] | None = None, progress=print, workdir: Path | None = None) -> list[CaseResult]:
@@ -703,8 +348,7 @@ def run_matrix(profile: Profile | None = None, bus: str | None = None, cases: li
     # the supervisor is judged at a real machine's timeouts, whatever a bench profile relaxes
     profile = dataclasses.replace(profile, timing=dataclasses.replace(MACHINE_TIMING, period=profile.timing.period))
     results = []
-    from exhil.lifecycle import Launcher
-    launcher = Launcher()
+    launcher = launch.WarmLauncher()
     try:
         for n, case in enumerate(cases):
             results.append(_run_one(n, case, cases, profile, bus, work, progress, launcher))

@@ -52,8 +52,10 @@ class Helper:
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         # -P: not the current directory first on sys.path, but this tree (PYTHONPATH): the child runs the
         # code its parent runs, wherever it was started from
-        proc = subprocess.Popen([sys.executable, "-P", "-m", module, str(os.getpid()), *args],
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, close_fds=True)
+        from exhil.launch import python
+        # no pre-exec hook (this process may have threads): the child sets its parent-death signal itself
+        proc = python("-P", "-m", module, str(os.getpid()), *args, name=module, session=False, die_with_parent=False,
+                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, close_fds=True)
         return cls(proc, module)
 
     def alive(self) -> bool:
@@ -107,11 +109,8 @@ def child_setup() -> int:
     """First thing in the child: die with the parent, ignore its signals, leave its CPUs. Returns the
     parent's pid (argv[1])."""
     parent = int(sys.argv[1])
-    try:
-        import ctypes
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)     # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+    from exhil.launch import die_with_parent
+    die_with_parent(signal.SIGTERM)
     if os.getppid() != parent:          # it died before the line above
         os._exit(0)
 

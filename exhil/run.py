@@ -13,9 +13,6 @@ import dataclasses
 import json
 import logging
 import os
-import signal
-import subprocess
-import sys
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -25,6 +22,7 @@ import numpy as np
 
 from dbc.codec import BusContract
 from ecu_sim.node import EcuNode
+from exhil import launch
 from dbc.canopen_map import HEARTBEAT_BASE, canopen_config, device_reads
 from exhil_lib.busio import IN_PROCESS, open_bus
 from exhil_lib.errors import BadValue
@@ -517,21 +515,6 @@ def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_fa
 
 
 # ---------------------------------------------------------------------------- separate processes
-def _die_with_parent() -> None:
-    """In a child: end (SIGTERM) when the parent dies, so no orphan keeps talking on the bus."""
-    try:
-        import ctypes
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)     # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
-def _child(cmd: list[str], log_path: Path) -> subprocess.Popen:
-    fh = open(log_path, "w")
-    return subprocess.Popen([sys.executable, "-m", "exhil.cli", *cmd], stdout=fh, stderr=subprocess.STDOUT,
-                            start_new_session=True, preexec_fn=_die_with_parent)
-
-
 def run_multiprocess(cfg: RunConfig, profile: Profile, *, log_dir: Path | None = None, telemetry=None,
                      before_gateway=None, after_gateway=None, until_cycle_done: bool = True):
     """Plant and ECU as child processes on the shared bus, the gateway here.
@@ -547,15 +530,14 @@ def run_multiprocess(cfg: RunConfig, profile: Profile, *, log_dir: Path | None =
     # first the bus and the gateway: a bus that cannot open, or a scenario, controller or gain set that
     # does not exist, is said once, here, before any child starts
     bus = open_node_bus(profile, GATEWAY_READS, contract)
-    children: dict[str, subprocess.Popen] = {}
+    children = launch.Group(log_dir)
     try:
         gateway = build_gateway(bus, profile, cfg, telemetry=telemetry)
         # lockstep: tick 0 waits for the ECU's autostart, so that every layout starts on the same tick
         await_start = ["--await-start"] if cfg.mode == "lockstep" else []
-        children["plant"] = _child(["plant", "--scenario", cfg.scenario, *await_start, *common, *timing, *tel],
-                                   log_dir / "plant.log")
-        children["ecu"] = _child(["ecu", "run", "--autostart", *common, *timing, *tel], log_dir / "ecu.log")
-        peers_alive = lambda: _children_failed(children, log_dir) is None  # noqa: E731
+        children.start("plant", ["plant", "--scenario", cfg.scenario, *await_start, *common, *timing, *tel])
+        children.start("ecu", ["ecu", "run", "--autostart", *common, *timing, *tel])
+        peers_alive = lambda: children.first_exit() is None  # noqa: E731
         clock = make_clock(gateway, cfg.mode, capacity_s=START_DELAY + gateway.table.duration + 10.0,
                            stall_timeout=cfg.stall_timeout, peers_alive=peers_alive)
         t_wall = time.perf_counter()
@@ -571,19 +553,18 @@ def run_multiprocess(cfg: RunConfig, profile: Profile, *, log_dir: Path | None =
             gateway.run(clock, until_cycle_done=until_cycle_done,
                         max_time=START_DELAY + gateway.table.duration + (5.0 if until_cycle_done else 0.0))
         except (LockstepStalled, PeerFailed) as exc:
-            raise PeerFailed(_children_failed(children, log_dir) or str(exc)) from None
+            raise PeerFailed(children.first_exit() or str(exc)) from None
         wall = time.perf_counter() - t_wall
         close_gateway_log(gateway)
         if after_gateway is not None:
             after_gateway()
         # a node process that ended during the run (a plant whose FMU crashed it), and a plant model
         # that failed (its log says what and when): the run's account names them
-        return gateway, clock, wall, {"log_dir": str(log_dir), "exited": _children_failed(children, log_dir),
+        return gateway, clock, wall, {"log_dir": str(log_dir), "exited": children.first_exit(),
                                       "plant_failure": _logged_plant_failure(log_dir / "plant.log")}
     finally:
         bus.shutdown()
-        for p in children.values():
-            _terminate(p)
+        children.stop_all(timeout=5)
 
 
 def _logged_plant_failure(path: Path) -> str | None:
@@ -603,16 +584,6 @@ class PeerFailed(RuntimeError):
     """A node process of the run exited or stopped answering (the message says which, and why)."""
 
 
-def _children_failed(children: dict, log_dir: Path) -> str | None:
-    """One line on the first child process that has exited, with the last line of its log."""
-    for name, p in children.items():
-        if p.poll() is not None:
-            lines = [ln for ln in (log_dir / f"{name}.log").read_text(errors="replace").splitlines() if ln.strip()]
-            return (f"the {name} process exited with code {p.returncode}: "
-                    f"{lines[-1].strip() if lines else '(no output)'} (its log: {log_dir / (name + '.log')})")
-    return None
-
-
 def _wait_for_peers(gateway: GatewayNode, timeout: float, alive=None) -> None:
     """Realtime start: wait until every position sensor and the ECU's heartbeat are on the bus, then
     drop what queued up. Frames are read straight off the bus here, not through the gateway's inbox:
@@ -629,19 +600,6 @@ def _wait_for_peers(gateway: GatewayNode, timeout: float, alive=None) -> None:
                          f"missing: {sorted(missing)}")
     while bus.recv(0.0) is not None:            # the backlog
         pass
-
-
-def _terminate(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        try:
-            os.killpg(p.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            return
-        try:
-            p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 # ---------------------------------------------------------------------------- entry point

@@ -37,9 +37,8 @@ RELAXED = ["--timing=sensor_timeout=0.25", "--timing=valve_timeout=0.1", "--timi
 
 @contextmanager
 def hogs(n: int):
-    from exhil.run import _die_with_parent
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=_die_with_parent)
-             for _ in range(n)]
+    from exhil.launch import cpu_hogs
+    procs = cpu_hogs(n)
     try:
         yield procs
     finally:
@@ -49,23 +48,21 @@ def hogs(n: int):
             p.wait()
 
 
-def _spawn(log: Path, *argv: str, stdout=None) -> subprocess.Popen:
-    from exhil.run import _die_with_parent
-    return subprocess.Popen([sys.executable, "-m", "exhil.cli", *argv], cwd=ROOT,
-                            stdout=stdout if stdout is not None else open(log, "w"), stderr=subprocess.STDOUT,
-                            start_new_session=True, preexec_fn=_die_with_parent, text=True)
+def _spawn(log: Path, *argv: str, stdout=None):
+    """`exhil ARGV` in a process of its own (exhil/launch.py), logging to `log`, or to `stdout` if given."""
+    from exhil import launch
+    if stdout is None:
+        return launch.start_node(log.stem, list(argv), log, cwd=ROOT, text=True)
+    return launch.spawn([sys.executable, "-m", "exhil.cli", *argv], name=log.stem, stdout=stdout,
+                        stderr=subprocess.STDOUT, cwd=ROOT, text=True)
 
 
 def _stop(*procs) -> None:
     for p in procs:
         if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
+            p.signal_all(signal.SIGTERM)
     for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+        p.stop(timeout=10)
 
 
 def _wait_for_status(common: list[str], timeout: float) -> bool:

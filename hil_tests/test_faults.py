@@ -65,7 +65,7 @@ def test_a_recording_that_lost_frames_says_so():
     """The matrix judges from a second listener's recording; a listener that fell behind (its socket
     buffer overflowed) loses frames, which would look like a slow or missing reaction. The plant's
     sim.tick numbers show the gap, so the case is reported as a lossy measurement and run again."""
-    from exhil.faults import build_timeline
+    from exhil.judge import build_timeline
     contract = BusContract.from_profile(PROFILE)
     frames = [(0.0, m) for k in (0, 1, 2, 5, 6, 9) for m in contract.encode_roles({"sim.tick": k})]
     tl = build_timeline(frames, contract, PERIOD, "arm")

@@ -1,7 +1,7 @@
 """The lifecycle model test (issue 9): random sequences of operator requests (two terminals), node kills,
 graceful stops, restarts, late joins and pauses, with plant, ECU and gateway in separate processes on a
 real bus (udp_multicast, one group per sequence), judged after every step from the frames a second
-listener recorded (exhil/lifecycle.py: Invariants).
+listener recorded (exhil/judge.py: Invariants).
 
 hypothesis drives it as a RuleBasedStateMachine: LIFECYCLE_SEQUENCES (default 200) sequences of at least
 20 steps each. The data is derandomised, so CI runs the same sequences every time (set
@@ -24,8 +24,9 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, rule, run_stat
 import can
 
 from dbc.codec import BusContract, choice_table
-from exhil.lifecycle import (ACTIONS, LIFECYCLE_CASES, MARKER_ID, NODES, RECORDING_RETRIES, Bench, Event,
-                             Invariants, Launcher, run_steps, start_all)
+from exhil.judge import MARKER_ID, NODES, Event, Invariants
+from exhil.launch import WarmLauncher
+from exhil.lifecycle import ACTIONS, LIFECYCLE_CASES, RECORDING_RETRIES, LifecycleRig, run_steps, start_all
 from exhil_lib.frames import CanFrame
 from exhil_lib.profile import load_profile
 
@@ -41,7 +42,7 @@ def _bus() -> str:
 
 @pytest.fixture(scope="module")
 def launcher():
-    lau = Launcher()
+    lau = WarmLauncher()
     yield lau
     lau.close()
 
@@ -62,22 +63,22 @@ def _state_machine(launcher, work: Path, log: list):
     class Lifecycle(RuleBasedStateMachine):
         def __init__(self):
             super().__init__()
-            self.bench = Bench(launcher, Path(tempfile.mkdtemp(dir=work)), _bus())
+            self.rig = LifecycleRig(launcher, Path(tempfile.mkdtemp(dir=work)), _bus())
             self.steps = []
-            start_all(self.bench)
+            start_all(self.rig)
 
         @rule(step=STEP)
         def one_step(self, step):
             self.steps.append(step)
-            run_steps(self.bench, [step])
+            run_steps(self.rig, [step])
 
         @invariant()
         def invariants_hold(self):
-            problems = self.bench.check()
+            problems = self.rig.check()
             assert not problems, "\n".join(problems) + f"\nsteps: {self.steps}"
 
         def teardown(self):
-            problems = self.bench.close()
+            problems = self.rig.close()
             log.append(len(self.steps))
             assert not problems, "\n".join(problems) + f"\nsteps: {self.steps}"
 
@@ -108,14 +109,14 @@ def test_random_sequences_keep_every_invariant(launcher, tmp_path):
 @pytest.mark.parametrize("case", LIFECYCLE_CASES, ids=lambda c: c.name)
 def test_named_sequences(launcher, tmp_path, case):
     for attempt in range(1 + RECORDING_RETRIES):        # a recording that lost frames is not judged: again
-        bench = Bench(launcher, tmp_path / f"run{attempt}", _bus())
-        start_all(bench)
-        run_steps(bench, case.steps)
-        problems = bench.close()
-        if not bench.recording_lost:
+        rig = LifecycleRig(launcher, tmp_path / f"run{attempt}", _bus())
+        start_all(rig)
+        run_steps(rig, case.steps)
+        problems = rig.close()
+        if not rig.recording_lost:
             break
     assert not problems, "\n".join(problems)
-    assert bench.refused() == []
+    assert rig.refused() == []
 
 
 # ---------------------------------------------------------------------------- the judge itself

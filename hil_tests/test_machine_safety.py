@@ -545,7 +545,7 @@ def test_a_forger_in_estop_and_off_moves_nothing_and_the_gateway_latches_at_once
 
 # ---------------------------------------------------------------------------- the fault matrix's judge
 def test_a_case_that_does_not_recover_says_which_step_did_not_happen():
-    from exhil.faults import Timeline, recovery
+    from exhil.judge import Timeline, recovery
     tl = Timeline(PERIOD, "boom")
     assert recovery(tl)[1] == "no ECU status in the recording"
     tl.ecu = [(0, 2, False, 0), (100, 2, False, 0)]

@@ -21,6 +21,7 @@ import threading
 import time
 from pathlib import Path
 
+from exhil import launch
 from exhil.telemetry.config import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[2]
@@ -88,8 +89,9 @@ class Rig:
         log = self.dir / f"{name}.log"
         self.logs[name] = log
         fh = open(log, "w")
-        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
-                                env=_env(), cwd=REPO)
+        # the rig stops each in order (stop_all); no pre-exec hook: this process runs threads (the listener)
+        proc = launch.spawn(cmd, name=name, session=False, die_with_parent=False, stdout=fh, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, text=True, env=_env(), cwd=REPO)
         fh.close()
         self.procs[name] = proc
         return proc

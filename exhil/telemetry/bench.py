@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from exhil import launch
 from exhil.telemetry.config import free_tcp_port
 
 STALLED_SUBSCRIBER = r"""
@@ -72,15 +73,15 @@ RELAXED = {"sensor_timeout": 0.5, "valve_timeout": 0.5, "heartbeat_timeout": 1.0
 
 def start_reader(machine: str, rendezvous: str, seconds: float = 3600) -> subprocess.Popen:
     """A subscriber process that reads and decodes everything (so the publisher builds every batch)."""
-    proc = subprocess.Popen([sys.executable, "-c", READER, machine, rendezvous, str(seconds)],
-                            stdout=subprocess.PIPE, text=True)
+    proc = launch.python("-c", READER, machine, rendezvous, str(seconds), name="reader", session=False,
+                         die_with_parent=False, stdout=subprocess.PIPE, text=True)
     proc.stdout.readline()
     return proc
 
 
 def start_stalled(rendezvous: str, seconds: float = 3600) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-c", STALLED_SUBSCRIBER, rendezvous, str(seconds)],
-                            stdout=subprocess.PIPE, text=True)
+    proc = launch.python("-c", STALLED_SUBSCRIBER, rendezvous, str(seconds), name="stalled subscriber",
+                         session=False, die_with_parent=False, stdout=subprocess.PIPE, text=True)
     proc.stdout.readline()
     return proc
 
@@ -126,8 +127,8 @@ class _Viewers:
 
         def start(cmd, name, cwd=REPO):
             log = open(self.dir / f"{name}.log", "w")
-            self.procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                               cwd=cwd))
+            self.procs.append(launch.spawn(cmd, name=name, session=False, die_with_parent=False, stdout=log,
+                                           stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=cwd))
             log.close()
         start(exhil_cmd("foxglove", "--port", str(fx_port), *zen), "foxglove")
         start(exhil_cmd("panel", "--port", str(panel_port), "--view-only", *zen), "panel")
