@@ -13,7 +13,7 @@ Every process started here
 Two ways to start a node: `start_node` execs a fresh `python -m exhil.cli ...` (1-2 s of imports), and a
 `WarmLauncher` forks it from a warm process that has imported everything once (0.1 s a start: the
 lifecycle sequences and the fault matrix restart nodes dozens of times). Both give the same interface
-(pid, poll, wait, returncode, stop, exit_reason). `python -m exhil.launch --warm` is the warm process.
+(pid, poll, wait, returncode, stop, exit_reason). The warm process is exhil/launch_warm.py.
 """
 
 from __future__ import annotations
@@ -81,12 +81,17 @@ class _Stoppable:
         """`sig` (a graceful stop), then SIGKILL if it has not ended after `timeout` s; its exit code."""
         if self.poll() is None:
             self.signal_all(sig)
-            try:
-                self.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.signal_all(signal.SIGKILL)
-                self.wait()
+            self.wait_or_kill(timeout)
         return self.returncode
+
+    def wait_or_kill(self, timeout: float) -> int:
+        """Wait for it to end (signalled already: a second SIGTERM would cut its goodbye short); SIGKILL
+        after `timeout` s."""
+        try:
+            return self.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.signal_all(signal.SIGKILL)
+            return self.wait()
 
     def exit_reason(self) -> str | None:
         """None while it runs; else one line: its code, its last log line, its log."""
@@ -174,8 +179,9 @@ class Group:
         running = [p for p in self.procs.values() if p.poll() is None]
         for p in running:
             p.signal_all(signal.SIGTERM)
+        end = time.monotonic() + timeout
         for p in running:
-            p.stop(timeout=timeout)
+            p.wait_or_kill(max(0.0, end - time.monotonic()))
 
     def log(self, name: str, tail: int = 2000) -> str:
         path = self.log_dir / f"{name}.log"
@@ -190,7 +196,7 @@ class WarmLauncher:
 
     def __init__(self):
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-        self.proc = python("-m", "exhil.launch", "--warm", name="launcher", session=False, stdin=subprocess.PIPE,
+        self.proc = python("-m", "exhil.launch_warm", name="launcher", session=False, stdin=subprocess.PIPE,
                            stdout=subprocess.PIPE, text=True, bufsize=1, env=env)
         ready = self.proc.stdout.readline()
         if ready.strip() != "ready":
@@ -240,91 +246,3 @@ class Forked(_Stoppable):
                 raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout)
             time.sleep(0.005)
         return self.returncode
-
-
-def _serve() -> int:
-    """The warm process: import what the nodes need, load the compiled plant, then fork on request."""
-    die_with_parent()
-    import gc
-    import importlib
-    import numpy as np
-    from exhil_lib.machine import load_machine
-    from exhil.run import RunConfig, build_control, resolve_profile
-    from plant_server.model import ExcavatorPlant
-    # what the commands import when they run: imported once here, shared by every fork
-    for module in ("exhil.node_commands", "exhil.run", "ecu_sim.node", "ecu_sim.client", "gateway.node", "plant_server.node",
-                   "plant_server.faults", "exhil.telemetry.cli", "exhil_lib.rt", "can.interfaces.udp_multicast"):
-        importlib.import_module(module)
-    profile = resolve_profile(RunConfig())
-    build_control(profile, RunConfig())
-    plant = ExcavatorPlant(load_machine(profile.machine))
-    plant.reset(np.array([0.3, 0.3, 0.3]))
-    plant.step(0.001, np.zeros(3), np.zeros(3))
-    exits: dict[int, int] = {}
-    # the heap the forks share, collected and frozen once: a node's own collection at the start of its
-    # loop then scans only what it built itself, and no fork copies every page by touching it
-    gc.collect()
-    gc.freeze()
-    print("ready", flush=True)
-    for line in sys.stdin:
-        req = json.loads(line)
-        _reap(exits)
-        if req["op"] == "spawn":
-            sys.stdout.flush()
-            pid = os.fork()
-            if pid == 0:
-                _become_node(req["argv"], req["log"])
-            reply = {"pid": pid}
-        else:
-            pid = int(req["pid"])
-            for _ in range(2):
-                if pid not in exits:
-                    _reap(exits)
-            reply = {"rc": exits.get(pid)}
-        print(json.dumps(reply), flush=True)
-    return 0
-
-
-def _reap(exits: dict) -> None:
-    while True:
-        try:
-            pid, status = os.waitpid(-1, os.WNOHANG)
-        except ChildProcessError:
-            return
-        if pid == 0:
-            return
-        exits[pid] = os.waitstatus_to_exitcode(status)
-
-
-def _become_node(argv: list[str], log: str) -> None:
-    """In the fork: a node process of its own (own session, own log), dying with the launcher."""
-    rc = 1
-    try:
-        os.setsid()
-        die_with_parent(signal.SIGKILL)
-        fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        os.dup2(fd, 1)
-        os.dup2(fd, 2)
-        null = os.open(os.devnull, os.O_RDONLY)
-        os.dup2(null, 0)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        from exhil.node_commands import main
-        rc = main(argv)
-    except SystemExit as exc:
-        rc = exc.code if isinstance(exc.code, int) else 1
-    except BaseException:  # noqa: BLE001 - the node's own traceback, in its log, is the evidence
-        import traceback
-        traceback.print_exc()
-        rc = 1
-    finally:
-        try:
-            sys.stdout.flush()
-            sys.stderr.flush()
-        finally:
-            os._exit(rc or 0)
-
-
-if __name__ == "__main__":
-    if sys.argv[1:] == ["--warm"]:
-        sys.exit(_serve())
-    sys.exit("python -m exhil.launch --warm (internal: the warm process of exhil/launch.py)")

@@ -62,7 +62,7 @@ def _stop(*procs) -> None:
         if p.poll() is None:
             p.signal_all(signal.SIGTERM)
     for p in procs:
-        p.stop(timeout=10)
+        p.wait_or_kill(10)
 
 
 def _wait_for_status(common: list[str], timeout: float) -> bool:

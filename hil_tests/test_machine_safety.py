@@ -162,10 +162,9 @@ def test_a_counter_gap_after_a_stall_of_the_gateway_is_a_new_sequence_not_a_faul
 
 
 # ---------------------------------------------------------------------------- a late, stalled gateway
-def _spawn(log: Path, *argv, **kw) -> subprocess.Popen:
-    from exhil.run import _die_with_parent
-    return subprocess.Popen([sys.executable, "-m", "exhil.cli", *argv], cwd=ROOT, stdout=open(log, "w"),
-                            stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent, **kw)
+def _spawn(log: Path, *argv, **kw):
+    from exhil.launch import start_node
+    return start_node(log.stem, list(argv), log, cwd=ROOT, **kw)
 
 
 def _stop(*procs) -> None:
@@ -179,9 +178,9 @@ def _stop(*procs) -> None:
             os.killpg(p.pid, signal.SIGKILL)
 
 
-def _hogs(n: int) -> list[subprocess.Popen]:
-    from exhil.run import _die_with_parent
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=_die_with_parent) for _ in range(n)]
+def _hogs(n: int):
+    from exhil.launch import cpu_hogs
+    return cpu_hogs(n)
 
 
 def _wait_line(path: Path, text: str, timeout: float) -> bool:

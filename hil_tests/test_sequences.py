@@ -44,10 +44,9 @@ def _exhil(*argv, timeout=120, **kw) -> subprocess.CompletedProcess:
                           timeout=timeout, **kw)
 
 
-def _spawn(log: Path, *argv) -> subprocess.Popen:
-    from exhil.run import _die_with_parent
-    return subprocess.Popen([sys.executable, "-m", "exhil.cli", *argv], cwd=ROOT, stdout=open(log, "w"),
-                            stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
+def _spawn(log: Path, *argv):
+    from exhil.launch import start_node
+    return start_node(log.stem, list(argv), log, cwd=ROOT)
 
 
 def _stop(*procs) -> None:
