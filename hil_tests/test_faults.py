@@ -72,6 +72,29 @@ def test_a_recording_that_lost_frames_says_so():
     assert tl.lost_ticks == 2 + 2 and tl.ticks == 10
 
 
+def test_the_judge_sees_a_fault_when_the_gateway_supervisor_does():
+    """"Detectable" is the gateway's own supervisor, built from the profile, fed the recorded frames: sensor
+    noise from tick 100 on a smooth ramp is seen within a few samples (the supervisor's window holds the
+    smooth ones before it; the copy of the rules the judge held before started its window at the injection
+    and said 18 ticks here, 10 ticks late in the matrix), and a profile that allows more noise has none."""
+    import dataclasses
+    from exhil.judge import build_timeline, detectable_tick
+    from gateway.supervisor import Limits
+    contract = BusContract.from_profile(PROFILE)
+    rng = np.random.default_rng(1)
+    frames = []
+    for k in range(300):
+        noise = 3e-4 * rng.standard_normal() if k >= 100 else 0.0
+        frames += [(0.0, m) for m in contract.encode_roles(
+            {"boom.position": 0.3 + 1e-4 * k + noise, "arm.position": 0.3, "bucket.position": 0.3}, CanFrame.build)]
+        frames += [(0.0, m) for m in contract.encode_roles({"sim.tick": k}, CanFrame.build)]
+    tl = build_timeline(frames, contract, PERIOD, "arm")
+    case = CASES["sensor noise (0.3 mm)"]
+    det = detectable_tick(case, tl, PROFILE, 100)
+    assert det is not None and 100 <= det < 100 + Limits().noise_window // 2, det      # 104; the copy said 118
+    assert detectable_tick(case, tl, dataclasses.replace(PROFILE, supervision={"noise_rms": 0.01}), 100) is None
+
+
 @pytest.mark.vcan
 @pytest.mark.parametrize("name", ["bad CRC", "frame loss, burst of 20", "E-stop in mid-motion",
                                   "gateway killed in mid-motion"])
