@@ -22,7 +22,6 @@ import numpy as np
 
 from dbc.codec import BusContract
 from ecu_sim.node import EcuNode
-from exhil import launch
 from dbc.canopen_map import HEARTBEAT_BASE, canopen_config, device_reads
 from exhil_lib.busio import IN_PROCESS, open_bus
 from exhil_lib.errors import BadValue
@@ -521,6 +520,7 @@ def run_multiprocess(cfg: RunConfig, profile: Profile, *, log_dir: Path | None =
 
     before_gateway / after_gateway: called with the children running, just before and after the
     gateway's run (the benchmark measures the machine's floor there)."""
+    from exhil import launch
     log_dir = Path(log_dir or Path(os.environ.get("TMPDIR", "/tmp")) / f"exhil-run-{uuid.uuid4().hex[:8]}")
     log_dir.mkdir(parents=True, exist_ok=True)
     common = ["--profile", str(profile.source), "--bus", str(profile.bus), "--mode", cfg.mode]
