@@ -342,6 +342,13 @@ class Invariants:
     2 valve frames" however this machine stalls. Events (the bench's markers) say which gateway is on the
     bus, and which nodes run."""
 
+    @classmethod
+    def for_timing(cls, contract: BusContract, timing) -> "Invariants":
+        """The invariants of nodes that run at `timing` (the profile's, with the run's overrides, as the
+        nodes read it): a peer paused for half its timeout or more may be taken as silent."""
+        return cls(contract, silent_after={"plant": 0.5 * timing.sensor_timeout, "ecu": 0.5 * timing.heartbeat_timeout},
+                   sensor_timeout=timing.sensor_timeout, heartbeat_timeout=timing.heartbeat_timeout)
+
     def __init__(self, contract: BusContract, silent_after: dict[str, float] | None = None,
                  sensor_timeout: float | None = None, heartbeat_timeout: float | None = None):
         self.c = contract

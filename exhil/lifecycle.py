@@ -29,6 +29,7 @@ machine stalls. The invariants themselves are the judge's (exhil/judge.py: `Inva
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import time
@@ -87,11 +88,9 @@ class LifecycleRig:
         self.incarnations = {n: 0 for n in NODES}
         self.answers: list[tuple[str, str, object]] = []     # (terminal, action, RequestResult)
         self.answer_steps: list[int] = []                    # the marker of each request
-        # a peer paused for half its timeout or more may be taken as silent: the bus is not clean after it
-        self.invariants = Invariants(self.contract, silent_after={"plant": 0.5 * self.timing["sensor_timeout"],
-                                                                  "ecu": 0.5 * self.timing["heartbeat_timeout"]},
-                                     sensor_timeout=self.timing["sensor_timeout"],
-                                     heartbeat_timeout=self.timing["heartbeat_timeout"])
+        # judged at the timing the nodes run at: the profile's, with the overrides they are given
+        self.invariants = Invariants.for_timing(self.contract,
+                                                dataclasses.replace(self.profile.timing, **self.timing))
         self._fed = 0
 
     # ---------------------------------------------------------------- steps
