@@ -129,7 +129,8 @@ def spawn(cmd: list[str], *, name: str | None = None, log: Path | None = None, s
 
 def python(*args: str, **kw) -> Process:
     """`python ARGS` in this interpreter (a module with -m, a script with -c)."""
-    return spawn([sys.executable, *args], name=kw.pop("name", args[1] if len(args) > 1 else "python"), **kw)
+    name = kw.pop("name", None) or next((a for a in args if not a.startswith("-")), "python")
+    return spawn([sys.executable, *args], name=name, **kw)
 
 
 def start_node(name: str, argv: list[str], log: Path, **kw) -> Process:
