@@ -119,14 +119,14 @@ def run_case(case: CanopenCase, profile: Profile) -> CanopenCaseResult:
     def on_start(plant, ecu, gateway):
         taps.append(_Tap(gateway.bus.channel_id))
         if case.at == "bring-up":
-            plant.canopen.devices.inject(case.node, case.action, **case.kw)
+            plant.adapter.devices.inject(case.node, case.action, **case.kw)
 
     def on_tick(t, plant, ecu, gateway):
         k = state["tick"] = state["tick"] + 1
         taps[0].take(k)
         if case.at == "loop" and k == inject_tick:
-            plant.canopen.devices.inject(case.node, case.action, **case.kw)
-        if k >= inject_tick and all(c == 0.0 for c in plant.canopen.spool_commands):
+            plant.adapter.devices.inject(case.node, case.action, **case.kw)
+        if k >= inject_tick and all(c == 0.0 for c in plant.adapter.spool_commands):
             valves_neutral.append(k)
 
     run_cfg = RunConfig(scenario="s1", controller="fo-astsmc", profile=str(profile.source))

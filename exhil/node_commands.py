@@ -57,7 +57,7 @@ def _gateway(args, stop) -> int:
     stalled = None
     try:
         gw = build_gateway(bus, profile, cfg, telemetry=tel)
-        bring_up_over_bus(gw, args.stall_timeout)        # a CANopen machine's devices (not in listen-only, dry-run)
+        bring_up_over_bus(gw, args.stall_timeout)        # the machine adapter's devices (not in listen-only, dry-run)
         clock = make_clock(gw, cfg.mode, capacity_s=gw.table.duration + 60, stall_timeout=args.stall_timeout)
         t0 = time.perf_counter()
         if cfg.gateway_mode != "normal":
@@ -173,7 +173,7 @@ def _node_process(profile, reads, args):
 
 
 def cmd_plant(args) -> int:
-    from exhil.run import PLANT_READS, build_plant, make_clock, resolve_profile, serve_devices_for_bring_up
+    from exhil.run import PLANT_READS, build_plant, make_clock, resolve_profile
     profile = resolve_profile(_run_config(args))
     refuse_in_process_bus(profile, "plant")
     plant = None
@@ -185,7 +185,7 @@ def cmd_plant(args) -> int:
             period = profile.timing.period
             clock = make_clock(plant, args.mode, stall_timeout=args.stall_timeout)
             print(f"plant on {profile.bus} ({args.mode}), scenario {args.scenario}", flush=True)
-            serve_devices_for_bring_up(plant, stop=lambda: stop[0])      # a CANopen machine's devices
+            plant.adapter.serve_bring_up(stop=lambda: stop[0])      # a machine's devices (its adapter's)
             max_ticks = int(args.max_time / period) if args.max_time else None
             try:
                 plant.run(clock, stop=lambda: stop[0] or (max_ticks is not None and plant.ticks >= max_ticks))

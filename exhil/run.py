@@ -25,7 +25,6 @@ import numpy as np
 
 from dbc.codec import BusContract
 from ecu_sim.node import EcuNode
-from dbc.canopen_map import HEARTBEAT_BASE, canopen_config, device_reads
 from exhil_lib.busio import IN_PROCESS, open_bus
 from exhil_lib.errors import BadValue
 from exhil_lib.clock import LockstepClock, LockstepStalled, RealTimeClock
@@ -42,6 +41,7 @@ from gateway.node import GatewayNode
 from gateway.sequencer import CycleTable
 from gateway.supervisor import Limits
 from exhil_lib import roles
+from plant_server.machine_adapter import plant_adapter_class
 from plant_server.node import PlantNode
 from plant_server.plant_factory import is_fmu_profile, make_plant_model
 from plant_server.plant_model import PlantModelFailed
@@ -86,6 +86,7 @@ def check_config(cfg: RunConfig, *, bus: bool = True) -> Profile:
     one line."""
     profile = resolve_profile(cfg)
     Limits.from_profile(profile)                      # a [supervision] table the gateway cannot take
+    plant_adapter_class(profile.adapter)              # the machine adapter it names (plant_server/machine_adapter.py)
     machine = load_machine(profile.machine)
     gains = resolve_gains(cfg, profile)
     try:                                              # the law takes its gains (a missing or unknown one)
@@ -191,10 +192,9 @@ def close_gateway_log(gateway: GatewayNode) -> None:
 def build_plant(bus, profile: Profile, scenario_name: str, *, faults=None, sim_clock: bool = False,
                 telemetry=None, await_start: bool = False) -> PlantNode:
     """faults: a PlantFaults, or fault spec strings (plant_server/faults.py)."""
-    if faults and canopen_config(profile) is not None:
-        raise BadValue(f"--fault injects into the bench's sensor and valve nodes, which the CANopen machine of "
-                       f"profile {profile.name} does not have: its device faults are `exhil faults --profile "
-                       f"{profile.name}`'s")
+    adapter = plant_adapter_class(profile.adapter)          # an unknown one: said before anything is built
+    if faults:
+        adapter.refuse_faults(profile)                       # a machine without the bench's nodes
     machine = load_machine(profile.machine)
     if faults is not None and not hasattr(faults, "on_sensor_values"):
         from plant_server.faults import PlantFaults
@@ -264,55 +264,35 @@ def make_clock(node, mode: str, *, capacity_s: float = 0.0, stall_timeout: float
 def open_node_bus(profile: Profile, roles, contract: BusContract | None = None):
     """A node's bus, filtered to the frames it reads; roles None: unfiltered (the gateway watches
     the whole bus, so that a flood of unknown frames is seen, not silently dropped by a filter). The
-    plant of a CANopen machine also reads what its devices do: NMT, SYNC, the set points, SDO requests."""
+    plant also reads what its machine adapter's devices read (plant_server/machine_adapter.py)."""
     if roles is None:
         return open_bus(profile.bus)
     contract = contract or BusContract.from_profile(profile)
     filters = node_filters(contract, roles)
-    cfg = canopen_config(profile) if roles is PLANT_READS else None
-    if cfg is not None:
+    if roles is PLANT_READS:
         known = {f["can_id"] for f in filters if not f["extended"]}
-        filters += [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in device_reads(cfg) if i not in known]
+        filters += [{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                    for i in plant_adapter_class(profile.adapter).frames_read(profile) if i not in known]
     return open_bus(profile.bus, can_filters=filters)
 
 
-def bring_up_devices(plant: PlantNode, gateway: GatewayNode) -> None:
-    """One process, a CANopen machine: the gateway's bring-up (its NMT master over SDO, in wall time) with
-    the plant's devices answering on a thread meanwhile; then the devices go on on the run's clock."""
-    if gateway.canopen is None or plant.canopen is None or not gateway.transmit:
-        return
-    devices = plant.canopen.devices
-    devices.start_thread(plant.bus, lambda: (plant.state.positions, plant.state.spools))
-    try:
-        gateway.bring_up()
-    finally:
-        devices.stop_thread()
-        plant.inbox.discard_pending()
-        devices.set_clock(0.0)
-
-
-def serve_devices_for_bring_up(plant: PlantNode, stop=None) -> None:
-    """A plant process of a CANopen machine, before its loop: its devices answer the gateway's bring-up
-    (NMT, SDO) on this thread in wall time, until the gateway announces itself (its first status frame
-    follows its bring-up); every other frame goes to the plant's inbox meanwhile. Then the devices go on
-    on the node's clock, without a jump in their own time."""
-    if plant.canopen is None:
-        return
-    devices, handle = plant.canopen.devices, plant.inbox._handle
-    devices.serve(plant.bus, lambda: (plant.state.positions, plant.state.spools),
-                  until=lambda: plant.gateway_seen or (stop is not None and stop()), other=lambda msg: handle(msg, 0.0))
-    devices.set_clock(0.0)
+def bring_up_embedded(plant: PlantNode, gateway: GatewayNode) -> None:
+    """One process: the gateway's bring-up of the machine's devices (in wall time), the plant's adapter
+    answering it on a thread meanwhile (nothing to bring up on a plain CAN machine)."""
+    if gateway.transmit:
+        with plant.adapter.answering_bring_up():
+            gateway.bring_up()
 
 
 def bring_up_over_bus(gateway: GatewayNode, timeout: float, alive=None) -> None:
-    """A gateway process of a CANopen machine: wait (up to `timeout`) until every node's heartbeat is on
-    the bus (a plant process still starting up is not yet a missing node), then bring them up. A node still
-    unheard is then the bring-up's to find, or to refuse (CANOPEN_NODE_MISSING, naming it)."""
-    co = gateway.canopen
-    if co is None or not gateway.transmit:
+    """A gateway process: wait (up to `timeout`) until every node its adapter brings up has been heard on
+    the bus (a plant process still starting up is not yet a missing node), then bring them up. A node
+    still unheard is then the bring-up's to find, or to refuse (naming it)."""
+    if not gateway.transmit:
         return
-    heartbeats = {HEARTBEAT_BASE + n.node_id for n in co.cfg.nodes}
-    _heard_on_bus(gateway.bus, heartbeats, lambda msg: msg.arbitration_id, timeout, alive)
+    peers = gateway.adapter.peers_before_bring_up()
+    if peers:
+        _heard_on_bus(gateway.bus, peers, lambda msg: msg.arbitration_id, timeout, alive)
     gateway.bring_up()
 
 
@@ -480,7 +460,7 @@ def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_fa
             node.use_clock(clock)
         if on_start is not None:
             on_start(plant, ecu, gateway)
-        bring_up_devices(plant, gateway)
+        bring_up_embedded(plant, gateway)
         gateway.start()
         ecu.start()
         # the start handshake, before time begins: the gateway hears the ECU (and takes its cycle
@@ -560,7 +540,7 @@ def run_multiprocess(cfg: RunConfig, profile: Profile, *, log_dir: Path | None =
                            stall_timeout=cfg.stall_timeout, peers_alive=peers_alive)
         t_wall = time.perf_counter()
         try:
-            bring_up_over_bus(gateway, cfg.stall_timeout, alive=peers_alive)      # a CANopen machine's devices
+            bring_up_over_bus(gateway, cfg.stall_timeout, alive=peers_alive)      # the machine adapter's devices
             if cfg.mode == "realtime":
                 _wait_for_peers(gateway, timeout=cfg.stall_timeout, alive=peers_alive)
             if before_gateway is not None:
@@ -618,8 +598,8 @@ def _wait_for_peers(gateway: GatewayNode, timeout: float, alive=None) -> None:
     drop what queued up. Frames are read straight off the bus here, not through the gateway's inbox:
     its supervisor must not compare the first position of the run with one from seconds earlier."""
     contract, bus = gateway.contract, gateway.bus
-    # a CANopen machine's sensors are known to be there (the bring-up) and send only on the gateway's SYNC
-    waited = (roles.ECU_MODE,) if gateway.canopen is not None else (*roles.POSITION, roles.ECU_MODE)
+    # sensors that send only when the gateway asks (its adapter's) are known to be there from the bring-up
+    waited = (*roles.POSITION, roles.ECU_MODE) if gateway.adapter.start_waits_for_positions else (roles.ECU_MODE,)
     def message(msg):
         frame = contract.decode(msg)
         return frame.message if frame is not None and frame.valid else None

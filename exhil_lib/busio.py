@@ -317,6 +317,11 @@ class Inbox:
     def _skip(self, msg: can.Message, now: float) -> None:
         self.skipped += 1
 
+    def handle(self, msg: can.Message, now: float) -> None:
+        """One frame that someone else read off the bus (a bring-up served before the loop), handled as
+        drain() handles each."""
+        self._handle(msg, now)
+
     def _handle(self, msg: can.Message, now: float) -> None:
         key = (msg.arbitration_id, msg.is_extended_id)
         accept = self.accept

@@ -39,6 +39,18 @@ from gateway.supervisor import Limits, Supervisor
 log = logging.getLogger("exhil.gateway")
 
 
+class _AdapterShim:
+    # h23g's gateway/machine_adapter.py replaces this at merge: the members exhil/run.py calls
+    def __init__(self, canopen):
+        self._canopen = canopen
+        self.name = "can" if canopen is None else "canopen"
+        self.start_waits_for_positions = canopen is None     # a CANopen machine's sensors send on SYNC only
+
+    def peers_before_bring_up(self) -> set[int]:
+        from dbc.canopen_map import HEARTBEAT_BASE
+        return set() if self._canopen is None else {HEARTBEAT_BASE + n.node_id for n in self._canopen.cfg.nodes}
+
+
 class GatewayNode(NodeRuntime):
     name = "gateway"
     lockstep_waits_for = "position frames from the plant"
@@ -71,6 +83,7 @@ class GatewayNode(NodeRuntime):
                                 ValveOutputStage(profile.valves))
         self.drive = Drive(self.supervisor, self.sequencer, self.interlock, self.core, self.strokes)
         self.canopen = co = CanopenGateway.for_profile(profile, contract)     # a CANopen machine: canopen_loop.py
+        self.adapter = _AdapterShim(co)
         self.inputs = GatewayInputs(contract, profile, self.supervisor, self.interlock, dry_run=mode == "dry-run",
                                     canopen=co)
         self.outputs = GatewayOutputs(contract, self.period, self, co.after_commands() if co else ())

@@ -423,7 +423,7 @@ def test_the_valves_tell_two_senders_from_one():
     interleave, and the valves go to NEUTRAL_TWO_SENDERS (even with a counter check that takes 15 lost
     frames). One sender that loses or reorders a frame now and then is not two; the state clears once
     one sender is left."""
-    from plant_server.node import CommandSenders
+    from plant_server.can_adapter import CommandSenders
     one = CommandSenders()
     counters = list(range(400))
     for k in range(20, 400, 40):                         # a reordered pair every 40 frames

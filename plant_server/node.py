@@ -1,17 +1,18 @@
 """The excavator on the bus: the plant model behind its sensor nodes and valve nodes.
 
+What its sensors and valves are on the bus is its machine adapter's (`self.adapter`, chosen by the
+profile's `adapter`: plant_server/machine_adapter.py; the bench's nodes are can_adapter.py's).
+
 One tick (`step(t)`):
-  sensors each position sensor sends its frame (quantised by the DBC's scale) for the state at t; first,
-          since nothing read at t changes that state (a CANopen machine's sensors answer the SYNC: after)
-  read    drain the bus: valve commands (checked by each valve node), the gateway's status (cycle time,
-          which the load schedule of a scenario follows)
-  valves  each valve node holds its last good command, and goes to neutral on its own when commands
-          stop for `valve_timeout`, fail the E2E check, come with the valve enable off (as CAN valves do),
-          or come from two senders at once (interleaved counters); and no valve opens without its supply,
-          which the ECU's enable output switches through the machine's hardwired enable chain
-          (exhil_lib/enable_chain.py: not a CAN frame)
+  sensors the adapter's sensors send their frames for the state at t (the bench's first, since nothing
+          read at t changes that state)
+  read    drain the bus: valve commands (the adapter's), the gateway's status (cycle time, which the load
+          schedule of a scenario follows), the ECU's
+  valves  the adapter's valves take the commands read (each neutral on its own when they stop or fail
+          their checks); and no valve opens without its supply, which the ECU's enable output switches
+          through the machine's hardwired enable chain (exhil_lib/enable_chain.py: not a CAN frame)
   plant   integrate the model over one period with those spool commands and the scenario's loads
-  status  each valve's status frame at its DBC cycle time
+  status  the adapter's valve status frames where due
 
 The spool command a valve applies over [t, t + T] is the newest one it holds at t: in lockstep that is
 the answer to the positions sent at t - T, i.e. a one-period transport delay, as on a real bus.
@@ -21,20 +22,17 @@ Faults can be injected on the sensor and valve side (`plant_server/faults.py`).
 from __future__ import annotations
 
 import logging
-import math
 
 import can
 import numpy as np
 
-from dbc.codec import BusContract, choice_table
-from dbc.e2e import SequenceChecker, SequenceStatus
+from dbc.codec import BusContract
 from exhil_lib.frames import CanFrame
-from exhil_lib.machine import JOINTS
 from exhil_lib.node_runtime import NodeRuntime
 from exhil_lib.scenario import LoadSchedule
 from exhil_lib import roles
-from plant_server.canopen_side import CanopenPlantSide
 from plant_server.cycle_clock import CycleClock
+from plant_server.machine_adapter import make_plant_adapter
 from plant_server.plant_model import PlantModelFailed
 from plant_server.sensor_model import SensorModel
 
@@ -45,94 +43,6 @@ log = logging.getLogger("exhil.plant")
 # gateway's rate and noise checks accept, where one jump of the whole stall would look like a spike.
 CATCH_UP_PER_TICK = 1      # extra periods simulated per tick while behind
 MAX_BEHIND = 1000          # periods owed at most (1 s at 1 kHz); more is dropped and reported as lost time
-
-
-class CommandSenders:
-    """Tells two senders on one command identifier from one: each sender's frames continue its own
-    counter sequence, so frames of two interleave, and each frame continues the sequence of the frame
-    before last rather than the last's. One sender's lost or reordered frame switches once or twice;
-    two senders switch on most frames. `two` is set once switches come close together (a score that
-    gains SWITCH a switch and loses 1 a frame passes FLAG), and clears when the score has decayed (a
-    quarter second of frames at 1 kHz with no switch) or the commands went silent (`reset`)."""
-
-    SWITCH, FLAG = 8, 24
-    __slots__ = ("modulo", "head", "other", "score", "two", "switches")
-
-    def __init__(self, modulo: int = 16):
-        self.modulo = modulo
-        self.head: int | None = None       # the counter of the last frame
-        self.other: int | None = None      # the last counter of the sequence before it
-        self.score = 0
-        self.two = False
-        self.switches = 0
-
-    def see(self, counter: int) -> bool:
-        head, other, m = self.head, self.other, self.modulo
-        if head is not None and counter == (head + 1) % m:
-            self.head = counter
-        elif other is not None and counter == (other + 1) % m:
-            self.head, self.other = counter, head           # the other sequence goes on: a switch
-            self.switches += 1
-            self.score += self.SWITCH
-        else:
-            self.head, self.other = counter, head           # a jump (lost frames) or a new sender
-        if self.score:
-            self.score -= 1
-        if self.score >= self.FLAG:
-            self.two = True
-        elif self.score == 0:
-            self.two = False
-        return self.two
-
-    def reset(self) -> None:
-        self.head = self.other = None
-        self.score = 0
-        self.two = False
-
-
-class ValveNode:
-    """One proportional valve's CAN side: command freshness, E2E, enable, two senders, status."""
-
-    def __init__(self, joint: str, timeout: float, states: dict[str, int]):
-        self.joint = joint
-        self.timeout = timeout
-        self.states = states
-        self.command = 0.0
-        self.enabled = False
-        self.last_good = -math.inf
-        self.e2e_error = False
-        self.two_senders = False       # frames from two senders on its command identifier (CommandSenders)
-        self.state = "NEUTRAL_TIMEOUT"
-        self.neutral_events = 0
-        self.events: list[tuple[float, str, float]] = []   # (time, new state, time of the last good command)
-
-    def on_command(self, value: float, enabled: bool, valid: bool, now: float) -> None:
-        if not valid:
-            self.e2e_error = True
-            return
-        self.e2e_error = False
-        self.command = float(value)
-        self.enabled = bool(enabled)
-        self.last_good = now
-
-    def spool_command(self, now: float) -> float:
-        if self.two_senders:
-            state = "NEUTRAL_TWO_SENDERS"
-        elif self.e2e_error:
-            state = "NEUTRAL_E2E"
-        elif now - self.last_good > self.timeout + 1e-9:
-            state = "NEUTRAL_TIMEOUT"
-        elif not self.enabled:
-            state = "NEUTRAL_DISABLED"
-        else:
-            state = "ACTIVE"
-        if state != self.state:
-            if state != "ACTIVE":
-                self.neutral_events += 1
-            self.state = state
-            if len(self.events) < 10000:
-                self.events.append((now, state, self.last_good))
-        return self.command if state == "ACTIVE" else 0.0
 
 
 class PlantNode(NodeRuntime):
@@ -158,39 +68,16 @@ class PlantNode(NodeRuntime):
         self._sim_codec = contract.codec_for_role("sim.tick") if self.sim_clock else None
         if faults is not None:
             faults._resigner = contract.reseal
-        self.calibration = [profile.calibration[j] for j in JOINTS]
-        # a CANopen machine: its emulated devices stand in for the sensor and valve nodes (canopen_side.py)
-        self.canopen = CanopenPlantSide.for_profile(profile)
-        states = choice_table(contract, roles.VALVE_STATE[0]) if contract.has_role(roles.VALVE_STATE[0]) else {}
-        self.valves = [ValveNode(j, profile.timing.valve_timeout, states) for j in JOINTS]
-        self._valve_roles = roles.VALVE_COMMAND
-        self._valve_sign = [float(profile.valves[j].sign) for j in JOINTS]
-        self._enable_roles = [r if contract.has_role(r) else None for r in roles.VALVE_ENABLE]
-        # valve command frames: which joints each message carries
-        self._valve_messages: dict[str, list[int]] = {}
-        for i, r in enumerate(self._valve_roles):
-            self._valve_messages.setdefault(contract.message_for_role(r), []).append(i)
-        # a valve that timed out takes the next command frame as a new start (a restarted gateway begins
-        # its counter anywhere), as E2E's receiver does after NODATA
-        self._seq = {m: SequenceChecker(max_delta=profile.timing.max_counter_delta,
-                                        resync_after=profile.timing.valve_timeout) for m in contract.codecs}
-        self._senders = {m: CommandSenders() for m in self._valve_messages}
+        # its sensors and valves on the bus (plant_server/machine_adapter.py); bound below
+        self.adapter = make_plant_adapter(profile, contract)
+        self.valves = self.adapter.valves
         self._gateway_message = contract.message_for_role("gateway.state") if contract.has_role("gateway.state") else None
-        self._status_every = None
-        if contract.has_role(roles.VALVE_STATE[0]):
-            ct = contract.cycle_time(roles.VALVE_STATE[0]) or 0.02
-            self._status_every = max(1, int(round(ct / self.period)))
-        # each sensor is its own node with its own frame: (position role, status role, codec)
-        self._sensor_roles = [(pos, status, contract.codec_for_role(pos))
-                              for pos, status in zip(roles.POSITION, roles.SENSOR_STATUS)]
         self.cycle_clock = CycleClock()           # the gateway's dig-cycle clock, from its status frames
         self.ticks = 0
         self._last_t: float | None = None
         self.behind = 0                            # periods owed to the wall clock (real time only)
         self.caught_up = 0                         # periods simulated late, after the loop skipped deadlines
         self.lost_time = 0.0                       # seconds owed beyond MAX_BEHIND, never simulated
-        self._new_command = False
-        self._commands_seen: set[str] = set()      # valve command messages received since the last tick
         self.state = plant.state
         self.spools = np.zeros(3)
         self.loads = np.zeros(3)
@@ -225,91 +112,14 @@ class PlantNode(NodeRuntime):
         self.await_start = await_start
         self._start_seen = False
         self.telemetry = telemetry.bind(self) if telemetry is not None else None   # exhil/telemetry
-        # the 1 kHz path (dbc/fastpath.py): compiled encoders for the sensors' frames and the tick, and
-        # the valve command frames read on their own route; fault injection needs the general path
-        self._sensor_encoders = [codec.encoder([pos_role, status_role], CanFrame.build) for pos_role, status_role, codec
-                                 in self._sensor_roles] if self.canopen is None else []
+        # the 1 kHz path (dbc/fastpath.py): a compiled encoder for the tick
         self._tick_encoder = self._sim_codec.encoder(["sim.tick"], CanFrame.build) if self._sim_codec is not None else None
-        # each valve's status roles the contract carries, as (joint index, is the spool feedback)
-        status = [(i, role, feedback) for i in range(3)
-                  for role, feedback in ((roles.VALVE_STATE[i], False), (roles.SPOOL_FEEDBACK[i], True))
-                  if contract.has_role(role)]
-        self._valve_status_roles = [role for _, role, _ in status]
-        self._valve_status_slots = [(i, feedback) for i, _, feedback in status]
-        self._valve_status_values = [0.0] * len(status)
-        self._valve_status_encoder = contract.encoder(self._valve_status_roles, CanFrame.build) \
-            if self.canopen is None else None
-        if self.canopen is not None:
-            self._status_every = None                       # the valves send their own status
-        elif faults is None:
-            for name, joints in self._valve_messages.items():
-                self.inbox.route(contract.codecs[name], self._valve_reader(name, joints))
+        self.adapter.bind(self)
 
     # ---------------------------------------------------------------- read
-    def _valve_reader(self, name: str, joints: list[int]):
-        codec = self.contract.codecs[name]
-        roles = [self._valve_roles[i] for i in joints]
-        enables = [self._enable_roles[i] if self._enable_roles[i] in codec.roles else None for i in joints]
-        decode = codec.decoder(roles + [r for r in enables if r is not None])
-        slot = {r: 1 + len(roles) + k for k, r in enumerate(r for r in enables if r is not None)}
-        check, valves = self._seq[name].check, self.valves
-        senders = self._senders[name]
-        everything = len(self._valve_messages)
-
-        def read(msg, now: float) -> None:
-            r = decode(msg.data)
-            valid = r.__class__ is not int
-            if valid and r[0] is not None:
-                status = check(r[0], now)
-                valid = status is not SequenceStatus.REPEATED and status is not SequenceStatus.WRONG_SEQUENCE
-                if status is SequenceStatus.INITIAL:
-                    senders.reset()                     # a new sequence after a silence: one sender again
-                two = senders.see(r[0])
-                for i in joints:
-                    valves[i].two_senders = two
-            for n, i in enumerate(joints):
-                if valid:
-                    enable = enables[n]
-                    valves[i].on_command(r[1 + n], r[slot[enable]] if enable is not None else 1, True, now)
-                else:
-                    valves[i].on_command(0.0, False, False, now)
-            # lockstep: the gateway has answered (valid or not) once every valve command frame is in
-            self._commands_seen.add(name)
-            if len(self._commands_seen) == everything:
-                self._new_command = True
-        return read
-
     def _on_frame(self, frame, msg, now: float) -> None:
-        co = self.canopen
-        if co is not None and co.receive(msg):              # NMT, SYNC, set points, SDO: the devices'
-            self._new_command = self._new_command or co.answered
-            return
+        frame = self.adapter.take(frame, msg, now)          # the valves' (and a machine's devices') frames
         if frame is None:
-            return
-        if self.faults is not None:
-            frame = self.faults.on_valve_frame(frame, now)
-            if frame is None:
-                return
-        joints = self._valve_messages.get(frame.message)
-        if joints is not None:
-            seq = self._seq[frame.message]
-            status = seq.check(frame.counter, now) if frame.valid and frame.counter is not None else SequenceStatus.INITIAL
-            valid = frame.valid and status not in (SequenceStatus.REPEATED, SequenceStatus.WRONG_SEQUENCE)
-            if frame.valid and frame.counter is not None:
-                senders = self._senders[frame.message]
-                if status is SequenceStatus.INITIAL:
-                    senders.reset()
-                two = senders.see(frame.counter)
-                for i in joints:
-                    self.valves[i].two_senders = two
-            for i in joints:
-                enable_role = self._enable_roles[i]
-                enabled = frame.values.get(enable_role, 1) if (valid and enable_role) else valid
-                self.valves[i].on_command(frame.values.get(self._valve_roles[i], 0.0), enabled, valid, now)
-            # lockstep: the gateway has answered (valid or not) once every valve command frame is in
-            self._commands_seen.add(frame.message)
-            if len(self._commands_seen) == len(self._valve_messages):
-                self._new_command = True
             return
         if frame.message == self._gateway_message and frame.valid:
             self._gateway_seen = True
@@ -326,12 +136,8 @@ class PlantNode(NodeRuntime):
             self._start_seen = self._start_seen or bool(frame.values.get("ecu.cycle_request", 1))
 
     def resync(self) -> None:
-        """A backlog dropped unread: each valve takes the next command frame as a new start (it has had
-        none for that long: it is at neutral by its own timeout already)."""
-        for seq in self._seq.values():
-            seq.reset()
-        for senders in self._senders.values():
-            senders.reset()
+        """A backlog dropped unread: the adapter's receivers start new sequences."""
+        self.adapter.resync()
 
     peer_timeout = 2.0       # s (wall clock): a gateway silent this long is gone; the machine runs on
 
@@ -345,7 +151,7 @@ class PlantNode(NodeRuntime):
         if self.ticks == 0:
             return self.wait_for_peers(timeout)
         wait = 0.001 if self.free_running else min(timeout, self.peer_timeout)
-        if self.inbox.wait(lambda: self._new_command, self.now, wait):
+        if self.inbox.wait(lambda: self.adapter.answered, self.now, wait):
             self._wait_for_ecu()
             if self.free_running:
                 log.warning("plant: the gateway answers again at t=%.3f s: back in lockstep", self.now())
@@ -399,24 +205,13 @@ class PlantNode(NodeRuntime):
         # the sensors first: they send the state at t, which no frame read now changes (the valves act
         # on the next step), and a machine's sensor nodes do not wait for its valve nodes. In real time
         # the positions so leave before the plant reads the period's frames (docs/performance.md)
-        if self.canopen is None and self.model_failure is None:
-            if self.faults is not None:
-                for msg in self.faults.release_delayed(t):
-                    self.send(msg)
-            self._send_positions(t)
+        adapter = self.adapter
+        if self.model_failure is None:
+            adapter.send_sensors(t)
         self.inbox.drain(t)
-        self._new_command = False
-        self._commands_seen.clear()
-        # a valve wired the other way round (profile [valves] sign) moves its spool the other way
-        spools, sign = self._spool_buffer, self._valve_sign
-        if self.canopen is not None:      # the devices answer the gateway's SYNC, read just now
-            if self.model_failure is None:
-                self._canopen_devices(t, spools)
-        else:
-            for i, v in enumerate(self.valves):
-                spools[i] = v.spool_command(t) * sign[i]
-            if self.faults is not None:
-                spools = self.faults.on_spools(spools, t)
+        # the valves take what was read (a valve wired the other way round, profile [valves] sign, moves
+        # its spool the other way)
+        spools = adapter.apply_commands(t, self._spool_buffer, self.model_failure is None)
         supply = self.supply
         if supply is not None and not supply.on(t):
             # the enable chain has cut the valves' supply (pilot pressure, coil power): every spool centres,
@@ -453,58 +248,8 @@ class PlantNode(NodeRuntime):
             except PlantModelFailed as exc:
                 self.model_failure = str(exc)
                 log.error("plant model failed: %s; the sensors stop", exc)
-        if self._status_every and self.ticks % self._status_every == 0:
-            self._send_valve_status()
+        adapter.after_step(self.ticks)
         self.ticks += 1
-
-    def _canopen_devices(self, t: float, spools) -> None:
-        """A CANopen machine's devices at t: the set points and SYNC of the gateway's last tick applied,
-        the sensors' TPDOs for the positions at t (and heartbeats, EMCY, status words) sent."""
-        co = self.canopen
-        co.new_tick()
-        frames = co.tick(t, self.sensors.readings(self.state.positions), self.state.spools)
-        for i, c in enumerate(co.spool_commands):
-            spools[i] = c * self._valve_sign[i]
-        for msg in frames:
-            self.send(msg)
-
-    def _send_positions(self, t: float) -> None:
-        faults = self.faults
-        if faults is None:
-            encoders, cal = self._sensor_encoders, self.calibration
-            for i, position, lost in self.sensors.readings(self.state.positions):
-                msg = encoders[i](cal[i].to_signal(position), 0)
-                if not lost:                   # a lost frame was built (its counter advanced), never arrives
-                    self.send(msg)
-            return
-        for i, position, lost in self.sensors.readings(self.state.positions):
-            pos_role, status_role, codec = self._sensor_roles[i]
-            values = {pos_role: position, status_role: 0}             # metres: faults act in SI units
-            if faults is not None:
-                values = faults.on_sensor_values(i, values, t)
-                if values is None:
-                    continue
-            values[pos_role] = self.calibration[i].to_signal(values[pos_role])   # the sensor's own units
-            msg = codec.encode(values, CanFrame.build)
-            if lost:                       # built (its counter advanced), never arrives
-                continue
-            if faults is not None:
-                msg = faults.on_sensor_frame(i, msg, t)
-                if msg is None:
-                    continue
-            self.send(msg)
-
-    def _send_valve_status(self) -> None:
-        values, spools, valves = self._valve_status_values, self.state.spools, self.valves
-        for k, (i, feedback) in enumerate(self._valve_status_slots):
-            if feedback:
-                x = float(spools[i])
-                values[k] = -1.0 if x < -1.0 else (1.0 if x > 1.0 else x)
-            else:
-                v = valves[i]
-                values[k] = v.states.get(v.state, 0)
-        for msg in self._valve_status_encoder(values):
-            self.send(msg)
 
     def finish(self) -> None:
         if self.supply is not None:
@@ -526,8 +271,7 @@ class PlantNode(NodeRuntime):
 
     def status(self) -> dict:
         """The plant's state, as its telemetry status shows it."""
-        valves = self.canopen.valve_states() if self.canopen is not None else [v.state for v in self.valves]
-        return {"ticks": self.ticks, "valves": valves, "cycle_offset": self.cycle_offset,
+        return {"ticks": self.ticks, "valves": self.adapter.valve_states(), "cycle_offset": self.cycle_offset,
                 "supply": None if self.supply is None else bool(self.supply.supplied),
                 "frames_out": self.frames_out, "send_errors": self.send_errors}
 
@@ -544,16 +288,16 @@ class PlantNode(NodeRuntime):
             "ticks": self.ticks,
             "valves": {v.joint: {"events": v.events, "last_good": v.last_good, "neutral_events": v.neutral_events}
                        for v in self.valves},
-            "injected": self.faults.injected if self.faults is not None else [],
             "trace_columns": ["t", *roles.POSITION, *roles.per_joint("spool_command")],
             "trace": self.trace,
             "frames_out": self.frames_out, "send_errors": self.send_errors, "caught_up_periods": self.caught_up,
             "lost_time_s": self.lost_time,
             # the valves' supply through the enable chain: (time, supplied, why) at each change
             "supply": None if self.supply is None else {"chain": self.supply.kind, "events": self.supply.events},
-            "two_senders_switches": {name: s.switches for name, s in self._senders.items()},
-            # a CANopen machine: its emulated devices (the bench valve nodes above are not in its loop)
-            "canopen": self.canopen.devices.describe() if self.canopen is not None else None,
+            # the machine adapter's own account (the bench's: injected faults, two senders' switches), and
+            # its devices (None: the bench's nodes above are the machine's)
+            "adapter": self.adapter.name, **self.adapter.report(),
+            "devices": self.adapter.describe(),
         }
 
     @property

@@ -1,0 +1,296 @@
+"""The "can" plant adapter (plant_server/machine_adapter.py): the bench's sensor nodes and valve nodes on
+frames of the DBC (the bench and J1939 layouts).
+
+  sensors  each position sensor sends its frame (quantised by the DBC's scale) for the state at t, before
+           the plant reads the bus: nothing read at t changes that state, and a machine's sensor nodes do
+           not wait for its valve nodes
+  valves   each valve node holds its last good command, and goes to neutral on its own when commands
+           stop for `valve_timeout`, fail the E2E check, come with the valve enable off (as CAN valves
+           do), or come from two senders at once (interleaved counters)
+  status   each valve's status frame at its DBC cycle time
+
+Faults are injected on the sensor and valve side here (plant_server/faults.py); without them, the valve
+command frames are read on their own route (dbc/fastpath.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+from dbc.codec import choice_table
+from dbc.e2e import SequenceChecker, SequenceStatus
+from exhil_lib import roles
+from exhil_lib.frames import CanFrame
+from exhil_lib.machine import JOINTS
+from plant_server.machine_adapter import PlantAdapter
+
+
+class CommandSenders:
+    """Tells two senders on one command identifier from one: each sender's frames continue its own
+    counter sequence, so frames of two interleave, and each frame continues the sequence of the frame
+    before last rather than the last's. One sender's lost or reordered frame switches once or twice;
+    two senders switch on most frames. `two` is set once switches come close together (a score that
+    gains SWITCH a switch and loses 1 a frame passes FLAG), and clears when the score has decayed (a
+    quarter second of frames at 1 kHz with no switch) or the commands went silent (`reset`)."""
+
+    SWITCH, FLAG = 8, 24
+    __slots__ = ("modulo", "head", "other", "score", "two", "switches")
+
+    def __init__(self, modulo: int = 16):
+        self.modulo = modulo
+        self.head: int | None = None       # the counter of the last frame
+        self.other: int | None = None      # the last counter of the sequence before it
+        self.score = 0
+        self.two = False
+        self.switches = 0
+
+    def see(self, counter: int) -> bool:
+        head, other, m = self.head, self.other, self.modulo
+        if head is not None and counter == (head + 1) % m:
+            self.head = counter
+        elif other is not None and counter == (other + 1) % m:
+            self.head, self.other = counter, head           # the other sequence goes on: a switch
+            self.switches += 1
+            self.score += self.SWITCH
+        else:
+            self.head, self.other = counter, head           # a jump (lost frames) or a new sender
+        if self.score:
+            self.score -= 1
+        if self.score >= self.FLAG:
+            self.two = True
+        elif self.score == 0:
+            self.two = False
+        return self.two
+
+    def reset(self) -> None:
+        self.head = self.other = None
+        self.score = 0
+        self.two = False
+
+
+class ValveNode:
+    """One proportional valve's CAN side: command freshness, E2E, enable, two senders, status."""
+
+    def __init__(self, joint: str, timeout: float, states: dict[str, int]):
+        self.joint = joint
+        self.timeout = timeout
+        self.states = states
+        self.command = 0.0
+        self.enabled = False
+        self.last_good = -math.inf
+        self.e2e_error = False
+        self.two_senders = False       # frames from two senders on its command identifier (CommandSenders)
+        self.state = "NEUTRAL_TIMEOUT"
+        self.neutral_events = 0
+        self.events: list[tuple[float, str, float]] = []   # (time, new state, time of the last good command)
+
+    def on_command(self, value: float, enabled: bool, valid: bool, now: float) -> None:
+        if not valid:
+            self.e2e_error = True
+            return
+        self.e2e_error = False
+        self.command = float(value)
+        self.enabled = bool(enabled)
+        self.last_good = now
+
+    def spool_command(self, now: float) -> float:
+        if self.two_senders:
+            state = "NEUTRAL_TWO_SENDERS"
+        elif self.e2e_error:
+            state = "NEUTRAL_E2E"
+        elif now - self.last_good > self.timeout + 1e-9:
+            state = "NEUTRAL_TIMEOUT"
+        elif not self.enabled:
+            state = "NEUTRAL_DISABLED"
+        else:
+            state = "ACTIVE"
+        if state != self.state:
+            if state != "ACTIVE":
+                self.neutral_events += 1
+            self.state = state
+            if len(self.events) < 10000:
+                self.events.append((now, state, self.last_good))
+        return self.command if state == "ACTIVE" else 0.0
+
+
+class CanPlantAdapter(PlantAdapter):
+    name = "can"
+
+    def __init__(self, profile, contract):
+        super().__init__(profile, contract)
+        self.faults = None
+        self.calibration = [profile.calibration[j] for j in JOINTS]
+        states = choice_table(contract, roles.VALVE_STATE[0]) if contract.has_role(roles.VALVE_STATE[0]) else {}
+        self.valves = [ValveNode(j, profile.timing.valve_timeout, states) for j in JOINTS]
+        self._valve_roles = roles.VALVE_COMMAND
+        self._enable_roles = [r if contract.has_role(r) else None for r in roles.VALVE_ENABLE]
+        # valve command frames: which joints each message carries
+        self._valve_messages: dict[str, list[int]] = {}
+        for i, r in enumerate(self._valve_roles):
+            self._valve_messages.setdefault(contract.message_for_role(r), []).append(i)
+        # a valve that timed out takes the next command frame as a new start (a restarted gateway begins
+        # its counter anywhere), as E2E's receiver does after NODATA
+        self._seq = {m: SequenceChecker(max_delta=profile.timing.max_counter_delta,
+                                        resync_after=profile.timing.valve_timeout) for m in contract.codecs}
+        self._senders = {m: CommandSenders() for m in self._valve_messages}
+        self._commands_seen: set[str] = set()      # valve command messages received since the last tick
+        self._status_every = None
+        if contract.has_role(roles.VALVE_STATE[0]):
+            ct = contract.cycle_time(roles.VALVE_STATE[0]) or 0.02
+            self._status_every = max(1, int(round(ct / profile.timing.period)))
+        # each sensor is its own node with its own frame: (position role, status role, codec)
+        self._sensor_roles = [(pos, status, contract.codec_for_role(pos))
+                              for pos, status in zip(roles.POSITION, roles.SENSOR_STATUS)]
+        # the 1 kHz path (dbc/fastpath.py): compiled encoders for the sensors' frames; fault injection
+        # needs the general path
+        self._sensor_encoders = [codec.encoder([pos_role, status_role], CanFrame.build)
+                                 for pos_role, status_role, codec in self._sensor_roles]
+        # each valve's status roles the contract carries, as (joint index, is the spool feedback)
+        status = [(i, role, feedback) for i in range(3)
+                  for role, feedback in ((roles.VALVE_STATE[i], False), (roles.SPOOL_FEEDBACK[i], True))
+                  if contract.has_role(role)]
+        self._valve_status_roles = [role for _, role, _ in status]
+        self._valve_status_slots = [(i, feedback) for i, _, feedback in status]
+        self._valve_status_values = [0.0] * len(status)
+        self._valve_status_encoder = contract.encoder(self._valve_status_roles, CanFrame.build)
+
+    def bind(self, node) -> None:
+        super().bind(node)
+        self.faults = node.faults
+        if self.faults is None:
+            for name, joints in self._valve_messages.items():
+                node.inbox.route(self.contract.codecs[name], self._valve_reader(name, joints))
+
+    # ---------------------------------------------------------------- read
+    def _valve_reader(self, name: str, joints: list[int]):
+        codec = self.contract.codecs[name]
+        roles = [self._valve_roles[i] for i in joints]
+        enables = [self._enable_roles[i] if self._enable_roles[i] in codec.roles else None for i in joints]
+        decode = codec.decoder(roles + [r for r in enables if r is not None])
+        slot = {r: 1 + len(roles) + k for k, r in enumerate(r for r in enables if r is not None)}
+        check, valves = self._seq[name].check, self.valves
+        senders = self._senders[name]
+        everything = len(self._valve_messages)
+
+        def read(msg, now: float) -> None:
+            r = decode(msg.data)
+            valid = r.__class__ is not int
+            if valid and r[0] is not None:
+                status = check(r[0], now)
+                valid = status is not SequenceStatus.REPEATED and status is not SequenceStatus.WRONG_SEQUENCE
+                if status is SequenceStatus.INITIAL:
+                    senders.reset()                     # a new sequence after a silence: one sender again
+                two = senders.see(r[0])
+                for i in joints:
+                    valves[i].two_senders = two
+            for n, i in enumerate(joints):
+                if valid:
+                    enable = enables[n]
+                    valves[i].on_command(r[1 + n], r[slot[enable]] if enable is not None else 1, True, now)
+                else:
+                    valves[i].on_command(0.0, False, False, now)
+            # lockstep: the gateway has answered (valid or not) once every valve command frame is in
+            self._commands_seen.add(name)
+            if len(self._commands_seen) == everything:
+                self.answered = True
+        return read
+
+    def take(self, frame, msg, now: float):
+        if frame is None:
+            return None
+        if self.faults is not None:
+            frame = self.faults.on_valve_frame(frame, now)
+            if frame is None:
+                return None
+        joints = self._valve_messages.get(frame.message)
+        if joints is None:
+            return frame
+        seq = self._seq[frame.message]
+        status = seq.check(frame.counter, now) if frame.valid and frame.counter is not None else SequenceStatus.INITIAL
+        valid = frame.valid and status not in (SequenceStatus.REPEATED, SequenceStatus.WRONG_SEQUENCE)
+        if frame.valid and frame.counter is not None:
+            senders = self._senders[frame.message]
+            if status is SequenceStatus.INITIAL:
+                senders.reset()
+            two = senders.see(frame.counter)
+            for i in joints:
+                self.valves[i].two_senders = two
+        for i in joints:
+            enable_role = self._enable_roles[i]
+            enabled = frame.values.get(enable_role, 1) if (valid and enable_role) else valid
+            self.valves[i].on_command(frame.values.get(self._valve_roles[i], 0.0), enabled, valid, now)
+        # lockstep: the gateway has answered (valid or not) once every valve command frame is in
+        self._commands_seen.add(frame.message)
+        if len(self._commands_seen) == len(self._valve_messages):
+            self.answered = True
+        return None
+
+    def resync(self) -> None:
+        """Each valve takes the next command frame as a new start (it has had none for that long: it is
+        at neutral by its own timeout already)."""
+        for seq in self._seq.values():
+            seq.reset()
+        for senders in self._senders.values():
+            senders.reset()
+
+    # ---------------------------------------------------------------- tick
+    def send_sensors(self, t: float) -> None:
+        node, faults = self.node, self.faults
+        if faults is not None:
+            for msg in faults.release_delayed(t):
+                node.send(msg)
+        if faults is None:
+            encoders, cal, send = self._sensor_encoders, self.calibration, node.send
+            for i, position, lost in node.sensors.readings(node.state.positions):
+                msg = encoders[i](cal[i].to_signal(position), 0)
+                if not lost:                   # a lost frame was built (its counter advanced), never arrives
+                    send(msg)
+            return
+        for i, position, lost in node.sensors.readings(node.state.positions):
+            pos_role, status_role, codec = self._sensor_roles[i]
+            values = {pos_role: position, status_role: 0}             # metres: faults act in SI units
+            values = faults.on_sensor_values(i, values, t)
+            if values is None:
+                continue
+            values[pos_role] = self.calibration[i].to_signal(values[pos_role])   # the sensor's own units
+            msg = codec.encode(values, CanFrame.build)
+            if lost:                       # built (its counter advanced), never arrives
+                continue
+            msg = faults.on_sensor_frame(i, msg, t)
+            if msg is None:
+                continue
+            node.send(msg)
+
+    def apply_commands(self, t: float, spools, running: bool):
+        self.answered = False
+        self._commands_seen.clear()
+        sign = self.valve_sign
+        for i, v in enumerate(self.valves):
+            spools[i] = v.spool_command(t) * sign[i]
+        if self.faults is not None:
+            spools = self.faults.on_spools(spools, t)
+        return spools
+
+    def after_step(self, ticks: int) -> None:
+        if self._status_every and ticks % self._status_every == 0:
+            self._send_valve_status()
+
+    def _send_valve_status(self) -> None:
+        values, spools, valves = self._valve_status_values, self.node.state.spools, self.valves
+        for k, (i, feedback) in enumerate(self._valve_status_slots):
+            if feedback:
+                x = float(spools[i])
+                values[k] = -1.0 if x < -1.0 else (1.0 if x > 1.0 else x)
+            else:
+                v = valves[i]
+                values[k] = v.states.get(v.state, 0)
+        send = self.node.send
+        for msg in self._valve_status_encoder(values):
+            send(msg)
+
+    # ---------------------------------------------------------------- account
+    def report(self) -> dict:
+        return {"injected": self.faults.injected if self.faults is not None else [],
+                "two_senders_switches": {name: s.switches for name, s in self._senders.items()}}
+
+
