@@ -245,7 +245,8 @@ def realtime_repetition(rt_cfg, rt_profile, duration: float, work: Path) -> dict
     """One repetition's figures. One that cannot finish (a peer process that died, a fault the gateway
     latched) says so (`completed` False, `why`) with whatever it measured; it never raises."""
     import can
-    from exhil.run import PeerFailed, run_multiprocess, validity
+    from exhil.run import PeerFailed, run_multiprocess
+    from exhil.run_result import validity
     period = rt_profile.timing.period
     half = max(duration / 2.0, 1.0)
     floors: list[np.ndarray] = []

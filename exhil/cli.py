@@ -38,7 +38,8 @@ from exhil.node_commands import add_node_commands, live_view, print_result
 
 
 def cmd_run(args) -> int:
-    from exhil.run import check_config, run, write_json
+    from exhil.run import check_config, run
+    from exhil.run_result import write_json
     cfg = _run_config(args)
     title = None
     if args.sample:                          # a campaign's sample: its scenario, machine and controller
@@ -65,7 +66,7 @@ def cmd_run(args) -> int:
     print(f"exhil run: {title or 'scenario ' + str(cfg.scenario)}, controller {cfg.controller}, {cfg.mode}, "
           f"profile {profile.name}, "
           f"bus {profile.bus}" + ("" if cfg.bus else " (the profile's)"), flush=True)
-    from exhil.run import warm_up
+    from exhil.warm_up import warm_up
     warm_up(cfg, profile, lambda line: print(line, flush=True))
     from exhil_lib.rt import apply_realtime
     rt = apply_realtime(args.rt_priority, args.cpu, args.mlockall, args.gc_freeze)

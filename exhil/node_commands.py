@@ -33,7 +33,8 @@ def cmd_gateway(args) -> int:
 def _gateway(args, stop) -> int:
     from exhil_lib.busio import open_bus
     from exhil.run import (GATEWAY_READS, bring_up_over_bus, build_gateway, check_config, close_gateway_log,
-                           make_clock, open_node_bus, result_dict, write_json)
+                           make_clock, open_node_bus, result_dict)
+    from exhil.run_result import write_json
     cfg = _run_config(args)
     profile = check_config(cfg, bus=False)        # the bus opens below (listen-only where asked)
     refuse_in_process_bus(profile, "gateway")

@@ -40,6 +40,7 @@ from gateway.feedforward import VelocityFeedforward
 from gateway.node import GatewayNode
 from gateway.sequencer import CycleTable
 from gateway.supervisor import Limits
+from exhil.run_result import judge
 from exhil_lib import roles
 from plant_server.machine_adapter import plant_adapter_class
 from plant_server.node import PlantNode
@@ -309,82 +310,7 @@ def _heard_on_bus(bus, want: set, key, timeout: float, alive=None) -> set:
     return missing
 
 
-# ---------------------------------------------------------------------------- first runs
-def warm_up(cfg: RunConfig, profile: Profile, say=print, *, plant: bool = True, controller: bool = True,
-            after_s: float = 1.0) -> float | None:
-    """Load (or, on a first run, compile) what numba compiles before the nodes start: the plant model,
-    the cycle's kinematics, the law's step. numba caches it next to the code (`__pycache__`, or
-    $NUMBA_CACHE_DIR; ~/.cache/numba where the tree is read-only): a later run loads it in well under a
-    second. When it takes longer than `after_s` (an empty cache), it says so, then every 10 s, then how
-    long it took (returned; None when it said nothing)."""
-    import threading
-    done = threading.Event()
-    t0 = time.perf_counter()
-    said = []
-
-    def ticker():
-        if done.wait(after_s):
-            return
-        said.append(True)
-        say("compiling the plant model (first run only: numba compiles it once and keeps it in its cache; "
-            "about 10 s on a quiet 2-core machine, a minute or more on a busy one) ...")
-        while not done.wait(10.0):
-            say(f"  still compiling: {time.perf_counter() - t0:.0f} s")
-    thread = threading.Thread(target=ticker, name="warm-up", daemon=True)
-    thread.start()
-    try:
-        machine = load_machine(profile.machine)
-        scenario = load_scenario(cfg.scenario)
-        table = cycle_table(scenario, machine, profile.timing.period)   # the kinematics (kept for the run)
-        if plant and not is_fmu_profile(profile):      # an FMU plant has no compiled kernel of ours
-            model = make_plant_model(profile, machine, scenario.get("plant"))
-            model.reset(table.position[0])
-            model.step(profile.timing.period, np.zeros(3), np.zeros(3))
-            model.close()
-        if controller:
-            law = make_controller(cfg.controller, resolve_gains(cfg, profile), profile.timing.period)
-            law.reset(np.zeros(3))
-            law.update(np.zeros(3))
-    finally:
-        done.set()
-        thread.join()
-    if not said:
-        return None
-    took = time.perf_counter() - t0
-    say(f"compiled in {took:.0f} s; later runs load it from numba's cache")
-    return took
-
-
 # ---------------------------------------------------------------------------- results
-MAX_MISSED_SHARE = 0.01       # a real-time result whose loop missed more of its deadlines is not valid
-
-
-def validity(out: dict, period: float) -> tuple[bool, list[str]]:
-    """Whether a run's figures are the controller's: lockstep has no deadline (always valid); a real-time
-    loop that overran, skipped deadlines or fell behind real time on more than MAX_MISSED_SHARE of its
-    ticks measured this computer's stalls as much as the controller. Returns (valid, why not)."""
-    if out["mode"] != "realtime":
-        return True, []
-    loop, limit = out["loop"], MAX_MISSED_SHARE
-    ticks, overruns, skipped = loop["ticks"], loop["overruns"], loop["skipped_deadlines"]
-    why = []
-    if ticks == 0:
-        return False, ["the loop never ticked"]
-    if overruns > limit * ticks:
-        why.append(f"{overruns} of {ticks} ticks overran their deadline ({100 * overruns / ticks:.1f} %)")
-    if skipped > limit * (ticks + skipped):
-        why.append(f"{skipped} of {ticks + skipped} deadlines were skipped ({100 * skipped / (ticks + skipped):.1f} %)")
-    speed = out.get("speed_x_realtime")
-    if speed is not None and speed < 1.0 - limit:
-        why.append(f"the loop ran at {speed:.2f}x real time")
-    plant = out.get("plant")
-    if plant and plant.get("lost_time_s", 0.0) > limit * ticks * period:
-        why.append(f"the plant fell {plant['lost_time_s']:.2f} s behind real time")
-    if why:
-        why.append(f"limit {100 * limit:g} % of the ticks")
-    return not why, why
-
-
 def result_dict(cfg: RunConfig, profile: Profile, gateway: GatewayNode, clock, wall: float, *,
                 processes: str) -> dict:
     """The run's result: `completed` and the tracking figures of the whole cycle; or, for a run with no
@@ -657,28 +583,3 @@ def run(cfg: RunConfig, *, telemetry=None) -> dict:
         out["node_exited"] = nodes["exited"]
     judge(out, profile.timing.period)
     return out
-
-
-def judge(out: dict, period: float) -> dict:
-    """The result's `valid` and, when it is not, `invalid_because` (validity())."""
-    ok, why = validity(out, period)
-    out["valid"] = ok
-    out["validity_rule"] = ("lockstep: simulated time, no deadline" if out["mode"] != "realtime" else
-                            f"real time: valid when at most {100 * MAX_MISSED_SHARE:g} % of the ticks overran, "
-                            f"at most {100 * MAX_MISSED_SHARE:g} % of the deadlines were skipped and the loop "
-                            f"kept up with real time")
-    if not ok:
-        out["invalid_because"] = why
-    return out
-
-
-def write_json(result: dict, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(result, indent=2, default=_json_default) + "\n")
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -97,7 +97,7 @@ def test_the_readme_quick_start_installs_the_tests_in_a_virtual_environment():
 
 # ---------------------------------------------------------------------------- figures that cannot be trusted
 def test_the_validity_rule():
-    from exhil.run import validity
+    from exhil.run_result import validity
     loop = {"ticks": 17471, "overruns": 4436, "skipped_deadlines": 4600}
     ok, why = validity({"mode": "realtime", "loop": loop, "speed_x_realtime": 0.6}, 0.001)
     assert not ok and "4436 of 17471 ticks overran their deadline (25.4 %)" in why[0]

@@ -124,7 +124,7 @@ def plant_adapter_class(name: str) -> type[PlantAdapter]:
         known = list_plant_adapters()
         hint = "" if known else (f" (no package registers one in the {ENTRY_POINT_GROUP!r} entry points: "
                                  f"is excavator-hil installed? pip install -e .)")
-        raise NotFound(f"unknown machine adapter {name!r} (the profile's adapter = ...): known plant adapters: "
+        raise NotFound(f"unknown machine adapter {name!r} (a profile's `adapter`); known plant adapters: "
                        f"{', '.join(known) or '(none)'}{hint}")
     if len({ep.value for ep in eps}) > 1:
         raise BadValue(f"machine adapter {name!r} is registered by more than one installed package: "
