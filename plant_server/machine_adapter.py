@@ -38,6 +38,8 @@ class PlantAdapter:
         self.profile = profile
         self.contract = contract
         self.valve_sign = [float(profile.valves[j].sign) for j in JOINTS]
+        self.valves: list = []         # a subclass sets three (boom, arm, bucket) with `.state` and `.events`:
+                                       # the node's report and telemetry read them
         self.node = None
 
     # ------------------------------------------------------------ before the bus opens
@@ -76,8 +78,6 @@ class PlantAdapter:
         """A backlog dropped unread: the receivers start new sequences."""
 
     # ------------------------------------------------------------ account
-    valves: list = []
-
     def valve_states(self) -> list[str]:
         return [v.state for v in self.valves]
 
