@@ -68,3 +68,78 @@ def test_an_unknown_adapter_is_one_line_and_exit_2(tmp_path):
     assert len(lines) == 1 and "unknown machine adapter 'no-such-machine'" in lines[0], r.stderr
     assert "can, canopen" in lines[0]                       # what it could have been
     assert "Traceback" not in r.stdout + r.stderr
+
+
+ADAPTER = '''
+"""The bench's nodes, counting the ticks they send sensor frames on (a plug-in of its own)."""
+
+from plant_server.can_adapter import CanPlantAdapter
+
+
+class CountingCan(CanPlantAdapter):
+    name = "{name}"
+
+    def __init__(self, profile, contract):
+        super().__init__(profile, contract)
+        self.sensor_ticks = 0
+
+    def send_sensors(self, t):
+        self.sensor_ticks += 1
+        super().send_sensors(t)
+
+    def describe(self):
+        return {{"sensor_ticks": self.sensor_ticks}}
+'''
+
+PYPROJECT = '''
+[build-system]
+requires = ["setuptools>=70.1"]
+build-backend = "setuptools.build_meta"
+
+[project]
+name = "{dist}"
+version = "0.1.0"
+
+[project.entry-points."exhil.plant_adapters"]
+{name} = "{module}:CountingCan"
+
+[tool.setuptools]
+packages = ["{module}"]
+'''
+
+
+def test_an_adapter_from_an_installed_package_is_the_one_its_profile_names(tmp_path):
+    """A package of its own registers a plant adapter in the entry point group; a profile that names it
+    runs S1 through it (the same frames as the bench's, so the same figures to the last digit). About
+    10 s: the install without network, one embedded S1, the uninstall."""
+    import importlib
+    import textwrap
+    import uuid
+    from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+    tag = uuid.uuid4().hex[:8]
+    name, module, dist = f"counting-can-{tag}", f"exhil_test_adapter_{tag}", f"exhil-test-adapter-{tag}"
+    src = tmp_path / "src"
+    (src / module).mkdir(parents=True)
+    (src / "pyproject.toml").write_text(textwrap.dedent(PYPROJECT.format(name=name, module=module, dist=dist)))
+    (src / module / "__init__.py").write_text(ADAPTER.format(name=name))
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check"]
+    r = subprocess.run([*pip, "install", "--no-build-isolation", "--no-index", "--no-deps", "-q", str(src)],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    try:
+        importlib.invalidate_caches()
+        profile_file = tmp_path / "counting.toml"
+        profile_file.write_text(f'extends = "bench"\nname = "counting"\nadapter = "{name}"\n')
+        cfg = RunConfig(profile=str(profile_file))
+        gateway, _, _, nodes = run_embedded_lockstep(cfg, resolve_profile(cfg))
+        plant = nodes["plant"]
+        try:
+            assert type(plant.adapter).__module__ == module and plant.report()["adapter"] == name
+            assert plant.report()["devices"] == {"sensor_ticks": plant.ticks} and plant.ticks > 20000
+            assert gateway.metrics()["average"]["rmse_mm"] == 0.09743841204643182     # the bench's S1
+        finally:
+            plant.plant.close()
+    finally:
+        r = subprocess.run([*pip, "uninstall", "-y", "-q", dist], cwd=tmp_path, capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 0, r.stdout + r.stderr
