@@ -1,6 +1,7 @@
 """The plant's machine adapters (plant_server/machine_adapter.py): found by the profile's `adapter` in the
 `exhil.plant_adapters` entry points, an unknown name refused in one line, and no CANopen branch left in the
-plant node or the run's composition. About 3 s (one `exhil run` that stops at its check)."""
+plant node or the run's composition; a package of its own adds one. About 20 s (one `exhil run` that stops
+at its check, a package installed and one embedded S1 through its adapter)."""
 
 from __future__ import annotations
 
