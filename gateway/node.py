@@ -83,7 +83,7 @@ class GatewayNode(NodeRuntime):
                                 ValveOutputStage(profile.valves))
         self.drive = Drive(self.supervisor, self.sequencer, self.interlock, self.core, self.strokes)
         self.canopen = co = CanopenGateway.for_profile(profile, contract)     # a CANopen machine: canopen_loop.py
-        self.adapter = _AdapterShim(co)
+        self.adapter = _AdapterShim(co)       # h23g's gateway/machine_adapter.py replaces this at merge
         self.inputs = GatewayInputs(contract, profile, self.supervisor, self.interlock, dry_run=mode == "dry-run",
                                     canopen=co)
         self.outputs = GatewayOutputs(contract, self.period, self, co.after_commands() if co else ())
