@@ -1,7 +1,7 @@
 """A helper process for a loop's process: the work that must not run in the loop's process (Zenoh,
 files) runs in a child that dies with it.
 
-    helper = Helper.start("exhil.telemetry.pubproc")      # python -P -m exhil.telemetry.pubproc PARENT_PID
+    helper = Helper.start("exhil.telemetry.publish.pubproc")      # python -P -m exhil.telemetry.publish.pubproc PARENT_PID
     reply = helper.call({"op": "open", ...}, timeout=30)  # one JSON line out, one JSON line back
     helper.stop()                                          # its stdin closes: it finishes and exits
 

@@ -37,7 +37,7 @@ from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep, run_emb
 from exhil.telemetry import schema  # noqa: E402
 from exhil.telemetry.client import StreamCheck, TelemetryClient  # noqa: E402
 from exhil.telemetry.config import ZenohSettings, free_tcp_port  # noqa: E402
-from exhil.telemetry.publisher import Telemetry  # noqa: E402
+from exhil.telemetry.publish.publisher import Telemetry  # noqa: E402
 from exhil.telemetry.report import load, report  # noqa: E402
 from exhil.telemetry.ring import Ring  # noqa: E402
 

@@ -30,9 +30,10 @@ pytest.importorskip("zenoh")
 
 from exhil.framelog import FrameLog, read_log  # noqa: E402
 from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep, run_embedded_realtime  # noqa: E402
-from exhil.telemetry import schema, sinks  # noqa: E402
+from exhil.telemetry import schema  # noqa: E402
+from exhil.telemetry.publish import sinks  # noqa: E402
 from exhil.telemetry.config import ZenohSettings, free_tcp_port  # noqa: E402
-from exhil.telemetry.publisher import Telemetry  # noqa: E402
+from exhil.telemetry.publish.publisher import Telemetry  # noqa: E402
 from exhil.telemetry.ring import Ring  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -75,7 +76,7 @@ THREADS = r"""
 import json, sys, threading
 from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
 from exhil.telemetry.config import ZenohSettings
-from exhil.telemetry.publisher import Telemetry
+from exhil.telemetry.publish.publisher import Telemetry
 seen = {"threads": set(), "zenoh": False, "ticks": 0}
 def on_tick(t, plant, ecu, gw):
     seen["threads"].update(th.name for th in threading.enumerate())
@@ -178,7 +179,7 @@ PARENT = r"""
 import sys, time
 from exhil.framelog import FrameLog
 from exhil.telemetry.config import ZenohSettings
-from exhil.telemetry.publisher import Telemetry
+from exhil.telemetry.publish.publisher import Telemetry
 tel = Telemetry("bench", ZenohSettings(rendezvous=sys.argv[1])).open()
 log = FrameLog([sys.argv[2]])
 print(tel._helper.proc.pid, log._helper.proc.pid, flush=True)

@@ -1,7 +1,7 @@
 """The one way the panel acts on the machine: an operator request to the ECU over Zenoh.
 
 It goes where `exhil ecu ...` requests go when the ECU runs with `--zenoh-commands`: the ECU's request
-queryable (exhil/telemetry/pubproc.py), which hands it to the ECU's own tick through shared memory; the
+queryable (exhil/telemetry/publish/pubproc.py), which hands it to the ECU's own tick through shared memory; the
 ECU carries it out as it would a BENCH_REQUEST frame and says what it did. Nothing here touches the bus
 or the gateway. The request is sent on the exact key `excavator/<machine>/ecu/request` (no wildcard),
 from the panel's own session, under the identity its Zenoh configuration gives (the router's access
@@ -11,7 +11,7 @@ control decides whether that identity may: zenoh/router-acl.json5 allows it to `
 from __future__ import annotations
 
 from exhil.telemetry import schema
-from exhil.telemetry.sinks import ECU_ACTIONS
+from exhil.telemetry.publish.sinks import ECU_ACTIONS
 
 ACTIONS = ("manual", "auto", "start", "stop", "estop", "reset")
 

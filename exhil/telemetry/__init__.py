@@ -15,7 +15,7 @@ from exhil.telemetry.schema import (BATCH_ENCODING, GATEWAY_JOINTS, PLANT_STATE,
 def __getattr__(name):
     # the publisher imports zenoh: only when it is used
     if name == "Telemetry":
-        from exhil.telemetry.publisher import Telemetry
+        from exhil.telemetry.publish.publisher import Telemetry
         return Telemetry
     raise AttributeError(name)
 

@@ -27,9 +27,13 @@ Anything else is refused in one line that says what is missing.
 from __future__ import annotations
 
 import json
+import threading
+import time
 from dataclasses import dataclass
 
 from exhil_lib.errors import BadValue
+
+from exhil.telemetry import schema
 
 LOOPBACK_FLAG = "--zenoh-commands-unauthenticated-loopback"
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
@@ -133,3 +137,59 @@ def command_access(settings, *, unauthenticated_loopback: bool = False) -> Comma
     if missing:
         raise CommandsRefused(f"--zenoh-commands refused on {where} ({f['mode']} mode): {'; '.join(missing)}: {hint}")
     return CommandAccess("local", f"{f['mode']} with its own access control ({where})", False)
+
+
+# ============================================================================ the router's access control
+PROBE_FOR = 1.5             # s: how long a probe of the router's access control is repeated
+PROBE_EVERY = 0.1
+
+
+def probe_router_access(session, settings, machine: str) -> str | None:
+    """Does the router keep the ECU's command queries from identities other than the operators'? Asked
+    of the one such identity at hand, this session's own: a second session with the same settings sends
+    command queries with a nonce, for this ECU's key and for wildcard expressions that overlap it,
+    repeated for PROBE_FOR s (declarations take a moment to reach the router), while a queryable of this
+    session listens. A router with the shipped access control (zenoh/router-acl.json5) forwards none of
+    them; one without access control, or whose rules let the machine identity reach a request key by any
+    expression, does. None if none arrived; else why --zenoh-commands is refused (also when the second
+    session cannot open: nothing was checked, so nothing is allowed). It checks the one identity at hand,
+    not the viewers': what they may do is the router's file."""
+    import secrets
+
+    from exhil.telemetry.config import open_session
+    key = schema.key(machine, "ecu", "request")
+    nonce = secrets.token_hex(8)
+    reached = threading.Event()
+
+    def on_query(query):
+        if query.parameters.get("probe") == nonce:
+            reached.set()
+        try:
+            query.reply_err(b"probe")
+            query.drop()
+        except Exception:  # noqa: BLE001
+            pass
+
+    listener = session.declare_queryable(key, on_query)
+    try:
+        try:
+            other = open_session(settings, retry_for=2.0)
+        except ConnectionError as exc:
+            return f"--zenoh-commands refused: the router's access control could not be checked (a second " \
+                   f"session with this identity did not open: {exc})"
+        try:
+            end = time.monotonic() + PROBE_FOR
+            selectors = [key, "excavator/*/ecu/request", "excavator/*/*/request", "excavator/**", f"{key[:-4]}$*"]
+            while not reached.is_set() and time.monotonic() < end:
+                for sel in selectors:
+                    other.get(f"{sel}?probe={nonce}", lambda reply: None, timeout=PROBE_EVERY * 5)
+                reached.wait(PROBE_EVERY)
+        finally:
+            other.close()
+    finally:
+        listener.undeclare()
+    if reached.is_set():
+        return (f"--zenoh-commands refused: the router ({settings.describe()}) forwarded a command query for "
+                f"{key} from this machine's own identity: it does not keep command queries from identities "
+                f"other than the operators' (zenoh/router-acl.json5 denies them; docs/telemetry.md)")
+    return None

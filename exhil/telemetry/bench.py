@@ -90,7 +90,7 @@ class _Subscribed:
 
     def __init__(self, kind: str, machine: str):
         from exhil.telemetry.config import ZenohSettings
-        from exhil.telemetry.publisher import Telemetry
+        from exhil.telemetry.publish.publisher import Telemetry
         rv = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.tel = Telemetry(machine, ZenohSettings(rendezvous=rv)).open()
         self.proc = start_reader(machine, rv) if kind == "reader" else start_stalled(rv)
@@ -115,7 +115,7 @@ class _Viewers:
         import tempfile
         from exhil.live.rig import REPO, exhil_cmd
         from exhil.telemetry.config import ZenohSettings
-        from exhil.telemetry.publisher import Telemetry
+        from exhil.telemetry.publish.publisher import Telemetry
         self.dir = Path(tempfile.mkdtemp(prefix="exhil-bench-viewers-"))
         rv = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.tel = Telemetry(machine, ZenohSettings(rendezvous=rv)).open()
@@ -177,7 +177,7 @@ def measure_offer(calls: int = 20000, *, max_time: float = 1.0) -> dict:
     """The cost of `GatewaySink.offer` alone, on a real gateway (median, p99 in us)."""
     from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
     from exhil.telemetry.config import ZenohSettings
-    from exhil.telemetry.publisher import Telemetry
+    from exhil.telemetry.publish.publisher import Telemetry
     cfg = RunConfig()
     profile = resolve_profile(cfg)
     with Telemetry("bench-offer", ZenohSettings(rendezvous=f"tcp/127.0.0.1:{free_tcp_port()}"),
@@ -251,7 +251,7 @@ def _interleaved(cfg, profile, tel, runner, block: int, max_time: float | None) 
 
 def _offer_in_place(cfg, profile, tel, runner, max_time: float) -> dict:
     """offer() timed where it runs (a wrapper around the real call: its own ~1 us is included)."""
-    from exhil.telemetry.sinks import GatewaySink
+    from exhil.telemetry.publish.sinks import GatewaySink
     offer = GatewaySink.offer
     pc = time.perf_counter
     samples: list[float] = []

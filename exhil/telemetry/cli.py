@@ -68,7 +68,7 @@ def telemetry_from_args(args):
                            f"requests come through the telemetry's Zenoh session)")
         return contextlib.nullcontext(None)
     from exhil.telemetry.config import check_settings
-    from exhil.telemetry.publisher import Telemetry
+    from exhil.telemetry.publish.publisher import Telemetry
     settings = check_settings(settings_from_args(args))      # a configuration Zenoh refuses: one line, now
     return Telemetry(args.machine, settings, commands=commands, unauthenticated_loopback=loopback)
 

@@ -1,21 +1,7 @@
-"""The telemetry publisher process: `python -m exhil.telemetry.pubproc PARENT_PID` (started by
-`Telemetry`, publisher.py; never by hand).
-
-It owns the Zenoh session. It maps each node sink's shared memory (sinks.py), wakes every 10 ms in
-real time (half a period away from the loop's deadlines, so that its work falls in the loop's idle
-time on a shared core) or every 50 ms of wall time in lockstep, takes the new rows, builds the columns,
-encodes one batch per stream (schema.py) and puts it with congestion control DROP; it publishes the
-loop statistics (10 Hz), the status (1 Hz and on every change the loop notes), the events, and answers
-the `info` queries. No batch is built for nobody: while no subscriber matches a stream (a matching
-listener says so), its rows are taken and counted (`unwatched`). With `commands`, it declares the
-ECU's request queryable, answers only a query for exactly its key (a wildcard or overlapping key
-expression is refused in one line), and relays each request through the ECU sink's mailbox; on a
-client of a router it first checks that the router does not forward this identity's command queries
-(`probe_router_access`), and refuses to open otherwise.
-
-It reads commands from its parent on stdin (helper_process.py): open, bind, run, finish, flood,
-close; the end of stdin (the parent closed it or died) ends every stream still open, from what the
-shared memory holds, and the process.
+"""What the publisher process (pubproc.py) makes of one node's shared memory: a reader per node, which
+takes the node's rows and notes, builds and puts its batches, status and events, and answers its `info`
+query. The gateway's and the plant's are here; the ECU's, which also relays the operator's requests, is
+in ecu_reader.py.
 """
 
 from __future__ import annotations
@@ -25,21 +11,16 @@ import logging
 import math
 import os
 import socket
-import sys
-import threading
 import time
 
 import numpy as np
 
-from exhil.helper_process import ParentLink, child_setup, leave_parent_cpus
 from exhil.telemetry import schema, shm
+from exhil.telemetry.publish.sinks import (GATEWAY_DERIVED, NOTE_EVENT, NOTE_STATE, NOTE_STATUS, STATE_COLUMNS,
+                                           STATE_STRUCT, read_notes)
 from exhil.telemetry.ring import Ring
-from exhil.telemetry.sinks import (ACTION_NAMES, ECU_ACTIONS, GATEWAY_DERIVED, NOTE_EVENT, NOTE_STATE, NOTE_STATUS,
-                                   REQUEST_RESULTS, STATE_COLUMNS, STATE_STRUCT, read_notes)
 
 log = logging.getLogger("exhil.telemetry")
-
-REQUEST_TIMEOUT = 2.0        # s: a request the ECU has not carried out by then is refused ("ECU not running")
 
 
 def _pct(a: np.ndarray, scale: float = 1e6) -> dict:
@@ -57,193 +38,13 @@ def _pct(a: np.ndarray, scale: float = 1e6) -> dict:
     return {"p50": q(0.5), "p99": q(0.99), "max": float(a[-1] * scale)}
 
 
-# ============================================================================ the process
-class Publisher:
-    def __init__(self, link: ParentLink, parent: int):
-        self.link = link
-        self.parent = parent
-        self.session = None
-        self.readers: dict[str, "_Reader"] = {}
-        self.lock = threading.RLock()          # Zenoh's threads (queries) against this one
-        self.run_info: dict = {}
-        self.access: str | None = None         # who may command, as the parent checked it (access.py)
-        self._wake_r, self._wake_w = os.pipe()
-        os.set_blocking(self._wake_w, False)
-        self.wakes = 0
-
-    # ---------------------------------------------------------------- commands from the parent
-    def handle(self, msg: dict) -> bool:
-        """One command; False: the process ends."""
-        op = msg.get("op")
-        try:
-            if op == "open":
-                self._open(msg)
-            elif op == "bind":
-                self._bind(msg)
-            elif op == "run":
-                with self.lock:
-                    self.run_info = dict(msg.get("info") or {})
-                self.link.reply({"ok": True})
-            elif op == "finish":
-                r = self.readers.pop(msg["node"], None)
-                counters = r.finish(msg.get("final") or {}) if r is not None else None
-                self.link.reply({"ok": True, "counters": counters})
-            elif op == "flood":
-                self.link.reply(self._flood(msg["key"], int(msg["count"]), int(msg["size"])))
-            elif op == "close":
-                self.close()
-                self.link.reply({"ok": True})
-                return False
-            else:
-                self.link.reply({"error": f"unknown op {op!r}"})
-        except Exception as exc:  # noqa: BLE001 - say it to the parent, stay up
-            log.exception("telemetry publisher: %s", op)
-            self.link.reply({"error": f"{type(exc).__name__}: {exc}"})
-        return True
-
-    def _open(self, msg: dict) -> None:
-        from exhil.telemetry.config import ZenohSettings, open_session
-        self.machine = msg["machine"]
-        self.batch_period = float(msg["batch_period"])
-        self.lockstep_batch_period = float(msg["lockstep_batch_period"])
-        self.status_period = float(msg["status_period"])
-        self.loop_period = float(msg["loop_period"])
-        self.commands = bool(msg.get("commands"))
-        self.access = msg.get("access")
-        settings = ZenohSettings(**msg["settings"])
-        try:
-            self.session = open_session(settings, retry_for=0.0)
-        except ConnectionError as exc:
-            self.link.reply({"error": str(exc)})
-            return
-        if self.commands and msg.get("probe"):
-            why = probe_router_access(self.session, settings, self.machine)
-            if why is not None:
-                self.session.close()
-                self.session = None
-                self.link.reply({"error": why, "commands_refused": True})
-                return
-            self.access = f"{self.access}, probed: the router does not forward this machine's own command queries"
-        self.link.reply({"ok": True, "pid": os.getpid()})
-
-    def _bind(self, msg: dict) -> None:
-        cls = {"gateway": _GatewayReader, "plant": _PlantReader, "ecu": _EcuReader}[msg["node"]]
-        with self.lock:
-            if msg.get("run") is not None:
-                self.run_info = dict(msg["run"])
-            old = self.readers.pop(msg["node"], None)
-        if old is not None:
-            old.finish({})
-        r = cls(self, msg)
-        with self.lock:
-            self.readers[r.node_name] = r
-        self.link.reply({"ok": True})
-
-    def _flood(self, key: str, count: int, size: int) -> dict:
-        import zenoh
-        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
-        payload = b"x" * size
-        t0 = time.perf_counter()
-        slow = 0
-        for _ in range(count):
-            a = time.perf_counter()
-            pub.put(payload)
-            slow += time.perf_counter() - a > 0.0005
-        pub.undeclare()
-        return {"ok": True, "s": time.perf_counter() - t0, "slow_puts": slow}
-
-    def wake(self) -> None:
-        """From a Zenoh thread: get the main loop to look now (an ECU request arrived)."""
-        try:
-            os.write(self._wake_w, b"x")
-        except (BlockingIOError, OSError):
-            pass
-
-    def close(self) -> None:
-        for r in list(self.readers.values()):
-            r.finish({})
-        self.readers.clear()
-        if self.session is not None:
-            time.sleep(0.05)                # let the last samples leave before the links close
-            self.session.close()
-            self.session = None
-
-    # ---------------------------------------------------------------- the loop
-    def _clock(self):
-        """(kind, period, t0) of the gateway's clock (else the plant's): 1 real time, 2 lockstep."""
-        for name in ("gateway", "plant"):
-            r = self.readers.get(name)
-            if r is not None and r.ints[shm.CLOCK_KIND]:
-                return r.ints[shm.CLOCK_KIND], r.floats[shm.F_PERIOD], r.floats[shm.F_T0]
-        return 0, math.nan, math.nan
-
-    def _next_wake(self, now: float) -> float:
-        kind, period, t0 = self._clock()
-        if kind == 2:
-            return now + self.lockstep_batch_period
-        target = now + self.batch_period
-        if kind == 1 and period > 0 and math.isfinite(t0):
-            # half a period away from the loop's deadlines: never work just as the loop wakes
-            target = t0 + (math.ceil((target - t0) / period) + 0.5) * period
-        return target
-
-    def run(self) -> None:
-        link = self.link
-        next_t = time.monotonic() + self.batch_period if self.session is not None else math.inf
-        while True:
-            now = time.monotonic()
-            pending = any(r.waiting() for r in self.readers.values())
-            timeout = max(0.0, next_t - now)
-            if pending:
-                timeout = min(timeout, 0.001)
-            if link.closed:
-                break
-            import select
-            r, _, _ = select.select([link.fd, self._wake_r], [], [], min(timeout, 1.0))
-            if self._wake_r in r:
-                os.read(self._wake_r, 4096)
-            if link.fd in r:
-                for msg in link.poll(0.0):
-                    if not self.handle(msg):
-                        return
-                if link.closed:
-                    break
-            for rd in list(self.readers.values()):
-                rd.serve_requests()
-            now = time.monotonic()
-            if now >= next_t:
-                self._pump_all()
-                now = time.monotonic()
-                next_t = self._next_wake(now if now > next_t + self.batch_period else next_t)
-        # the parent is gone (or closed the pipe without a word): end every stream from what is there
-        self.close()
-
-    def _pump_all(self) -> None:
-        self.wakes += 1
-        if self.wakes % 200 == 0:                   # a few seconds: has the loop pinned itself since?
-            leave_parent_cpus(self.parent)
-        cpu = time.process_time_ns()
-        with self.lock:
-            readers = sorted(self.readers.values(), key=lambda s: s.node_name != "gateway")
-        for r in readers:
-            try:
-                r.pump()
-            except Exception:  # noqa: BLE001 - the publisher must survive anything
-                r.errors += 1
-                r.ints[shm.ERRORS] = r.errors
-                if r.errors <= 3:
-                    log.exception("telemetry: %s", r.node_name)
-            r.ints[shm.HELPER_CPU_NS] = cpu
-            r.ints[shm.HELPER_WAKES] = self.wakes
-
-
 # ============================================================================ readers
-class _Reader:
+class Reader:
     """One node's stream: its shared memory, its Zenoh entities, what it has published."""
 
     node_name = "?"
 
-    def __init__(self, hub: Publisher, msg: dict):
+    def __init__(self, hub, msg: dict):          # hub: pubproc.Publisher
         import zenoh
         self._zenoh = zenoh
         self.hub = hub
@@ -488,8 +289,10 @@ class _Reader:
         return ()
 
 
+
+
 # ---------------------------------------------------------------------------- gateway
-class _GatewayReader(_Reader):
+class GatewayReader(Reader):
     node_name = "gateway"
 
     def __init__(self, hub, msg):
@@ -665,8 +468,9 @@ class _GatewayReader(_Reader):
         return {"t": self._last_t, "last_tick": int(row["tick"]) if row is not None else -1, **out}
 
 
+
 # ---------------------------------------------------------------------------- plant
-class _PlantReader(_Reader):
+class PlantReader(Reader):
     node_name = "plant"
 
     def __init__(self, hub, msg):
@@ -713,232 +517,3 @@ class _PlantReader(_Reader):
         row = self._last_row
         return {"t": float(row["t"]) if row is not None else None,
                 "last_tick": int(row["tick"]) if row is not None else -1, **given}
-
-
-# ---------------------------------------------------------------------------- ECU
-class _EcuReader(_Reader):
-    node_name = "ecu"
-
-    def __init__(self, hub, msg):
-        super().__init__(hub, msg)
-        self._t = None
-        self._ticks = None
-        self._modes = {int(v): k for k, v in (self.static_config.get("modes") or {}).items()}
-        self._requests: collections.deque = collections.deque()      # (query, action index, action, since)
-        self._in_flight = None                                       # (query, action, seq, since)
-        self.requests_accepted = 0
-        self.requests_refused = 0
-        self.requests_not_exact = 0          # queries for another key expression than the request key: refused
-        self.q_request = None
-        self._request_key = schema.key(self.machine, "ecu", "request")
-        if self.static_config.get("commands"):
-            # complete: this ECU answers the whole of its request key (Zenoh routes ALL_COMPLETE queries to
-            # it); what it answers is decided in _on_request, by the query's own key expression
-            self.q_request = self.session.declare_queryable(self._request_key, self._on_request, complete=True)
-
-    def leaves(self):
-        return super().leaves() + (["request"] if self.q_request is not None else [])
-
-    def _extra_entities(self):
-        return (self.q_request,) if self.q_request is not None else ()
-
-    def on_event_note(self, obj: dict) -> None:
-        text = obj.get("text", "")
-        t = float(obj.get("t", 0.0))
-        self._set_epoch(t)
-        data = {"text": text}
-        if "->" in text:
-            modes, _, why = text.partition(":")
-            frm, _, to = modes.partition("->")
-            self.event("mode", t, **{"from": frm.strip(), "to": to.strip(), "why": why.strip(), **data})
-        else:
-            self.event("ecu", t, **data)
-
-    def _pump(self, final: bool, limit: int) -> None:
-        rec, _ = self.ring.take(limit)
-        if len(rec):
-            self._ticks = int(rec["tick"][-1])
-            self._t = float(rec["t"][-1])
-        self.serve_requests()
-
-    def live(self) -> dict:
-        out = {"t": self._t, "commands": self.q_request is not None,
-               "requests": {"accepted": self.requests_accepted, "refused": self.requests_refused,
-                            "not_exact": self.requests_not_exact}}
-        if self.q_request is not None:
-            out["commands_access"] = self.hub.access
-        if self._ticks is not None:
-            out["ticks"] = self._ticks
-        return out
-
-    def final(self, given: dict) -> dict:
-        return {"t": self._t, **given}
-
-    # ---------------------------------------------------------------- requests
-    def _on_request(self, query) -> None:          # a Zenoh thread
-        asked = str(query.key_expr)
-        if asked != self._request_key:
-            # Zenoh hands a queryable every query whose key expression intersects its key: a wildcard or
-            # an overlapping expression (excavator/*/*/request, excavator/**, .../req$*) is not a request
-            # to this ECU, whoever sent it and whatever the access control let through
-            self.requests_not_exact += 1
-            self._refuse(query, f"refused: only a query for exactly {self._request_key} is carried out, "
-                                f"not {asked}")
-            return
-        action = (query.parameters.get("action") or "").strip().lower()
-        if not action and query.payload is not None:
-            action = query.payload.to_string().strip().lower()
-        name = ECU_ACTIONS.get(action)
-        if name is None:
-            self._refuse(query, f"unknown action {action!r}", actions=sorted(ECU_ACTIONS))
-            return
-        with self.hub.lock:
-            self._requests.append((query, ACTION_NAMES.index(name), action, time.monotonic()))
-        self.hub.wake()
-
-    def waiting(self) -> bool:
-        return bool(self._requests) or self._in_flight is not None
-
-    def serve_requests(self) -> None:
-        """Post the next request in the mailbox; reply to the one the ECU has carried out."""
-        with self.hub.lock:
-            i = self.ints
-            now = time.monotonic()
-            if self._in_flight is not None:
-                query, action, seq, since = self._in_flight
-                if i[shm.ANSWER_SEQ] == seq:
-                    self._in_flight = None
-                    ok = bool(i[shm.ANSWER_OK])
-                    if ok:
-                        self.requests_accepted += 1
-                    else:
-                        self.requests_refused += 1
-                    mode = self._modes.get(int(i[shm.ANSWER_MODE]))
-                    r = int(i[shm.ANSWER_RESULT])
-                    result = REQUEST_RESULTS[r] if 0 <= r < len(REQUEST_RESULTS) else "FAILED"
-                    try:
-                        query.reply(query.key_expr, schema.encode_json({"accepted": ok, "action": action, "mode": mode,
-                                                                        "result": result}),
-                                    encoding=self._zenoh.Encoding(schema.JSON_ENCODING))
-                        query.drop()
-                    except Exception:  # noqa: BLE001
-                        self.put_errors += 1
-                elif now - since > REQUEST_TIMEOUT:
-                    # withdrawn: an ECU that reads the mailbox later finds no action to carry out
-                    i[shm.REQUEST_ACTION] = -1
-                    self._in_flight = None
-                    self._reply_not_running(query, action)
-            while self._requests and now - self._requests[0][3] > REQUEST_TIMEOUT:
-                query, _, action, _ = self._requests.popleft()
-                self._reply_not_running(query, action)
-            if self._in_flight is None and self._requests and i[shm.ANSWER_SEQ] == i[shm.REQUEST_SEQ]:
-                query, index, action, since = self._requests.popleft()
-                seq = i[shm.REQUEST_SEQ] + 1
-                i[shm.REQUEST_ACTION] = index
-                i[shm.REQUEST_SEQ] = seq                      # last: the ECU sees a complete request
-                self._in_flight = (query, action, seq, since)
-
-    def _refuse(self, query, error: str, **extra) -> None:
-        """A one-line error reply; nothing reaches the ECU."""
-        self.requests_refused += 1
-        try:
-            query.reply_err(schema.encode_json({"accepted": False, "error": error, **extra}))
-            query.drop()
-        except Exception:  # noqa: BLE001
-            pass
-
-    def _reply_not_running(self, query, action) -> None:
-        try:
-            query.reply_err(schema.encode_json({"accepted": False, "action": action, "error": "ECU not running"}))
-            query.drop()
-        except Exception:  # noqa: BLE001
-            pass
-
-    def finish(self, given: dict) -> dict:
-        with self.hub.lock:
-            pending = list(self._requests)
-            self._requests.clear()
-            if self._in_flight is not None:
-                pending.append((self._in_flight[0], None, self._in_flight[1], None))
-                self._in_flight = None
-        for query, _, action, _ in pending:
-            self._reply_not_running(query, action)
-        return super().finish(given)
-
-
-# ============================================================================ the router's access control
-PROBE_FOR = 1.5             # s: how long a probe of the router's access control is repeated
-PROBE_EVERY = 0.1
-
-
-def probe_router_access(session, settings, machine: str) -> str | None:
-    """Does the router keep the ECU's command queries from identities other than the operators'? Asked
-    of the one such identity at hand, this session's own: a second session with the same settings sends
-    command queries with a nonce, for this ECU's key and for wildcard expressions that overlap it,
-    repeated for PROBE_FOR s (declarations take a moment to reach the router), while a queryable of this
-    session listens. A router with the shipped access control (zenoh/router-acl.json5) forwards none of
-    them; one without access control, or whose rules let the machine identity reach a request key by any
-    expression, does. None if none arrived; else why --zenoh-commands is refused (also when the second
-    session cannot open: nothing was checked, so nothing is allowed). It checks the one identity at hand,
-    not the viewers': what they may do is the router's file."""
-    import secrets
-
-    from exhil.telemetry.config import open_session
-    key = schema.key(machine, "ecu", "request")
-    nonce = secrets.token_hex(8)
-    reached = threading.Event()
-
-    def on_query(query):
-        if query.parameters.get("probe") == nonce:
-            reached.set()
-        try:
-            query.reply_err(b"probe")
-            query.drop()
-        except Exception:  # noqa: BLE001
-            pass
-
-    listener = session.declare_queryable(key, on_query)
-    try:
-        try:
-            other = open_session(settings, retry_for=2.0)
-        except ConnectionError as exc:
-            return f"--zenoh-commands refused: the router's access control could not be checked (a second " \
-                   f"session with this identity did not open: {exc})"
-        try:
-            end = time.monotonic() + PROBE_FOR
-            selectors = [key, "excavator/*/ecu/request", "excavator/*/*/request", "excavator/**", f"{key[:-4]}$*"]
-            while not reached.is_set() and time.monotonic() < end:
-                for sel in selectors:
-                    other.get(f"{sel}?probe={nonce}", lambda reply: None, timeout=PROBE_EVERY * 5)
-                reached.wait(PROBE_EVERY)
-        finally:
-            other.close()
-    finally:
-        listener.undeclare()
-    if reached.is_set():
-        return (f"--zenoh-commands refused: the router ({settings.describe()}) forwarded a command query for "
-                f"{key} from this machine's own identity: it does not keep command queries from identities "
-                f"other than the operators' (zenoh/router-acl.json5 denies them; docs/telemetry.md)")
-    return None
-
-
-# ============================================================================ entry point
-def main() -> int:
-    parent = child_setup()
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    link = ParentLink()
-    pub = Publisher(link, parent)
-    while pub.session is None:                 # the first command opens the session (or says why not)
-        msgs = link.poll(1.0)
-        if link.closed and not msgs:
-            return 0
-        for m in msgs:
-            pub.handle(m)
-            if m.get("op") == "open" and pub.session is None:
-                return 1
-    pub.run()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

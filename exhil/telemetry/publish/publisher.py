@@ -27,7 +27,7 @@ from exhil.helper_process import Helper, HelperError
 from exhil.telemetry import schema
 from exhil.telemetry.access import LOOPBACK_FLAG, CommandsRefused, command_access
 from exhil.telemetry.config import ZenohSettings
-from exhil.telemetry.sinks import ECU_ACTIONS, EcuSink, GatewaySink, PlantSink  # noqa: F401 (re-exported)
+from exhil.telemetry.publish.sinks import ECU_ACTIONS, EcuSink, GatewaySink, PlantSink  # noqa: F401 (re-exported)
 
 log = logging.getLogger("exhil.telemetry")
 
@@ -70,7 +70,7 @@ class Telemetry:
         if self._helper is None and self.error is None and not self._closed:
             if self.access is not None and self.access.warning:
                 print(self.access.warning.format(machine=self.machine), file=sys.stderr, flush=True)
-            helper = Helper.start("exhil.telemetry.pubproc")
+            helper = Helper.start("exhil.telemetry.publish.pubproc")
             try:
                 reply = helper.call({"op": "open", "machine": self.machine,
                                      "settings": dataclasses.asdict(self.settings),
