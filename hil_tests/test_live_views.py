@@ -365,6 +365,43 @@ def _one_line_exit_2(r, text: str):
     assert len(lines) == 1 and text in lines[0] and "Traceback" not in r.stderr, r.stderr
 
 
+@pytest.mark.slow
+def test_the_panel_server_holds_no_senders_shared_memory(tmp_path):
+    """Issue 22's memory: the panel's server grew by 17 MB steps (RssShmem): its Zenoh session mapped
+    the 16 MB shared-memory pool of every session that sent it data (Zenoh's default for messages over
+    3 KB: the joints' batches) and kept each page it read resident. It receives over its socket
+    (config.py, shared_memory): after 40 s of the machine's rows through a page's document, it maps no
+    Zenoh segment and holds under 2 MB of shared memory. (Without that: 16-34 MB at 40 s.)"""
+    from bokeh.client import pull_session
+
+    from exhil.live.soak import rss_bytes
+
+    def window(url):
+        session = pull_session(url=url)                  # a page's document, as Bokeh's own client gets it
+        try:
+            t = session.document.get_model_by_name("joints").data["t"]
+            return (float(t[-1]) if len(t) else None), len(t)
+        finally:
+            session.close()
+    with Rig(tmp_path) as rig:
+        rig.start_nodes()
+        url = rig.start_panel()
+        pid = rig.pid("panel")
+        end = time.monotonic() + 120
+        while (first := window(url))[0] is None:
+            assert time.monotonic() < end, "the panel's window stayed empty for 120 s"
+            time.sleep(1.0)
+        time.sleep(40)
+        last = window(url)
+        assert last[0] - first[0] > 20, f"the machine's rows did not reach the panel: {first} -> {last}"
+        mapped = [line.split()[-1] for line in Path(f"/proc/{pid}/maps").read_text().splitlines()
+                  if line.rstrip().endswith(".zenoh")]
+        shmem = rss_bytes(pid, "RssShmem")
+        print(f"panel: window {first} -> {last}, RSS {rss_bytes(pid) / 1e6:.1f} MB, of it shared memory "
+              f"{shmem / 1e6:.1f} MB, Zenoh segments mapped: {len(mapped)}")
+        assert not mapped and shmem < 2e6, f"the panel maps Zenoh's shared memory: {shmem / 1e6:.1f} MB, {mapped}"
+
+
 def test_bad_input_is_one_line_and_exit_2(tmp_path):
     rv = ["--zenoh-rendezvous", f"tcp/127.0.0.1:{free_tcp_port()}"]
     with socket.socket() as busy:

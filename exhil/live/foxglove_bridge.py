@@ -184,6 +184,7 @@ class FoxgloveBridge:
 
 def main(args) -> int:
     settings = settings_from_args(args)
+    settings.shared_memory = False      # a long-lived viewer: no sender's pool mapped here (config.py)
     bridge = FoxgloveBridge(args.machine, settings, host=args.host, port=args.port, backlog=args.backlog)
     stop = [False]
 

@@ -375,6 +375,7 @@ def serve(args) -> int:
     from bokeh.settings import settings as bokeh_settings
     bokeh_settings.resources.set_value("server")         # BokehJS from the installed wheel, never a CDN
     settings = settings_from_args(args)
+    settings.shared_memory = False      # a page left open for hours: no sender's pool mapped here (config.py)
     identity = check_identity(settings, args.view_only, args.loopback_bench)
     schema.valid_machine(args.machine)
     # the port first: a port in use is said before waiting for the machine
@@ -423,6 +424,7 @@ def serve(args) -> int:
             server.io_loop.add_callback(server.io_loop.stop)      # thread- and signal-safe (Tornado >= 6.4)
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
+        _memory_trace(server)
         server.io_loop.start()
     finally:
         if server is not None:
@@ -431,6 +433,57 @@ def serve(args) -> int:
         client.close()
     print("exhil panel: stopped", file=sys.stderr, flush=True)
     return 0
+
+
+def _memory_trace(server) -> None:
+    """EXHIL_PANEL_MEMTRACE=FILE (the soak's --trace): every 30 s, the server's Python allocations
+    (tracemalloc) against the first after a minute, its RSS, threads and sessions, appended to FILE."""
+    import os
+    path = os.environ.get("EXHIL_PANEL_MEMTRACE")
+    if not path:
+        return
+    import ctypes
+    import tracemalloc
+    from tornado.ioloop import PeriodicCallback
+
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                          "fsmblks", "uordblks", "fordblks", "keepcost")]
+    tracemalloc.start(12)
+    started = time.monotonic()
+    base = []
+
+    def dump() -> None:
+        snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
+        if not base and time.monotonic() - started >= 60:
+            base.append(snap)
+        status = dict(line.split(":", 1) for line in open("/proc/self/status").read().splitlines() if ":" in line)
+        cur, peak = tracemalloc.get_traced_memory()
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallinfo2.restype = MallInfo2
+        mi = libc.mallinfo2()
+        libc.malloc_trim(0)
+        rss_trimmed = [line for line in open("/proc/self/status").read().splitlines() if line.startswith("VmRSS")][0]
+        sessions, buffered = 0, 0
+        for ctx in server._tornado._applications.values():
+            for sess in ctx.sessions:
+                sessions += 1
+                for conn in getattr(sess, "_subscribed_connections", ()):
+                    try:                            # what Tornado holds for the page, not yet written
+                        buffered += len(conn._socket.ws_connection.stream._write_buffer)
+                    except Exception:  # noqa: BLE001 - a connection closing
+                        pass
+        with open(path, "a") as f:
+            f.write(f"=== {time.monotonic() - started:.0f} s: RSS {status['VmRSS'].strip()}, threads "
+                    f"{status['Threads'].strip()}, traced {cur / 1e6:.1f} MB (peak {peak / 1e6:.1f}), sessions {sessions}, "
+                    f"unsent to pages {buffered / 1e6:.2f} MB; malloc in use {mi.uordblks / 1e6:.1f} MB + mmapped "
+                    f"{mi.hblkhd / 1e6:.1f} MB, free in its heaps {mi.fordblks / 1e6:.1f} MB, RSS after malloc_trim "
+                    f"{rss_trimmed.split(':')[1].strip()}, tracemalloc's own {tracemalloc.get_tracemalloc_memory() / 1e6:.1f} MB\n")
+            if base:
+                for st in snap.compare_to(base[0], "traceback")[:6]:
+                    f.write(f"{st.size_diff / 1e6:+.2f} MB {st.count_diff:+d} blocks\n  "
+                            + "\n  ".join(st.traceback.format()[-12:]) + "\n")
+    PeriodicCallback(dump, 30_000).start()
 
 
 def _bokeh_server(args, make_doc):

@@ -5,9 +5,11 @@ It starts a bench (exhil/live/rig.py: a router with the shipped access control, 
 and the gateway in real time on udp_multicast), `exhil panel` as the operator, and a headless
 Chromium on the page; presses AUTO and START (and START again every minute, so the machine keeps
 moving), and every `--every` s samples the page's JS heap (after a forced garbage collection, over
-Chrome's DevTools protocol), the panel server's resident memory, and the points in the page's data
-source. The criterion: from the first sample after the warm-up to the last, each grows by less than
-20 %.
+Chrome's DevTools protocol), the panel server's resident memory (with its heaps and the shared memory
+it has touched apart), and the points in the page's data source. The criterion: from the first sample
+after the warm-up to the last, each grows by less than 20 %. `--trace FILE`: the server also writes
+what holds its memory every 30 s (tracemalloc against the first snapshot after a minute, malloc's
+figures, threads, bytes not yet sent to the page): how the cause of issue 22's growth was found.
 """
 
 from __future__ import annotations
@@ -24,9 +26,11 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
                   "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
-def rss_bytes(pid: int) -> int:
+def rss_bytes(pid: int, field: str = "VmRSS") -> int:
+    """A process's resident memory (VmRSS), or a part of it: RssAnon (its heaps), RssFile (its code and
+    mapped files), RssShmem (shared memory it has touched, e.g. Zenoh's senders' pools)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(field + ":"):
             return int(line.split()[1]) * 1024
     return 0
 
@@ -51,7 +55,12 @@ def main(argv=None) -> int:
     p.add_argument("--screenshot", metavar="PNG",
                    help="instead: the picture of docs/ (docs/panel.png): the nodes under SCHED_FIFO (chrt), AUTO "
                         "and START as bench requests, the page 8 s into the cycle")
+    p.add_argument("--trace", metavar="FILE", help="the panel server writes its Python allocations (tracemalloc, "
+                   "against the first after a minute), RSS, threads and unsent bytes to FILE every 30 s")
     args = p.parse_args(argv)
+    if args.trace:
+        import os
+        os.environ["EXHIL_PANEL_MEMTRACE"] = str(Path(args.trace).resolve())
     if args.screenshot:
         return screenshot(Path(args.screenshot))
     from playwright.sync_api import sync_playwright
@@ -84,14 +93,23 @@ def main(argv=None) -> int:
                     press("START")
                     last_start = now
                 if now >= next_sample:
-                    cdp.send("HeapProfiler.collectGarbage")
-                    heap = cdp.send("Runtime.getHeapUsage")["usedSize"]
+                    # what the page keeps: the least of three readings, each after a forced collection
+                    # (one reading can catch a redraw's garbage: +-20 % from one sample to the next)
+                    heap = None
+                    for _ in range(3):
+                        cdp.send("HeapProfiler.collectGarbage")
+                        used = cdp.send("Runtime.getHeapUsage")["usedSize"]
+                        heap = used if heap is None else min(heap, used)
+                        time.sleep(0.3)
                     points = page.evaluate("() => Bokeh.documents[0].get_model_by_name('joints').data.t.length")
-                    s = {"t_s": round(now - t0, 1), "js_heap_bytes": heap, "server_rss_bytes": rss_bytes(rig.pid("panel")),
-                         "points": points}
+                    pid = rig.pid("panel")
+                    s = {"t_s": round(now - t0, 1), "js_heap_bytes": heap, "server_rss_bytes": rss_bytes(pid),
+                         "server_rss_shmem_bytes": rss_bytes(pid, "RssShmem"),
+                         "server_rss_anon_bytes": rss_bytes(pid, "RssAnon"), "points": points}
                     samples.append(s)
                     print(f"  {s['t_s']:7.1f} s: JS heap {heap / 1e6:7.2f} MB, panel server RSS "
-                          f"{s['server_rss_bytes'] / 1e6:7.1f} MB, points {points}", flush=True)
+                          f"{s['server_rss_bytes'] / 1e6:7.1f} MB (heaps {s['server_rss_anon_bytes'] / 1e6:.1f}, "
+                          f"shared memory {s['server_rss_shmem_bytes'] / 1e6:.1f}), points {points}", flush=True)
                     next_sample += args.every
                 time.sleep(0.5)
             browser.close()
@@ -113,8 +131,9 @@ def main(argv=None) -> int:
 
 def screenshot(path: Path, seconds_into_cycle: float = 8.0, fifo: int = 20) -> int:
     """docs/panel.png: a real-time run whose nodes run SCHED_FIFO (as on a bench PC set up for it), so
-    that a loaded computer does not show a starved loop; AUTO and START as bench requests on the bus
-    (`exhil ecu auto`, `exhil ecu start`) once the page is up, and the page seconds_into_cycle s later."""
+    that a loaded computer does not show a starved loop; RESET, AUTO and START as bench requests on the
+    bus (`exhil ecu ...`) once the page is up, and the page seconds_into_cycle s after it shows the
+    gateway in the dig cycle (phase cycle; exit 1 if it never does, or no longer does at the picture)."""
     import subprocess
 
     from playwright.sync_api import sync_playwright
@@ -137,9 +156,23 @@ def screenshot(path: Path, seconds_into_cycle: float = 8.0, fifo: int = 20) -> i
                                    capture_output=True, text=True, timeout=120)
                 print(f"exhil ecu {action}: {(r.stdout + r.stderr).strip()}", flush=True)
                 time.sleep(1.0)
+            # the page, not the bus, says when the cycle runs: a loaded computer's page can lag seconds
+            # behind the run, and a picture taken by the clock alone showed STANDBY
+            gateway = "() => Bokeh.documents[0].get_model_by_name('state-gateway').text"
+            try:
+                page.wait_for_function(f"() => ({gateway})().includes('phase cycle')", timeout=180_000, polling=500)
+            except Exception:  # noqa: BLE001 - playwright's TimeoutError
+                print(f"soak: the page never showed the dig cycle ({page.evaluate(gateway)!r}): no picture",
+                      file=sys.stderr)
+                return 1
             time.sleep(seconds_into_cycle)
             page.screenshot(path=str(path), timeout=600_000)     # waits for a frame drawn now
+            shown = page.evaluate(gateway)
             browser.close()
+    if "phase cycle" not in shown:
+        print(f"soak: the cycle ended before the picture ({shown!r}): {path} does not show a running cycle",
+              file=sys.stderr)
+        return 1
     print(f"wrote {path}")
     return 0
 

@@ -34,6 +34,11 @@ class ZenohSettings:
     listen: list[str] = field(default_factory=list)
     rendezvous: str | None = None                # default: $EXHIL_ZENOH_RENDEZVOUS or DEFAULT_RENDEZVOUS
     child: bool = False                          # a child of a run: listen failures are not fatal
+    # Zenoh's shared memory (on by default: a sender's 16 MB pool for messages over 3 KB). A receiver maps
+    # every sender's pool, and each page it reads stays in its RSS: 17 MB per publishing session, for as
+    # long as the receiver lives, even after that session is gone. The long-lived viewers (exhil panel,
+    # exhil foxglove) receive over their socket instead: docs/live-views.md, "Memory".
+    shared_memory: bool = True
 
     def rendezvous_endpoint(self) -> str:
         return self.rendezvous or os.environ.get("EXHIL_ZENOH_RENDEZVOUS") or DEFAULT_RENDEZVOUS
@@ -111,6 +116,8 @@ def build_config(settings: ZenohSettings):
         conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     if settings.child:
         conf.insert_json5("listen/exit_on_failure", "false")
+    if not settings.shared_memory:
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 
