@@ -10,14 +10,16 @@
 - the panel: headless Chromium (Debian's) driven by Playwright, during a real-time run of the three
   node processes on udp_multicast: the plots fill, START moves the boom (a bus listener sees the valve
   commands leave neutral within 0.5 s of the click), E-STOP puts every valve command at neutral within
-  100 ms, RESET clears it; nothing is fetched from anywhere but the panel's own server;
+  100 ms, RESET clears it; nothing is fetched from anywhere but the panel's own server; the panel's
+  server maps none of Zenoh's shared memory (what made its RSS grow in 18 MB steps);
 - every new command's bad input: one line, exit 2.
 
 Node (and hil_tests/js's packages) and Chromium are installed by hil_tests/run; a test that finds
 them missing fails, it does not skip. Costs, measured on the 2-core shared VM while other jobs loaded it
 (load average 15-25): the five fast tests about 50 s together (most of it starting `exhil` processes);
 the Foxglove test 33 s (a 22 s real-time S1 run); the panel test 3.5-8 min (three node processes, a
-router, the panel and Chromium, and a page that answers slowly on a loaded host): both `slow`.
+router, the panel and Chromium, and a page that answers slowly on a loaded host); the panel's shared
+memory 1.5-2.2 min (the rig, the panel, 40 s of rows): all three `slow`.
 """
 
 from __future__ import annotations
@@ -367,11 +369,11 @@ def _one_line_exit_2(r, text: str):
 
 @pytest.mark.slow
 def test_the_panel_server_holds_no_senders_shared_memory(tmp_path):
-    """Issue 22's memory: the panel's server grew by 17 MB steps (RssShmem): its Zenoh session mapped
+    """Issue 22's memory: the panel's server grew by 18 MB steps (RssShmem): its Zenoh session mapped
     the 16 MB shared-memory pool of every session that sent it data (Zenoh's default for messages over
-    3 KB: the joints' batches) and kept each page it read resident. It receives over its socket
+    3 KB: a batch of a publisher that woke late) and kept each page it read resident. It receives over its socket
     (config.py, shared_memory): after 40 s of the machine's rows through a page's document, it maps no
-    Zenoh segment and holds under 2 MB of shared memory. (Without that: 16-34 MB at 40 s.)"""
+    Zenoh segment and holds under 2 MB of shared memory. (Without that: 18.1 MB, four segments.)"""
     from bokeh.client import pull_session
 
     from exhil.live.soak import rss_bytes

@@ -35,8 +35,8 @@ class ZenohSettings:
     rendezvous: str | None = None                # default: $EXHIL_ZENOH_RENDEZVOUS or DEFAULT_RENDEZVOUS
     child: bool = False                          # a child of a run: listen failures are not fatal
     # Zenoh's shared memory (on by default: a sender's 16 MB pool for messages over 3 KB). A receiver maps
-    # every sender's pool, and each page it reads stays in its RSS: 17 MB per publishing session, for as
-    # long as the receiver lives, even after that session is gone. The long-lived viewers (exhil panel,
+    # every sender's pool, and each page it reads stays in its RSS: 18 MB per publishing session, for as
+    # long as the receiver lives. The long-lived viewers (exhil panel,
     # exhil foxglove) receive over their socket instead: docs/live-views.md, "Memory".
     shared_memory: bool = True
 
