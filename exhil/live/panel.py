@@ -437,7 +437,9 @@ def serve(args) -> int:
 
 def _memory_trace(server) -> None:
     """EXHIL_PANEL_MEMTRACE=FILE (the soak's --trace): every 30 s, the server's Python allocations
-    (tracemalloc) against the first after a minute, its RSS, threads and sessions, appended to FILE."""
+    (tracemalloc) against the first after a minute, its RSS (of it shared memory), malloc's figures (then
+    malloc_trim, and the RSS after it: what malloc kept but did not use), its threads, sessions and the
+    bytes not yet written to the pages, appended to FILE. A diagnosis: tracemalloc slows the server."""
     import os
     path = os.environ.get("EXHIL_PANEL_MEMTRACE")
     if not path:
@@ -474,7 +476,8 @@ def _memory_trace(server) -> None:
                     except Exception:  # noqa: BLE001 - a connection closing
                         pass
         with open(path, "a") as f:
-            f.write(f"=== {time.monotonic() - started:.0f} s: RSS {status['VmRSS'].strip()}, threads "
+            f.write(f"=== {time.monotonic() - started:.0f} s: RSS {status['VmRSS'].strip()} (shared memory "
+                    f"{status['RssShmem'].strip()}), threads "
                     f"{status['Threads'].strip()}, traced {cur / 1e6:.1f} MB (peak {peak / 1e6:.1f}), sessions {sessions}, "
                     f"unsent to pages {buffered / 1e6:.2f} MB; malloc in use {mi.uordblks / 1e6:.1f} MB + mmapped "
                     f"{mi.hblkhd / 1e6:.1f} MB, free in its heaps {mi.fordblks / 1e6:.1f} MB, RSS after malloc_trim "
