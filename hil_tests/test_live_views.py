@@ -10,14 +10,16 @@
 - the panel: headless Chromium (Debian's) driven by Playwright, during a real-time run of the three
   node processes on udp_multicast: the plots fill, START moves the boom (a bus listener sees the valve
   commands leave neutral within 0.5 s of the click), E-STOP puts every valve command at neutral within
-  100 ms, RESET clears it; nothing is fetched from anywhere but the panel's own server;
+  100 ms, RESET clears it; nothing is fetched from anywhere but the panel's own server; the panel's
+  server maps none of Zenoh's shared memory (what made its RSS grow in 18 MB steps);
 - every new command's bad input: one line, exit 2.
 
 Node (and hil_tests/js's packages) and Chromium are installed by hil_tests/run; a test that finds
 them missing fails, it does not skip. Costs, measured on the 2-core shared VM while other jobs loaded it
 (load average 15-25): the five fast tests about 50 s together (most of it starting `exhil` processes);
 the Foxglove test 33 s (a 22 s real-time S1 run); the panel test 3.5-8 min (three node processes, a
-router, the panel and Chromium, and a page that answers slowly on a loaded host): both `slow`.
+router, the panel and Chromium, and a page that answers slowly on a loaded host); the panel's shared
+memory 1.5-2.2 min (the rig, the panel, 40 s of rows): all three `slow`.
 """
 
 from __future__ import annotations
@@ -138,7 +140,7 @@ def test_a_recording_has_the_bridges_channels_and_schemas(tmp_path):
     """`exhil record` writes what the bridge serves: the same topics, schemas and messages."""
     from mcap.reader import make_reader
     from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
-    from exhil.telemetry.publisher import Telemetry
+    from exhil.telemetry.publish.publisher import Telemetry
     rv = f"tcp/127.0.0.1:{free_tcp_port()}"
     f, ready = tmp_path / "r.mcap", tmp_path / "r.ready"
     rec = subprocess.Popen([sys.executable, "-m", "exhil.telemetry", "record", str(f), "--zenoh-rendezvous", rv,
@@ -365,6 +367,43 @@ def _one_line_exit_2(r, text: str):
     assert len(lines) == 1 and text in lines[0] and "Traceback" not in r.stderr, r.stderr
 
 
+@pytest.mark.slow
+def test_the_panel_server_holds_no_senders_shared_memory(tmp_path):
+    """Issue 22's memory: the panel's server grew by 18 MB steps (RssShmem): its Zenoh session mapped
+    the 16 MB shared-memory pool of every session that sent it data (Zenoh's default for messages over
+    3 KB: a batch of a publisher that woke late) and kept each page it read resident. It receives over its socket
+    (config.py, shared_memory): after 40 s of the machine's rows through a page's document, it maps no
+    Zenoh segment and holds under 2 MB of shared memory. (Without that: 18.1 MB, four segments.)"""
+    from bokeh.client import pull_session
+
+    from exhil.live.soak import rss_bytes
+
+    def window(url):
+        session = pull_session(url=url)                  # a page's document, as Bokeh's own client gets it
+        try:
+            t = session.document.get_model_by_name("joints").data["t"]
+            return (float(t[-1]) if len(t) else None), len(t)
+        finally:
+            session.close()
+    with Rig(tmp_path) as rig:
+        rig.start_nodes()
+        url = rig.start_panel()
+        pid = rig.pid("panel")
+        end = time.monotonic() + 120
+        while (first := window(url))[0] is None:
+            assert time.monotonic() < end, "the panel's window stayed empty for 120 s"
+            time.sleep(1.0)
+        time.sleep(40)
+        last = window(url)
+        assert last[0] - first[0] > 20, f"the machine's rows did not reach the panel: {first} -> {last}"
+        mapped = [line.split()[-1] for line in Path(f"/proc/{pid}/maps").read_text().splitlines()
+                  if line.rstrip().endswith(".zenoh")]
+        shmem = rss_bytes(pid, "RssShmem")
+        print(f"panel: window {first} -> {last}, RSS {rss_bytes(pid) / 1e6:.1f} MB, of it shared memory "
+              f"{shmem / 1e6:.1f} MB, Zenoh segments mapped: {len(mapped)}")
+        assert not mapped and shmem < 2e6, f"the panel maps Zenoh's shared memory: {shmem / 1e6:.1f} MB, {mapped}"
+
+
 def test_bad_input_is_one_line_and_exit_2(tmp_path):
     rv = ["--zenoh-rendezvous", f"tcp/127.0.0.1:{free_tcp_port()}"]
     with socket.socket() as busy:
@@ -388,7 +427,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
 
 def test_wrong_credentials_and_a_machine_profile_are_refused(tmp_path):
     from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
-    from exhil.telemetry.publisher import Telemetry
+    from exhil.telemetry.publish.publisher import Telemetry
     with Rig(tmp_path) as rig:
         rig.start_router()
         # wrong password: no session, one line
