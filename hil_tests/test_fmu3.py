@@ -272,7 +272,14 @@ BAD = {
 
 
 def children() -> list[int]:
-    return [int(p) for task in Path("/proc/self/task").iterdir() for p in (task / "children").read_text().split()]
+    """This process's child processes (none may be left by a run)."""
+    out = []
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            out += [int(p) for p in (task / "children").read_text().split()]
+        except FileNotFoundError:          # a thread that ended meanwhile has no children
+            continue
+    return out
 
 
 @pytest.mark.parametrize("case", list(BAD))
