@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 from dbc.codec import BusContract, choice_table
 from ecu_sim.node import REQUEST_MIN_SPACING
-from exhil_lib.busio import open_bus
+from exhil_lib.busio import bus_traits, open_bus
 from exhil_lib.errors import BadValue
 from exhil_lib.frames import CanFrame
 
@@ -58,7 +58,7 @@ class EcuClient:
         self._own_bus = bus is None
         roles = [r for r in ("ecu.mode", "gateway.state") if self.contract.has_role(r)]
         self.bus = bus or open_bus(profile.bus, can_filters=self.contract.can_filters(roles))
-        self._accept = getattr(self.bus, "exhil_accept", None)
+        self._accept = bus_traits(self.bus).accept
         self.requests = choice_table(self.contract, "bench.request")
         self.modes = {v: k for k, v in choice_table(self.contract, "ecu.mode").items()}
         self.results = {v: k for k, v in choice_table(self.contract, "ecu.request_result").items()} \

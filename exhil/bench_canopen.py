@@ -110,7 +110,7 @@ class _Gateway:
         self.k += 1
 
     def drain_peer(self) -> None:
-        self.peer.pending.clear()
+        self.peer.discard_received()
 
     def close(self) -> None:
         self.bus.shutdown()

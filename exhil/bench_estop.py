@@ -20,6 +20,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import socket
 import statistics
 import sys
 import time
@@ -119,11 +120,14 @@ def measure(open_for: float, repeat: int, channel: str, port: int) -> dict:
 def _queued(bus) -> int | None:
     """Bytes waiting on a udp_multicast bus's socket, as the kernel accounts them (/proc/net/udp's
     rx_queue; FIONREAD gives the first datagram's size only)."""
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if sock is None:
+    try:
+        fd = bus.fileno()                      # python-can's public fileno(): the bus's socket
+        sock = socket.socket(fileno=os.dup(fd))
+    except (OSError, NotImplementedError, ValueError):
         return None
-    port = sock.getsockname()[1]
-    inode = os.fstat(sock.fileno()).st_ino
+    with sock:
+        port = sock.getsockname()[1]
+    inode = os.fstat(fd).st_ino
     try:
         with open("/proc/net/udp") as f:
             for line in f.readlines()[1:]:

@@ -14,10 +14,13 @@ import os
 import socket
 import struct
 import time
+import weakref
+from dataclasses import dataclass
 from typing import Callable
 
 import can
 
+from exhil_lib.embedded_bus import EmbeddedBus
 from exhil_lib.profile import BusSpec
 
 # python-can backends that take the bitrate from the bus configuration, not from the kernel
@@ -43,22 +46,34 @@ SOCKETCAN_RCVBUF = 1 << 20
 _SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
 
+def _dup_socket(bus: can.BusABC) -> socket.socket | None:
+    """The bus's socket, through a duplicate of its public `fileno()` (the same socket: an option set on
+    the duplicate is set on the bus's); None where the backend has none (embedded, virtual)."""
+    try:
+        return socket.socket(fileno=os.dup(bus.fileno()))
+    except (OSError, NotImplementedError, AttributeError, ValueError):
+        return None
+
+
 def grow_receive_buffer(bus: can.BusABC, size: int = SOCKETCAN_RCVBUF) -> int:
     """Enlarge the receive buffer of a SocketCAN (or udp_multicast) bus; returns what the kernel granted
     (bytes; 0: the backend has no socket to grow)."""
-    sock = getattr(bus, "socket", None) or getattr(getattr(bus, "_multicast", None), "_socket", None)
+    sock = _dup_socket(bus)
     if sock is None:
         return 0
-    for opt in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, size)
-            break
-        except OSError:
-            continue
     try:
-        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-    except OSError:
-        return 0
+        for opt in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, opt, size)
+                break
+            except OSError:
+                continue
+        try:
+            return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        except OSError:
+            return 0
+    finally:
+        sock.close()
 
 
 # Linux hands a multicast datagram to every socket bound to its port that joined *any* group
@@ -72,9 +87,8 @@ _IPV6_MULTICAST_ALL = getattr(socket, "IPV6_MULTICAST_ALL", 29)
 def receive_own_group_only(bus: can.BusABC) -> bool:
     """Make a udp_multicast bus receive only the group it joined (Linux; True if set). Through the
     bus's public `fileno()`: the option is set on a duplicate of its socket, which shares it."""
-    try:
-        sock = socket.socket(fileno=os.dup(bus.fileno()))
-    except (OSError, NotImplementedError, AttributeError):
+    sock = _dup_socket(bus)
+    if sock is None:
         return False
     try:
         if sock.family == socket.AF_INET6:
@@ -97,9 +111,8 @@ def kernel_drops(bus: can.BusABC) -> int | None:
     SocketCAN raw socket and a UDP one alike), since the socket was opened; None where the backend has
     no socket or the kernel no SO_MEMINFO. Read through a duplicate of the public `fileno()`. (python-can
     reads each frame with room for its timestamp alone, so SO_RXQ_OVFL's per-frame count would be cut.)"""
-    try:
-        sock = socket.socket(fileno=os.dup(bus.fileno()))
-    except (OSError, NotImplementedError, AttributeError, ValueError):
+    sock = _dup_socket(bus)
+    if sock is None:
         return None
     try:
         raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * 16)
@@ -109,6 +122,25 @@ def kernel_drops(bus: can.BusABC) -> int | None:
         return None
     finally:
         sock.close()
+
+
+@dataclass(frozen=True)
+class BusTraits:
+    """What `open_bus` knows of a bus it opened and the bus object does not say: kept here, beside the
+    bus (a python-can object is not ours to add attributes to)."""
+    accept: frozenset | None = None     # (id, extended) the node reads, filtered by the Inbox; None: all
+    kernel_stamped: bool = False        # its frames carry the kernel's receive time (KERNEL_STAMPED)
+    echoes_own: bool = False            # it hands the node its own frames back (ECHOES_OWN)
+
+
+_UNKNOWN = BusTraits()
+_traits: "weakref.WeakKeyDictionary[can.BusABC, BusTraits]" = weakref.WeakKeyDictionary()
+
+
+def bus_traits(bus: can.BusABC) -> BusTraits:
+    """The traits `open_bus` recorded for `bus`; a bus opened another way: none (everything read, no
+    receive times, no echoes)."""
+    return _traits.get(bus, _UNKNOWN)
 
 
 def open_bus(spec: BusSpec, *, can_filters: list[dict] | None = None, receive_own_messages: bool = False,
@@ -135,9 +167,7 @@ def open_bus(spec: BusSpec, *, can_filters: list[dict] | None = None, receive_ow
         kwargs.setdefault("listen_only", True)   # vendor adapters: the controller itself stays silent
     try:
         bus = can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
-        bus.exhil_accept = accept          # (id, extended) the node reads; None: everything
-        bus.exhil_kernel_stamped = spec.interface in KERNEL_STAMPED
-        bus.exhil_echoes_own = spec.interface in ECHOES_OWN
+        _traits[bus] = BusTraits(accept, spec.interface in KERNEL_STAMPED, spec.interface in ECHOES_OWN)
         if spec.interface == "udp_multicast":
             receive_own_group_only(bus)
         grow_receive_buffer(bus)           # every backend with a socket (socketcan, udp_multicast)
@@ -221,12 +251,14 @@ class Inbox:
         self.receive_errors = 0
         self.last_error: str | None = None
         self.frame_log = None          # exhil.framelog.FrameLog: every frame handled, for tools and replay
-        self.accept = getattr(bus, "exhil_accept", None)   # the frames this node reads (see open_bus)
+        traits = bus_traits(bus)
+        self.accept = traits.accept    # the frames this node reads where the backend does not filter (open_bus)
+        self.echoes_own = traits.echoes_own     # the bus hands the node its own frames back
         self.ignored = 0
         self.skipped = 0               # frames of messages the node routed to nobody
         self._routes: dict = {}        # (id, extended) -> handler(msg, now): see route()
         # the frames carry the kernel's receive time (wall clock): see open_bus and use_receive_times
-        self.kernel_stamped = bool(getattr(bus, "exhil_kernel_stamped", False))
+        self.kernel_stamped = traits.kernel_stamped
         self.receive_times = False
         self.on_backlog_dropped: Callable[[], None] | None = None   # the node's receivers start new sequences
         # with receive times: a frame that arrived more than `stall_after` after the node's last tick
@@ -242,15 +274,11 @@ class Inbox:
         self.drops_at_start: int | None = None    # frames the kernel dropped before the loop began
         self.drops_at_end: int | None = None      # ... up to the end of the loop (NodeRuntime.run)
         self._held = None              # the first present frame a discard read: the next read returns it
-        # BusABC.recv() only adds a debug log call, a clock read and the python-can filter check (none
-        # are set: see open_bus) around the backend's _recv_internal(); per frame that is ~10 % of a
-        # lockstep tick. The backend is called directly where recv() is python-can's own.
-        self._recv_internal = None
-        # the embedded bus (exhil_lib/embedded_bus.py) delivers into a deque: drain() pops it itself
-        self._pending = getattr(bus, "pending", None)
-        if (isinstance(bus, can.BusABC) and type(bus).recv is can.BusABC.recv
-                and getattr(bus, "_filters", None) is None):
-            self._recv_internal = bus._recv_internal
+        # Frames are read through python-can's public `recv()` (its software filters are never set: see
+        # open_bus). The embedded bus is ours: `take()` is its recv(0) without the debug log call and the
+        # clock read (it filters at delivery), the inbox's drain of an in-process bus.
+        self._bus_recv = bus.recv
+        self._take = bus.take if isinstance(bus, EmbeddedBus) else None
 
     def use_receive_times(self, on: bool) -> bool:
         """Stamp frames with their receive time (real time) where the backend's frames carry the kernel's;
@@ -268,11 +296,8 @@ class Inbox:
         Elsewhere whatever is queued now (the embedded bus), or until the queue is empty (bounded by
         `max_time`). The node's receivers then start new counter sequences (`on_backlog_dropped`)."""
         n = 0
-        pending = self._pending
-        if pending is not None:                       # in-process: what has been delivered so far
-            for _ in range(len(pending)):
-                pending.popleft()
-                n += 1
+        if self._take is not None:                    # in-process: what has been delivered so far
+            n = self.bus.discard_received()
         elif self.kernel_stamped:
             cut = time.time()
             while n < max_frames:
@@ -422,9 +447,7 @@ class Inbox:
             msg, self._held = self._held, None
             return msg
         try:
-            if self._recv_internal is not None:
-                return self._recv_internal(timeout)[0]
-            return self.bus.recv(timeout)
+            return self._bus_recv(timeout)
         except (can.CanError, OSError, ValueError) as exc:  # a broken frame or a bus going down
             self.receive_errors += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
@@ -433,11 +456,14 @@ class Inbox:
     def drain(self, now: float, until: Callable[[], bool] | None = None) -> int:
         """Handle the frames that have arrived (at most `max_frames`; stop early once `until()`)."""
         n = 0
-        pending = self._pending
-        if pending is not None:            # the embedded bus: its queue, read directly
+        take = self._take
+        if take is not None:               # the embedded bus: its frames taken without recv's bookkeeping
             handle, limit = self._handle, self.max_frames
-            while pending and n < limit:
-                handle(pending.popleft(), now)
+            while n < limit:
+                msg = take()
+                if msg is None:
+                    break
+                handle(msg, now)
                 n += 1
                 if until is not None and until():
                     break

@@ -7,8 +7,10 @@ bus does, in send order, never lost. It exists because the embedded lockstep run
 bus: `virtual` deep-copies every frame for every receiver and takes a lock per queue operation (28 % of a
 lockstep run, measured). Here a frame is delivered as the one object to every receiver (frames are not
 changed once sent; the nodes build a new one each time), into a deque (its appends and pops are atomic),
-and a receiver's filters (python-can's `can_filters` format) are applied at delivery, so a node never
-reads a frame it would drop. A receiver blocked in `recv(timeout)` waits on a condition that a sender
+and a receiver's filters (python-can's `can_filters` format, set through python-can's `_apply_filters`
+hook, so `set_filters` works as on any bus) are applied at delivery, so a node never reads a frame it
+would drop: `recv()` (python-can's) reads them as already filtered, and `take()` is recv(0) without its
+bookkeeping, for the node's inbox (exhil_lib/busio.py). A receiver blocked in `recv(timeout)` waits on a condition that a sender
 signals only when someone waits.
 """
 
@@ -28,17 +30,17 @@ _lock = threading.Lock()
 
 
 class EmbeddedBus(BusABC):
+    _routes: dict | None = None       # the channel's, once this bus has joined it
+
     def __init__(self, channel: Any = "embedded", can_filters: CanFilters | None = None,
                  receive_own_messages: bool = False, **kwargs: Any) -> None:
-        # the filters are this bus's own (applied at delivery): python-can's are not set, so its recv()
-        # would not check them again
-        super().__init__(channel=channel, can_filters=None, **kwargs)
+        self._accept = None
+        # python-can's set_filters hands the filters to _apply_filters (below): applied at delivery
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
         self.channel_id = channel
         self.channel_info = f"embedded bus channel {channel}"
         self.receive_own_messages = receive_own_messages
-        self._accept = self._accept_set(can_filters)
-        self._queue: collections.deque = collections.deque()
-        self.pending = self._queue       # what has arrived, oldest first (exhil_lib.busio.Inbox reads it directly)
+        self._queue: collections.deque = collections.deque()     # what has arrived, oldest first
         self._waiters = 0
         self._wake = threading.Condition(threading.Lock())
         self._open = True
@@ -47,6 +49,13 @@ class EmbeddedBus(BusABC):
             self._peers.append(self)
             self._routes = _routes.setdefault(channel, {})
             self._routes.clear()                 # a new receiver: every route is decided again
+
+    def _apply_filters(self, filters: CanFilters | None) -> None:
+        """python-can's hook for filters a backend applies itself: here at delivery (routes decided again)."""
+        self._accept = self._accept_set(filters)
+        if self._routes is not None:
+            with _lock:
+                self._routes.clear()
 
     @staticmethod
     def _accept_set(filters: CanFilters | None):
@@ -89,10 +98,25 @@ class EmbeddedBus(BusABC):
                 with peer._wake:
                     peer._wake.notify()
 
+    def take(self):
+        """The oldest frame delivered to this bus and not read yet, or None at once: what `recv(0)` returns,
+        without its debug log call and clock read (its filters were applied at delivery). One reader."""
+        queue = self._queue
+        return queue.popleft() if queue else None
+
+    def discard_received(self) -> int:
+        """Drop, unread, every frame delivered so far; returns how many."""
+        queue = self._queue
+        n = len(queue)
+        for _ in range(n):
+            queue.popleft()
+        return n
+
     def _recv_internal(self, timeout: float | None):
+        # python-can's hook behind recv(): the frames are filtered already (at delivery)
         queue = self._queue
         if queue:
-            return queue.popleft(), False
+            return queue.popleft(), True
         if not self._open:
             raise CanOperationError("cannot receive on a closed embedded bus")
         if timeout == 0.0:
@@ -108,7 +132,7 @@ class EmbeddedBus(BusABC):
                     self._wake.wait(left)
             finally:
                 self._waiters -= 1
-        return queue.popleft(), False
+        return queue.popleft(), True
 
     def shutdown(self) -> None:
         if not self._open:

@@ -81,7 +81,7 @@ class GatewayNode(NodeRuntime):
         self.inputs.route(self.inbox)
         # its own transmit identifiers, watched: a frame on one that it did not send is a fault
         if self.transmit:
-            self._echo = self.inputs.watch_own(self.inbox, self.own_frames(), bool(getattr(bus, "exhil_echoes_own", False)))
+            self._echo = self.inputs.watch_own(self.inbox, self.own_frames(), self.inbox.echoes_own)
 
     def own_frames(self) -> list[tuple[int, bool]]:
         """(id, extended) of every frame the gateway sends in its loop: valve commands (a CANopen machine's
