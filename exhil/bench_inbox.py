@@ -4,8 +4,9 @@ On each bus (the embedded bus, udp_multicast on a group of its own): a second so
 the gateway's own position frames (the bench profile's, encoded beforehand), then the receiving node's
 inbox (exhil_lib/busio.py `Inbox.drain`) reads the batch, each frame handed to a route that does
 nothing (what remains is the inbox's own cost: taking the frame off the bus, its filter check, the
-routing). Beside it, python-can alone: `bus.recv(0)` over the same batch. Medians over the batches, in
-µs per frame, with the garbage collector off as in the nodes' loops. Run it in a network namespace of
+routing). Beside it, python-can alone: `bus.recv(0)` over the next batch, and the inbox's cost over it
+(batch by batch: the host's drift cancels). Medians over the batches, in µs per frame, with the garbage
+collector off as in the nodes' loops. Run it in a network namespace of
 its own or on a quiet host: other traffic on the group counts.
 """
 
@@ -76,7 +77,10 @@ def measure(bus_text: str, batches: int = 300, batch: int = BATCH) -> dict:
         tx.shutdown()
     return {"bus": bus_text, "batch": batch, "batches": batches, "frames_lost": lost,
             "inbox_drain_us_per_frame": statistics.median(inbox_us),
-            "python_can_recv_us_per_frame": statistics.median(recv_us)}
+            "python_can_recv_us_per_frame": statistics.median(recv_us),
+            # each batch against the recv batch right after it: the host's drift (the socket's cost
+            # changes by x2 within minutes here) cancels
+            "inbox_over_recv_us_per_frame": statistics.median(a - b for a, b in zip(inbox_us, recv_us))}
 
 
 def main(argv=None) -> int:
@@ -94,16 +98,19 @@ def main(argv=None) -> int:
             row = measure(bus, args.batches)
             rounds.append(row)
             print(f"{bus:<40} inbox {row['inbox_drain_us_per_frame']:6.2f} us/frame, python-can recv alone "
-                  f"{row['python_can_recv_us_per_frame']:6.2f} us/frame ({row['frames_lost']} frames lost)",
+                  f"{row['python_can_recv_us_per_frame']:6.2f} us/frame, inbox over recv "
+                  f"{row['inbox_over_recv_us_per_frame']:+.2f} us/frame ({row['frames_lost']} frames lost)",
                   flush=True)
     summary = {}
     for bus in buses:
         rows = [r for r in rounds if r["bus"] == bus]
         summary[bus.split(":")[0]] = {k: statistics.median(r[k] for r in rows)
-                                      for k in ("inbox_drain_us_per_frame", "python_can_recv_us_per_frame")}
+                                      for k in ("inbox_drain_us_per_frame", "python_can_recv_us_per_frame",
+                                                "inbox_over_recv_us_per_frame")}
     for name, s in summary.items():
         print(f"median of {args.repeat}: {name:<14} inbox {s['inbox_drain_us_per_frame']:.2f} us/frame, "
-              f"python-can recv {s['python_can_recv_us_per_frame']:.2f} us/frame")
+              f"python-can recv {s['python_can_recv_us_per_frame']:.2f} us/frame, inbox over recv "
+              f"{s['inbox_over_recv_us_per_frame']:+.2f} us/frame")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"rounds": rounds, "median": summary}, f, indent=2)

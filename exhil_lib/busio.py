@@ -449,9 +449,12 @@ class Inbox:
         try:
             return self._bus_recv(timeout)
         except (can.CanError, OSError, ValueError) as exc:  # a broken frame or a bus going down
-            self.receive_errors += 1
-            self.last_error = f"{type(exc).__name__}: {exc}"
+            self._receive_error(exc)
             return None
+
+    def _receive_error(self, exc: BaseException) -> None:
+        self.receive_errors += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
 
     def drain(self, now: float, until: Callable[[], bool] | None = None) -> int:
         """Handle the frames that have arrived (at most `max_frames`; stop early once `until()`)."""
@@ -471,17 +474,26 @@ class Inbox:
         stamped = self.receive_times
         offset = time.time() - now if stamped else 0.0    # receive times on the node's clock (real time)
         stalled = self.last_tick + self.stall_after
-        while n < self.max_frames:
-            msg = self._recv(0.0)
-            if msg is None:
-                break
+        recv, handle, limit = self._bus_recv, self._handle, self.max_frames
+        while n < limit:
+            msg = self._held                  # (_recv inlined: a call less per frame)
+            if msg is not None:
+                self._held = None
+            else:
+                try:
+                    msg = recv(0.0)
+                except (can.CanError, OSError, ValueError) as exc:
+                    self._receive_error(exc)
+                    break
+                if msg is None:
+                    break
             if stamped:
                 t = msg.timestamp - offset
                 if t > stalled:
                     self._backlog()
-                self._handle(msg, t)
+                handle(msg, t)
             else:
-                self._handle(msg, now)
+                handle(msg, now)
             n += 1
             if until is not None and until():
                 break

@@ -388,7 +388,7 @@ def _fmu_parameter(p: dict, ref: str, name: str, profile, dist, relative: bool) 
     if profile is None or profile.plant is None:
         raise BadValue(f"{ref}: fmu.<name> needs a profile whose [plant] is an FMU (the campaign's profile "
                        f"{getattr(profile, 'name', None)!r} has the built-in model)")
-    from plant_server.fmu_plant import describe_fmu
+    from plant_server.fmu_description import describe_fmu
     md = describe_fmu(profile.plant.fmu)
     v = {x.name: x for x in md.modelVariables}.get(name)
     if v is None or v.causality != "parameter":
@@ -465,7 +465,7 @@ def check_campaign(campaign: Campaign) -> None:
         sc = load_scenario(name)
         try:
             if profile.plant is not None:     # an FMU: the sensors' keys, and its parameters by name
-                from plant_server.fmu_plant import Mapping, describe_fmu
+                from plant_server.fmu_description import Mapping, describe_fmu
                 from plant_server.plant_factory import split_fmu_overrides
                 sensors, parameters = split_fmu_overrides(merge_tables(sc.get("plant", {}), plant), profile.plant.name)
                 with_plant_overrides(machine, sensors)

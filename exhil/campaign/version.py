@@ -43,6 +43,7 @@ CODE = (
     ("plant_server.plant_model", None),
     ("plant_server.plant_factory", None),
     ("plant_server.fmu_plant", None),
+    ("plant_server.fmu_description", None),
     ("plant_server.model", None),
     ("plant_server.hydraulics", None),
     ("plant_server.nonidealities", None),

@@ -105,7 +105,7 @@ def unit_definitions(md) -> list[str]:
 
 
 def cmd_info(args) -> int:
-    from plant_server.fmu_plant import describe_fmu, fmu_platforms, variable_unit
+    from plant_server.fmu_description import describe_fmu, fmu_platforms, variable_unit
     import fmpy
     path = Path(args.fmu)
     md = describe_fmu(path, platform=False)
@@ -155,7 +155,7 @@ def cmd_check(args) -> int:
     from exhil_lib.machine import load_machine
     from exhil_lib.scenario import load_scenario
     from fmpy.validation import validate_fmu
-    from plant_server.fmu_plant import variable_unit
+    from plant_server.fmu_description import variable_unit
     from plant_server.plant_factory import make_plant_model
     profile = resolve_profile(RunConfig(profile=args.profile))
     spec = profile.plant
