@@ -4,6 +4,9 @@ A node gets a `can.BusABC` and never asks which backend it is (virtual, udp_mult
 a vendor adapter). The few backend differences that matter are handled here:
 - kernel filters where the backend has them (socketcan), Python-side filtering elsewhere;
 - `bitrate` only for adapters that set it (socketcan's bitrate belongs to `ip link`).
+Only python-can's public interface is used (recv, send, fileno, the filters; hil_tests/
+test_python_can_contract.py checks what is relied on): what `open_bus` knows of a bus and the bus object
+does not say (the frames its node reads, receive times, echoes) it keeps beside it (`bus_traits`).
 """
 
 from __future__ import annotations
