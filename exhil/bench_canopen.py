@@ -88,7 +88,7 @@ class _Gateway:
         self.traffic = _Traffic(self.contract, cfg)
         if self.canopen is not None:
             self.canopen.start(0.0)
-        self.handle = self.node.inbox._handle          # what drain() does with each frame it takes
+        self.handle = self.node.inbox.handle          # what drain() does with each frame it takes
         self.command = [0.1, 0.1, 0.1]
         self.k = 0
         self.block: list[list[can.Message]] = []

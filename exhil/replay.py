@@ -95,7 +95,7 @@ def replay(path, *, limit_ticks: int | None = None) -> ReplayResult:
                 break
             t_rx = clock()
             for msg in rx:
-                gw.inbox._handle(msg, node_time(msg))
+                gw.inbox.handle(msg, node_time(msg))
             if not tx:
                 break                                          # the log ended inside a tick
             produced.clear()

@@ -345,11 +345,6 @@ class Inbox:
     def _skip(self, msg: can.Message, now: float) -> None:
         self.skipped += 1
 
-    def handle(self, msg: can.Message, now: float) -> None:
-        """One frame that someone else read off the bus (a bring-up served before the loop), handled as
-        drain() handles each."""
-        self._handle(msg, now)
-
     def _handle(self, msg: can.Message, now: float) -> None:
         key = (msg.arbitration_id, msg.is_extended_id)
         accept = self.accept
@@ -371,6 +366,10 @@ class Inbox:
         if frame is None:
             self.unknown_frames += 1
         self.on_frame(frame, msg, now)
+
+    # one frame that someone else read off the bus (a bring-up served before the loop, a replay), handled
+    # as drain() handles each: the same function, no extra call on a frame's path
+    handle = _handle
 
     # ---------------------------------------------------------------- real time, between ticks
     def read_until(self, deadline: float, clock: Callable[[], float], now: Callable[[], float],
