@@ -495,3 +495,33 @@ def test_a_campaign_names_an_fmu_parameter_that_exists(fmus, tmp_path):
     path.write_text(base.format(p="bench", n="Kv_ext_boom"))
     with pytest.raises(BadValue, match="needs a profile whose \\[plant\\] is an FMU"):
         load_campaign(path)
+
+
+# ---------------------------------------------------------------------------- the studies on an FMU plant
+def _exhil(*argv, timeout=600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "exhil.cli", *argv], capture_output=True, text=True,
+                          timeout=timeout, env=dict(os.environ, PYTHONWARNINGS="ignore", EXHIL_TELEMETRY="0"))
+
+
+@pytest.mark.slow
+def test_tune_and_compare_run_on_an_fmu_profile(fmus, tmp_path):
+    """~40 s: `exhil tune --profile` and `exhil compare --profile` on the servo FMU's profile, as on the
+    built-in machine: tune's runs (in Dask workers, each loading the FMU) write a gain file, and compare's
+    S1 figure for FO-ASTSMC is the one `exhil run` gives on that profile, to the last digit (the FMU's,
+    not the built-in machine's)."""
+    profile = str(write_profile(fmus, "servo"))
+    gains = tmp_path / "pid.toml"
+    tuned = _exhil("tune", "--controller", "pid", "--profile", profile, "--budget", "4", "--workers", "2",
+                   "--horizon", "1.0", "--output", str(gains))
+    assert tuned.returncode == 0, tuned.stdout[-1500:] + tuned.stderr[-1500:]
+    assert gains.exists() and "[" in gains.read_text(), tuned.stdout[-1500:]
+    out, ran = tmp_path / "compare.json", tmp_path / "run.json"
+    compared = _exhil("compare", "--profile", profile, "--controllers", "fo-astsmc", "--workers", "2",
+                      "--json", str(out))
+    assert compared.returncode == 0, compared.stdout[-1500:] + compared.stderr[-1500:]
+    single = _exhil("run", "--profile", profile, "--json", str(ran))
+    assert single.returncode == 0, single.stdout[-1500:] + single.stderr[-1500:]
+    by_run = json.loads(ran.read_text())["average"]
+    by_compare = json.loads(out.read_text())["results"]["s1"]["fo-astsmc"]["average"]
+    assert by_compare == by_run, (by_compare, by_run)
+    assert by_run["rmse_mm"] != S1_RMSE, "the built-in machine's figure: the FMU was not the plant"
