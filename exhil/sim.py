@@ -19,7 +19,7 @@ to the signals, and nothing else, in the same order as the embedded lockstep run
 On a CANopen machine with SYNC (profiles/canopen.toml) the sensors' TPDOs answer the gateway's SYNC of
 the tick before, which gives the same one-period delay, except at tick 0, which no position reaches.
 hil_tests check that it gives the same numbers as the lockstep run over the bus, to the last digit (the
-bench and the CANopen profiles: hil_tests/test_canopen.py).
+bench and the CANopen profiles: hil_tests/test_canopen_closed_loop.py).
 """
 
 from __future__ import annotations
