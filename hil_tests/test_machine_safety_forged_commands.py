@@ -173,7 +173,10 @@ def test_a_forger_in_estop_and_off_moves_nothing_and_the_gateway_latches_at_once
     for name in ("OFF", "ESTOP"):
         a, b = windows[name]
         sent = [k for k in range(a, b) if forged(k)]
-        assert len(sent) > 500, (name, len(sent))          # the forger was heard for most of its second
+        # the forger sends all its 1000 frames, later on a loaded host; the recorder in this process may lose
+        # some of them there (378 heard once at a load of 9): the travel is judged over the whole time from
+        # the first forged frame heard to the last
+        assert len(sent) > 100 and frames[sent[-1]].timestamp - frames[sent[0]].timestamp > 0.5, (name, len(sent))
         moved, seconds = travel(sent[0], sent[-1] + 1)
         # the same sag over the time the forger sent: neutral valves leak, nothing more
         allowed = {j: sag[j] * seconds / sag_s + 0.5 for j in JOINTS}
