@@ -253,7 +253,7 @@ class Inbox:
         self.error_frames = 0
         self.receive_errors = 0
         self.last_error: str | None = None
-        self.frame_log = None          # exhil.framelog.FrameLog: every frame handled, for tools and replay
+        self.frame_log = None          # exhil.judging.framelog.FrameLog: every frame handled, for tools and replay
         traits = bus_traits(bus)
         self.accept = traits.accept    # the frames this node reads where the backend does not filter (open_bus)
         self.echoes_own = traits.echoes_own     # the bus hands the node its own frames back

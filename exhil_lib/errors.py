@@ -1,6 +1,6 @@
 """The project's own errors: what a user got wrong, or what the machine would not do, said in one line.
 
-The CLI (exhil/cli.py) turns a `UserError` (and the errors of the libraries it wraps: python-can's,
+The CLI (exhil/cli/commands.py) turns a `UserError` (and the errors of the libraries it wraps: python-can's,
 cantools', TOML's) into one line on stderr and exit code 2: the command line must change. A `RunFailed`
 is one line and exit code 1, as a run that ended without a result: the command was right, the machine
 (or a node of the run) said no. Anything else is a bug and keeps its traceback.

@@ -81,7 +81,7 @@ class NodeRuntime:
         self.send_errors = 0
         self.send_timeout = REALTIME_SEND_TIMEOUT
         self.clock = None
-        self.frame_log = None          # exhil.framelog: every frame handled and sent (gateway, --log)
+        self.frame_log = None          # exhil.judging.framelog: every frame handled and sent (gateway, --log)
         self._t = 0.0                  # the current tick's time (frame-log stamps)
 
     # ---------------------------------------------------------------- clock

@@ -19,7 +19,7 @@ What applies to what (Linux):
   loop. SCHED_RESET_ON_FORK is set with the priority, so threads and processes created later (the
   plant and ECU children of `exhil run`, the telemetry publisher and the frame-log writer) do not
   inherit SCHED_FIFO; they do inherit the CPU affinity (the helper processes move off it by
-  themselves, exhil/helper_process.py).
+  themselves, exhil/running/helper_process.py).
 - mlockall(MCL_CURRENT | MCL_FUTURE) is per process: no page of it is paged out, none faults in from
   disk in the loop. It is not inherited by child processes. With a finite RLIMIT_MEMLOCK and without
   CAP_IPC_LOCK it is refused up front: once the locked size reached the limit, every later allocation

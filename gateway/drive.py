@@ -7,7 +7,7 @@ The valves follow the controller (or a jog, which replaces its command) only whi
 it and a START armed the gateway; otherwise the command is neutral. When driving begins, or resumes
 after a pause, the reference is where the machine stands (the sequencer's hold) and the controller
 starts over from that error, so nothing winds up while the valves were neutral. A non-finite command
-is a fault, and neutral. The gateway node and the bus-free simulation (exhil/sim.py) both tick this.
+is a fault, and neutral. The gateway node and the bus-free simulation (exhil/running/sim.py) both tick this.
 """
 
 from __future__ import annotations

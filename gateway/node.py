@@ -40,7 +40,7 @@ log = logging.getLogger("exhil.gateway")
 
 
 class _AdapterShim:
-    # h23g's gateway/machine_adapter.py replaces this at merge: the members exhil/run.py calls
+    # h23g's gateway/machine_adapter.py replaces this at merge: the members exhil/running/run.py calls
     def __init__(self, canopen):
         self._canopen = canopen
         self.name = "can" if canopen is None else "canopen"
@@ -217,7 +217,7 @@ class GatewayNode(NodeRuntime):
         self.supervisor.bus_error(exc)          # the supervisor latches BUS_ERROR and says why
 
     def attach_log(self, frame_log) -> None:
-        """Log every frame this node handles and sends (exhil/framelog.py); `exhil replay` reads it."""
+        """Log every frame this node handles and sends (exhil/judging/framelog.py); `exhil replay` reads it."""
         self.frame_log = frame_log
         self.inbox.frame_log = frame_log
 

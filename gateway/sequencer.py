@@ -9,7 +9,7 @@
 Phases: "idle" (hold where the machine stood when driving began) -> ["approach" to the start pose ->]
 "cycle" -> "done" (the end pose); an abort during an approach or a cycle: "hold", where the machine
 stands when driving resumes. A gateway never drives towards a pose it was not asked to go to. The
-gateway node and the bus-free simulation (exhil/sim.py) both run this code.
+gateway node and the bus-free simulation (exhil/running/sim.py) both run this code.
 """
 
 from __future__ import annotations

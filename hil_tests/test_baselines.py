@@ -298,9 +298,9 @@ def test_afsmc_rejects_invalid_gains():
 # ---------------------------------------------------------------- closed loop
 @pytest.mark.parametrize("name", LAWS)
 def test_closed_loop_s1_runs_to_the_end_with_finite_metrics(name):
-    """The real plant, bus-free (exhil.sim), the default gain file, S1: about 3 s per law."""
-    from exhil.run import RunConfig
-    from exhil.sim import simulate
+    """The real plant, bus-free (exhil.running.sim), the default gain file, S1: about 3 s per law."""
+    from exhil.running.run import RunConfig
+    from exhil.running.sim import simulate
 
     r = simulate(RunConfig(scenario="s1", controller=name))
     m = r.metrics

@@ -13,7 +13,7 @@ from dbc.codec import BusContract
 from exhil_lib.clock import RealTimeClock
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import BusSpec
-from exhil.run import (ECU_READS, PLANT_READS, RunConfig, build_ecu, build_plant, open_node_bus, resolve_profile,
+from exhil.running.run import (ECU_READS, PLANT_READS, RunConfig, build_ecu, build_plant, open_node_bus, resolve_profile,
                        run_embedded_lockstep)
 from gateway.jog import JogRequest
 from gateway.preflight import passed, preflight
@@ -137,7 +137,7 @@ def test_preflight_passes_on_a_live_machine_and_names_what_is_missing():
 
 
 def test_replay_of_a_logged_run_reproduces_the_commands_bit_for_bit(tmp_path):
-    from exhil.replay import replay
+    from exhil.judging.replay import replay
     logs = [str(tmp_path / "run.log"), str(tmp_path / "run.blf"), str(tmp_path / "run.asc")]
     cfg = RunConfig(scenario="s2", log=logs)
     gateway, *_ = run_embedded_lockstep(cfg, resolve_profile(cfg), max_time=8.0)
@@ -158,8 +158,8 @@ def test_a_log_of_an_embedded_run_names_its_channel_whatever_the_runs_private_on
     profile's channel, so every run's BLF log replays."""
     import itertools
     import uuid
-    import exhil.run as run_module
-    from exhil.replay import replay
+    import exhil.running.run as run_module
+    from exhil.judging.replay import replay
     counter = itertools.count()
     monkeypatch.setattr(run_module.uuid, "uuid4", lambda: uuid.UUID(int=(0xA1234567 << 96) + next(counter)))
     logs = [str(tmp_path / "run.blf"), str(tmp_path / "run.log")]
@@ -175,7 +175,7 @@ def test_a_log_of_an_embedded_run_names_its_channel_whatever_the_runs_private_on
 def test_a_log_file_that_cannot_take_a_frame_is_named_and_the_others_are_complete(tmp_path):
     """The frame-log writer never dies for one file: the file that cannot take a frame (here a BLF
     channel number out of its range) ends there and is named; the other files get every frame."""
-    from exhil.framelog import FrameLog
+    from exhil.judging.framelog import FrameLog
     log = FrameLog([tmp_path / "a.blf", tmp_path / "a.log"], channel="bus-1234567")
     for k in range(100):
         log.tx(can.Message(arbitration_id=0x100 + k, data=bytes([k]) * 8, is_extended_id=False), k * 0.001)

@@ -21,10 +21,10 @@ from exhil.campaign.driver import run_campaign
 from exhil.campaign.runner import METRICS, base_scenarios, gain_dicts, make_job, run_sample
 from exhil.campaign.spec import Distribution, load_campaign, parse_campaign
 from exhil.campaign.table import read_rows
-from exhil.engine import Engine, scenario_file, shipped_scenario
+from exhil.running.engine import Engine, scenario_file, shipped_scenario
 from exhil_lib.errors import BadValue, NotFound
 from exhil_lib.machine import load_machine, with_plant_overrides
-from exhil import machine_paths
+from exhil.running import machine_paths
 
 SMALL = """
 name = "small"
@@ -223,14 +223,14 @@ def test_the_packaged_campaigns_load_and_apply_to_their_machines():
 
 
 def test_a_shipped_scenario_runs_exactly_as_the_original():
-    from exhil.run import RunConfig
-    from exhil.sim import simulate
-    from exhil.tune import truncated_scenario
+    from exhil.running.run import RunConfig
+    from exhil.running.sim import simulate
+    from exhil.studies.tune import truncated_scenario
     from exhil_lib.scenario import load_scenario
 
     short = truncated_scenario(load_scenario("s3"), 1.95, "s3")
     a = simulate(RunConfig(scenario=scenario_file(shipped_scenario(short)), controller="pid"))
-    from exhil.tune import short_scenario
+    from exhil.studies.tune import short_scenario
     b = simulate(RunConfig(scenario=short_scenario("s3", 1.95, os.environ.get("TMPDIR", "/tmp")), controller="pid"))
     assert np.array_equal(a.position, b.position) and np.array_equal(a.command, b.command)
 
@@ -431,7 +431,7 @@ def test_the_bench_prints_and_writes_speedup_and_overhead(tmp_path, capsys):
 
 # ---------------------------------------------------------------------------- tune on the engine
 def test_tune_gives_the_same_result_in_this_process_and_on_the_engine(engine):
-    from exhil.tune import tune
+    from exhil.studies.tune import tune
     kw = dict(budget=6, seed=4, scenario="s1", horizon=1.95, popsize=2, local_fraction=0.34, write=False)
     here = tune("fo-astsmc", workers=1, **kw)
     there = tune("fo-astsmc", workers=2, engine=engine, **kw)

@@ -643,7 +643,7 @@ def test_devices_in_their_own_process_over_udp_multicast(cfg, profile):
 
 
 def test_the_device_runner_refuses_a_malformed_injection():
-    from exhil.canopen_cli import inject_arg
+    from exhil.cli.canopen import inject_arg
     from exhil_lib.errors import BadValue
     assert inject_arg("arm_valve:wrong_identity:product=0x409") == ("arm_valve", "wrong_identity", {"product": 0x409})
     with pytest.raises(BadValue, match="NODE:ACTION"):
@@ -652,7 +652,7 @@ def test_the_device_runner_refuses_a_malformed_injection():
 
 # ------------------------------------------------------------------------------------------- the closed loop
 def _run_canopen(profile_name="canopen", **kw):
-    from exhil.run import RunConfig, run
+    from exhil.running.run import RunConfig, run
     return run(RunConfig(scenario="s1", controller="fo-astsmc", profile=profile_name, **kw))
 
 
@@ -667,11 +667,11 @@ def test_the_closed_loop_runs_s1_over_the_canopen_devices_in_lockstep(name):
     assert out["average"]["rmse_mm"] <= 2.0
     assert all(j["maxe_mm"] <= 10.0 for j in out["joints"].values()), out["joints"]
     assert out["loop"]["ticks"] > 22000
-    # the bus-free simulation (exhil/sim.py) gives the same numbers to the last digit: the same one-period
+    # the bus-free simulation (exhil/running/sim.py) gives the same numbers to the last digit: the same one-period
     # delay through the SYNC-triggered TPDOs and the synchronous RPDO as through the bench's frames, the
     # same quantisation (6005h:01 steps, 1/6311h:01 set points), and no position at tick 0 under SYNC
-    from exhil.run import RunConfig
-    from exhil.sim import simulate
+    from exhil.running.run import RunConfig
+    from exhil.running.sim import simulate
     sim = simulate(RunConfig(scenario="s1", controller="fo-astsmc", profile=name))
     assert sim.fault is None
     assert sim.metrics["joints"] == out["joints"] and sim.metrics["average"] == out["average"]
@@ -681,7 +681,7 @@ def test_the_plant_reads_what_its_canopen_devices_read(profile, cfg):
     """The plant's receive filter on a CANopen profile passes NMT, SYNC, the set-point RPDO and every
     node's SDO requests besides its own frames, and nothing the gateway alone reads."""
     from dataclasses import replace
-    from exhil.run import PLANT_READS, open_node_bus
+    from exhil.running.run import PLANT_READS, open_node_bus
     prof = profile.with_bus(replace(profile.bus, interface="embedded", channel=_channel()))
     bus = open_node_bus(prof, PLANT_READS)
     peer = can.Bus(interface="embedded", channel=prof.bus.channel)
@@ -726,7 +726,7 @@ def test_a_listen_only_gateway_brings_up_nothing_and_configures_nothing(profile,
     """exhil gateway --listen-only on a CANopen profile: its bring-up sends nothing (no NMT, no SDO),
     and its finish neither; the devices stay pre-operational."""
     from dataclasses import replace
-    from exhil.run import RunConfig, build_gateway
+    from exhil.running.run import RunConfig, build_gateway
     channel = _channel()
     prof = profile.with_bus(replace(profile.bus, interface="embedded", channel=channel))
     devices_bus = can.Bus(interface="embedded", channel=channel)
@@ -757,7 +757,7 @@ def test_the_fault_matrix_has_the_canopen_cases(profile):
     """exhil faults --profile canopen: each device fault detected with its own code, the set points on the
     bus neutral within 2 periods of the frame (or the silence) that shows it, and the emulated valves'
     spools one period later; a fault at bring-up refuses to start the loop, on one line naming the node."""
-    from exhil import faults_canopen
+    from exhil.judging import faults_canopen
     results = faults_canopen.run_matrix(profile, progress=lambda *a: None)
     by_code = {r.code: r for r in results}
     assert set(by_code) == {"CANOPEN_HEARTBEAT_LOST", "CANOPEN_EMCY", "CANOPEN_NMT_STATE", "CANOPEN_VALVE_NOT_ACTIVE",
@@ -819,10 +819,10 @@ def test_gateway_preflight_on_a_canopen_profile_scans_the_nodes():
 
 
 def test_the_canopen_frame_path_costs_the_gateway_at_most_10_percent_more_than_the_bench():
-    """exhil bench --profile canopen's frame path (python -m exhil.bench_canopen): the gateway's read,
+    """exhil benchmark --profile canopen's frame path (python -m exhil.benchmarks.canopen): the gateway's read,
     device supervision and writes (set points and SYNC) per tick on each profile's own traffic, measured
     in alternating blocks, through the node's own parts; no fault latched on either."""
-    from exhil.bench_canopen import measure
+    from exhil.benchmarks.canopen import measure
     out = measure(200, ("bench", "canopen"))
     assert out["faults"] == {"bench": "NONE", "canopen": "NONE"}
     assert out["unknown_frames"] == {"bench": 0, "canopen": 0}
@@ -834,8 +834,8 @@ def test_the_closed_loop_over_socketcan_vcan0_with_the_nodes_in_their_own_proces
     """exhil run --profile canopen --bus socketcan:vcan0 on a real kernel (inside user-mode-linux where
     this one has no SocketCAN): the bring-up and the loop through the kernel's bus; the numbers of the
     bus-free simulation, to the last digit."""
-    from exhil.run import RunConfig
-    from exhil.sim import simulate
+    from exhil.running.run import RunConfig
+    from exhil.running.sim import simulate
     path = tmp_path / "out.json"
     p = subprocess.run([sys.executable, "-m", "exhil.cli", "run", "--profile", "canopen", "--bus", "socketcan:vcan0",
                         "--json", str(path)], capture_output=True, text=True, timeout=1500)
@@ -862,7 +862,7 @@ def test_a_gateway_whose_devices_do_not_answer_refuses_to_start_on_one_line():
 def test_bench_fault_injection_on_a_canopen_profile_is_refused_on_one_line(profile):
     """exhil plant --fault on a CANopen profile: the bench's sensor and valve nodes it injects into are not
     in that plant's loop, so it refuses (one line, pointing at the CANopen fault cases) instead of ignoring it."""
-    from exhil.run import build_plant
+    from exhil.running.run import build_plant
     from exhil_lib.errors import BadValue
     with pytest.raises(BadValue) as e:
         build_plant(None, profile, "s1", faults=["frozen:arm@1.0"])

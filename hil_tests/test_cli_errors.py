@@ -1,7 +1,7 @@
 """Every command of the README, given bad arguments, answers in one line with a non-zero exit code.
 
 Unknown names, missing files, malformed values, a bus that is not there: each is the user's mistake,
-and the answer is one line that says what is wrong (exhil/cli.py turns the project's UserError and the
+and the answer is one line that says what is wrong (exhil/cli/commands.py turns the project's UserError and the
 errors of python-can, cantools and TOML into it), never a traceback. Each case runs `exhil` as a user
 would, in its own process.
 """
@@ -68,8 +68,8 @@ CASES = [
     (["busload", "--bitrate", "fast"], "'fast' is not an integer"),
     (["busload", "--dbc", "/nonexistent.dbc"], "no DBC file"),
     (["busload", "--profile", "nope"], "no profile 'nope'"),
-    (["bench", "--profile", "nope"], "no profile 'nope'"),
-    (["bench", "--bus", "nonsense:x"], "nonsense"),
+    (["benchmark", "--profile", "nope"], "no profile 'nope'"),
+    (["benchmark", "--bus", "nonsense:x"], "nonsense"),
     (["compare", "--profile", "nope"], "no profile 'nope'"),
     (["compare", "--workers", "0"], "'0' must be above zero"),
     (["tune", "--controller", "foo"], "unknown controller 'foo'"),
@@ -161,7 +161,7 @@ def test_a_sigterm_that_lands_in_a_finalizer_stops_the_node_without_a_traceback(
     Python swallows the KeyboardInterrupt (and printed it, with a traceback). The stop flag is set, and
     nothing is printed; an error that is not the stop still is."""
     code = ("import os, signal\n"
-            "from exhil.cli_common import _stop_flag\n"
+            "from exhil.cli.common import _stop_flag\n"
             "flag = _stop_flag()\n"
             "class Finalized:\n"
             "    def __del__(self):\n"
@@ -196,7 +196,7 @@ def test_a_profile_value_out_of_its_bounds_is_one_line(tmp_path, table, said):
     refused 1.5). The profile's own values are checked as --timing's are: one line, exit 2."""
     import contextlib
     import io
-    from exhil.cli import build_parser
+    from exhil.cli.commands import build_parser
     path = tmp_path / "bad.toml"
     path.write_text(f'extends = "bench"\nname = "bad"\n{table}\n')
     err = io.StringIO()
@@ -255,7 +255,7 @@ def test_a_ctrl_c_that_lands_in_a_finalizer_still_stops_the_node_as_ctrl_c():
     """A Ctrl-C swallowed by a finalizer (what made a gateway stopped with Ctrl-C on a loaded host run its
     whole cycle and exit 0): the stop flag is set and says it was Ctrl-C, and nothing is printed."""
     code = ("import os, signal\n"
-            "from exhil.cli_common import _stop_flag\n"
+            "from exhil.cli.common import _stop_flag\n"
             "flag = _stop_flag()\n"
             "class Finalized:\n"
             "    def __del__(self):\n"

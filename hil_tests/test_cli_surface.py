@@ -7,7 +7,7 @@ For each option, from what the option declares about itself (its `type`, its `ch
 - a number: not a number, NaN, infinity, an overflow, a fraction for an integer, and just out of the
   bounds its type carries (exhil_lib.errors.number / positive: below, above, negative, huge);
 - a flag given a value;
-- a file it reads (exhil/cli_args.py's types, or an option named like one: --profile, --scenario,
+- a file it reads (exhil/cli/args.py's types, or an option named like one: --profile, --scenario,
   --gains, --dbc, --zenoh-config): missing, empty, a folder, unreadable, text where a binary format is
   expected, another format's file, a truncated file, binary noise where text is expected;
 - a file or folder it writes: a missing folder, a folder where a file is meant and the other way round,
@@ -39,7 +39,7 @@ from pathlib import Path
 
 import pytest
 
-from exhil.cli import build_parser
+from exhil.cli.commands import build_parser
 from exhil_dev import uml          # the development tools (devtools/), which the test command installs
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from exhil_lib.machine import JOINTS
-from exhil.run import RunConfig, resolve_profile, run, run_embedded_lockstep
-from exhil.sim import simulate
+from exhil.running.run import RunConfig, resolve_profile, run, run_embedded_lockstep
+from exhil.running.sim import simulate
 
 pytestmark = pytest.mark.slow
 
@@ -178,7 +178,7 @@ def test_a_stalled_real_time_plant_simulates_the_time_it_missed():
     further behind the gateway's clock (a tracking error that is only lag) and no sensor frame shows
     more than two periods of motion (which the gateway would take for a spike)."""
     import can
-    from exhil.run import build_plant
+    from exhil.running.run import build_plant
     profile = resolve_profile(RunConfig(scenario="s1"))
     with can.Bus(interface="virtual", channel="stall-test", receive_own_messages=False) as bus:
         plant = build_plant(bus, profile, "s1")

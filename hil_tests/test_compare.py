@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from exhil.compare import CONTROLLERS, chattering, improvement, markdown, run_compare, tip_error
+from exhil.studies.compare import CONTROLLERS, chattering, improvement, markdown, run_compare, tip_error
 from exhil_lib.machine import JOINTS, load_machine
 
 
@@ -57,7 +57,7 @@ def test_compare_on_a_short_horizon_over_the_bus(tmp_path):
     # the known answers: each cell is what one run of that controller on that scenario gives alone (the
     # parallel workers' results land in the right cells), bit for bit; the ranking is the order of the
     # RMSEs; the improvement is the paper's formula applied to the cells
-    from exhil.run import START_DELAY, RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running.run import START_DELAY, RunConfig, resolve_profile, run_embedded_lockstep
     for s, c in (("s1", "fo-astsmc"), ("s2", "pid")):
         cfg = RunConfig(scenario=s, controller=c)
         gateway, *_ = run_embedded_lockstep(cfg, resolve_profile(cfg), max_time=START_DELAY + 1.5)
@@ -80,8 +80,8 @@ def test_compare_on_a_short_horizon_over_the_bus(tmp_path):
                               "the whole 22 s cycle (run without --horizon)"] and " beats " not in md
     assert out["results"]["s2"]["pid"]["average"] == out["results"]["s1"]["pid"]["average"]
     out["_runs"] = runs
-    from exhil.compare import plots
-    from exhil.compare_plots import skipped, tracking_figure
+    from exhil.studies.compare import plots
+    from exhil.studies.compare_plots import skipped, tracking_figure
     paths = plots(out, tmp_path / "figs")
     # the digging (7-10 s) and unloading (18-21 s) windows lie beyond 1.5 s: not written empty
     assert {p.name for p in paths} == {"fig7_tracking_s1.png", "fig8_control_s1.png", "fig9_tracking_s2.png"}
@@ -116,8 +116,8 @@ def test_without_the_feedforward_each_law_runs_on_its_own_tuned_gains():
     """`--feedforward none` is a separate experiment: gains tuned without the feedforward
     (gains/no-feedforward/), and the tuning's chattering allowance still referenced to the command the
     trajectory needs (the velocity feedforward's), not to the zero command of no feedforward."""
-    from exhil.run import RunConfig, resolve_gains
-    from exhil.tune import evaluate
+    from exhil.running.run import RunConfig, resolve_gains
+    from exhil.studies.tune import evaluate
     for c in CONTROLLERS:
         src = resolve_gains(RunConfig(controller=c, feedforward="none"))["source"]
         assert src.replace("\\", "/").endswith(f"gains/no-feedforward/{c}.toml"), src
@@ -164,7 +164,7 @@ def test_a_law_added_as_the_docs_say_is_compared_with_no_list_edited(tmp_path):
     this test's own), and `exhil compare`'s default (every registered law) runs it beside the others."""
     import importlib.util
     import uuid
-    from exhil.compare import every_law
+    from exhil.studies.compare import every_law
     from exhil_lib.resources import data_dir
     name = f"doc-example-{uuid.uuid4().hex[:6]}"
     module_text, = _doc_blocks("python")

@@ -22,9 +22,9 @@ from hypothesis import strategies as st
 from dbc.codec import BusContract, choice_value
 from exhil_lib.busio import send_frame
 from exhil_lib.frames import CanFrame
-from exhil.faults import default_cases, run_matrix
+from exhil.judging.faults import default_cases, run_matrix
 from exhil_lib.profile import MACHINE_TIMING, BusSpec, load_profile
-from exhil.run import RunConfig, build_gateway, resolve_profile, run_embedded_lockstep
+from exhil.running.run import RunConfig, build_gateway, resolve_profile, run_embedded_lockstep
 from gateway.supervisor import Fault, Supervisor
 
 PROFILE = load_profile("bench")
@@ -65,7 +65,7 @@ def test_a_recording_that_lost_frames_says_so():
     """The matrix judges from a second listener's recording; a listener that fell behind (its socket
     buffer overflowed) loses frames, which would look like a slow or missing reaction. The plant's
     sim.tick numbers show the gap, so the case is reported as a lossy measurement and run again."""
-    from exhil.judge import build_timeline
+    from exhil.judging.judge import build_timeline
     contract = BusContract.from_profile(PROFILE)
     frames = [(0.0, m) for k in (0, 1, 2, 5, 6, 9) for m in contract.encode_roles({"sim.tick": k})]
     tl = build_timeline(frames, contract, PERIOD, "arm")
@@ -78,7 +78,7 @@ def test_the_judge_sees_a_fault_when_the_gateway_supervisor_does():
     smooth ones before it; the copy of the rules the judge held before started its window at the injection
     and said 18 ticks here, 10 ticks late in the matrix), and a profile that allows more noise has none."""
     import dataclasses
-    from exhil.judge import build_timeline, detectable_tick
+    from exhil.judging.judge import build_timeline, detectable_tick
     from gateway.supervisor import Limits
     contract = BusContract.from_profile(PROFILE)
     rng = np.random.default_rng(1)
@@ -116,7 +116,7 @@ def test_no_drive_without_the_ecu_enable():
             ecu.autostart = ecu._autostart_pending = False
         seen.append((gateway.driving, float(np.max(np.abs(plant.spools)))))
 
-    from exhil import run as run_mod
+    from exhil.running import run as run_mod
     orig = run_mod.build_ecu
     run_mod.build_ecu = lambda bus, profile, **kw: orig(bus, profile, autostart=False)
     try:

@@ -52,7 +52,7 @@ def _stop(*procs) -> None:
 
 @pytest.fixture(scope="module")
 def short_s1(tmp_path_factory) -> str:
-    from exhil.tune import short_scenario
+    from exhil.studies.tune import short_scenario
     return short_scenario("s1", 2.6, tmp_path_factory.mktemp("scenario"))
 
 
@@ -109,7 +109,7 @@ def test_the_docs_point_to_nothing_outside_the_repository():
 
 # ---------------------------------------------------------------------------- figures that cannot be trusted
 def test_the_validity_rule():
-    from exhil.run_result import validity
+    from exhil.running.run_result import validity
     loop = {"ticks": 17471, "overruns": 4436, "skipped_deadlines": 4600}
     ok, why = validity({"mode": "realtime", "loop": loop, "speed_x_realtime": 0.6}, 0.001)
     assert not ok and "4436 of 17471 ticks overran their deadline (25.4 %)" in why[0]
@@ -183,14 +183,14 @@ def _children(marker: str) -> list[tuple[int, str]]:
                 cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
             except OSError:
                 continue
-            if marker in cmd and int(d.name) != os.getpid() and "-m exhil.cli bench" not in cmd:
+            if marker in cmd and int(d.name) != os.getpid() and "-m exhil.cli benchmark" not in cmd:
                 out.append((int(d.name), cmd))
     return out
 
 
 @pytest.mark.slow
 def test_a_bench_repetition_that_cannot_finish_is_reported_and_the_others_still_are(tmp_path, short_s1):
-    """Issue 21: `exhil bench` ended in a TypeError after a fault latched in a repetition, and in a
+    """Issue 21: `exhil benchmark` ended in a TypeError after a fault latched in a repetition, and in a
     FileNotFoundError when its listener left no .npz. Here the listener of repetition 1 is killed (its
     latency is not measured, the rest is), and the plant of repetition 2 (the gateway latches
     SENSOR_TIMEOUT: that repetition did not finish); both are reported, the figures come from what was
@@ -198,7 +198,7 @@ def test_a_bench_repetition_that_cannot_finish_is_reported_and_the_others_still_
     that is said, not hidden.)"""
     bus = f"udp_multicast:239.74.199.82:{PORT}"
     out = tmp_path / "bench.json"
-    p = subprocess.Popen([sys.executable, "-m", "exhil.cli", "bench", "--repeat", "2", "--duration", "2", "--bus", bus,
+    p = subprocess.Popen([sys.executable, "-m", "exhil.cli", "benchmark", "--repeat", "2", "--duration", "2", "--bus", bus,
                           "--scenario", short_s1, "--json", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env=_env())
     seen, killed = [], []
@@ -349,7 +349,7 @@ def test_the_three_terminal_guide_runs_as_written_and_gives_exhil_run_s_numbers(
     """docs/bench-in-three-terminals.md, lockstep: its three commands (plant, ECU, gateway), in its order,
     on a bus of this test's own and a short cycle, give the gateway's table, equal to the embedded run's
     to the last digit."""
-    from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
     commands = _guide_commands("## In lockstep")
     assert [c[0] for c in commands] == ["plant", "ecu", "gateway"], commands
     bus = f"udp_multicast:239.74.199.85:{PORT}"

@@ -158,7 +158,7 @@ def test_fmu_check_reports_mapping_open_loop_steps_and_cost(fmus, capsys):
 
 
 def test_bench_reports_the_fmu_step_beside_the_built_in_models(fmus):
-    from exhil.bench import plant_step_costs
+    from exhil.benchmarks.loop import plant_step_costs
     from exhil_lib.profile import load_profile
     c = plant_step_costs(load_profile(write_profile(fmus, "servo")), steps=300)
     assert set(c) == {"builtin", "fmu"}
@@ -263,8 +263,8 @@ def test_with_the_plant_in_its_own_process_a_bad_fmu_is_found_by_a_probe_process
                                             "t = 1.001000 s (simulated)")])
 def test_an_fmu_that_fails_during_a_run_stops_the_sensors_and_the_valves_go_neutral(fmus, mode, what, capfd, tmp_path):
     from exhil.cli import main
-    from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
-    from exhil.sim import simulate
+    from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running.sim import simulate
     profile_path = faulty(fmus, mode, 1.0)
     js = tmp_path / "r.json"
     assert main(["run", "--profile", str(profile_path), "--json", str(js)]) == 1
@@ -333,7 +333,7 @@ def _replay_with_fmpy(fmu: Path, log: Path, profile_path: Path):
     """The gateway's logged valve commands into the FMU offline, with fmpy's own FMU2Slave (not the
     bench's adapter): the positions it gives at each tick, and those the gateway logged, quantised."""
     from dbc.codec import BusContract
-    from exhil.framelog import read_log
+    from exhil.judging.framelog import read_log
     from exhil_lib import roles
     from exhil_lib.profile import load_profile
     from fmpy import extract, read_model_description
@@ -361,7 +361,7 @@ def _replay_with_fmpy(fmu: Path, log: Path, profile_path: Path):
     slave = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(fmu)), modelIdentifier=md.coSimulation.modelIdentifier)
     slave.instantiate()
     slave.setupExperiment(startTime=0.0)
-    from exhil.run import build_cycle
+    from exhil.running.run import build_cycle
     from exhil_lib.machine import load_machine
     from exhil_lib.scenario import load_scenario
     start = build_cycle(load_scenario("s1"), load_machine(profile.machine)).cylinder_reference(0.0).position.tolist()
@@ -389,8 +389,8 @@ def test_the_servo_fmu_closes_the_loop_in_lockstep_over_udp_multicast_and_replay
     """~70 s: S1 on the servo FMU bus-free, on the embedded bus and over udp_multicast with the nodes in
     their own processes: the same figures to the last digit; the positions the gateway logged are what
     the FMU gives when fmpy replays the logged valve commands into it offline, to the sensor's 5 um."""
-    from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
-    from exhil.sim import simulate
+    from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running.sim import simulate
     profile = write_profile(fmus, "servo")
     cfg = RunConfig(profile=str(profile))
     sim = simulate(cfg).metrics
@@ -415,8 +415,8 @@ def test_the_servo_fmu_closes_the_loop_in_real_time(fmus):
     the built-in plant's real-time run is (test_closed_loop.py): the whole cycle, no drift, no fault, the
     plant kept up, tracking near the lockstep figure (0.185 mm). Over udp_multicast with the plant in its
     own process it runs too (docs/fmu.md); its figures there are this shared VM's load, not the FMU's."""
-    from exhil.run import RunConfig, run
-    from exhil.sim import simulate
+    from exhil.running.run import RunConfig, run
+    from exhil.running.sim import simulate
     profile = str(write_profile(fmus, "servo"))
     lockstep = simulate(RunConfig(profile=profile)).metrics["average"]["rmse_mm"]
     r = run(RunConfig(profile=profile, mode="realtime"))
@@ -458,7 +458,7 @@ def test_a_campaign_over_an_fmu_parameter_runs_on_dask_and_resumes(fmus, tmp_pat
     from exhil.campaign.runner import base_scenarios, gain_dicts, make_job, run_sample
     from exhil.campaign.spec import load_campaign
     from exhil.campaign.table import read_rows
-    from exhil.engine import Engine
+    from exhil.running.engine import Engine
     path = tmp_path / "servo-kv.toml"
     path.write_text(f'name = "servo-kv"\nseed = 3\ndraws = 2\nscenarios = ["s1"]\ncontrollers = ["fo-astsmc"]\n'
                     f'horizon = 1.95\nprofile = "{write_profile(fmus, "servo")}"\n\n[[parameter]]\n'

@@ -207,7 +207,7 @@ def test_fmu_info_on_an_fmi3_fmu(fmus, capsys):
 
 
 def test_fmu_check_and_bench_on_an_fmi3_fmu_name_its_calls(fmus, capsys):
-    from exhil.bench import plant_step_costs
+    from exhil.benchmarks.loop import plant_step_costs
     from exhil.cli import main
     from exhil_lib.profile import load_profile
     profile = write_profile(fmus, "servo3")
@@ -316,7 +316,7 @@ def test_the_fmi3_servo_closes_the_loop_with_the_fmi2_servos_figures(fmus):
     """~15 s: S1 in lockstep over the embedded bus on the FMI 3.0 servo and on the FMI 2.0 one (the same
     model code): the positions the gateway measured and the commands it sent are the same at every tick,
     and so are the figures, docs/fmu.md's."""
-    from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
     runs = {}
     for name, fmu in (("fmi3", "servo3.fmu"), ("fmi2", "servo2.fmu")):
         cfg = RunConfig(profile=str(write_profile(fmus, f"servo-{name}", fmu=fmu)))
@@ -350,7 +350,7 @@ def test_the_fmi3_servo_closes_the_loop_over_udp_multicast_in_its_own_process(fm
     gateway logged are what fmpy's own FMU3Slave gives when the logged valve commands are replayed into
     it offline, to the sensor's 5 um."""
     from dbc.codec import BusContract
-    from exhil.framelog import read_log
+    from exhil.judging.framelog import read_log
     from exhil_lib import roles
     from exhil_lib.profile import load_profile
     from fmpy import extract, read_model_description
@@ -386,7 +386,7 @@ def test_the_fmi3_servo_closes_the_loop_over_udp_multicast_in_its_own_process(fm
     joints = ("boom", "arm", "bucket")
     slave = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(fmus.servo3)), modelIdentifier=md.coSimulation.modelIdentifier)
     slave.instantiate()
-    from exhil.run import build_cycle
+    from exhil.running.run import build_cycle
     from exhil_lib.machine import load_machine
     from exhil_lib.scenario import load_scenario
     start = build_cycle(load_scenario("s1"), load_machine(profile.machine)).cylinder_reference(0.0).position.tolist()

@@ -321,13 +321,13 @@ def _close(a: float, b: float, rel: float = 0.10, floor: float = 0.05) -> bool:
 
 @pytest.fixture(scope="module")
 def foreign_s1():
-    from exhil.run import RunConfig, run
+    from exhil.running.run import RunConfig, run
     return run(RunConfig(profile="foreign-j1939"))
 
 
 @pytest.fixture(scope="module")
 def bench_s1():
-    from exhil.run import RunConfig, run
+    from exhil.running.run import RunConfig, run
     return run(RunConfig())
 
 
@@ -351,8 +351,8 @@ def test_s1_on_the_foreign_profile_meets_the_bar_and_matches_the_bench(foreign_s
 @pytest.mark.slow
 def test_bus_free_simulation_equals_the_foreign_bus(foreign_s1):
     """The [scaling] and [calibration] quantisers reproduce the frames exactly."""
-    from exhil.run import RunConfig
-    from exhil.sim import simulate
+    from exhil.running.run import RunConfig
+    from exhil.running.sim import simulate
     _same_metrics(simulate(RunConfig(profile="foreign-j1939")).metrics, foreign_s1)
 
 
@@ -366,8 +366,8 @@ def _run_cli(args, timeout):
 def test_foreign_profile_in_separate_processes_over_udp_multicast(tmp_path):
     """Plant and MCU as their own processes: the same numbers as the embedded run (which equals the
     bus-free simulation, test above)."""
-    from exhil.run import RunConfig
-    from exhil.sim import simulate
+    from exhil.running.run import RunConfig
+    from exhil.running.sim import simulate
     path = tmp_path / "out.json"
     _run_cli(["run", "--profile", "foreign-j1939", "--bus", "udp_multicast:239.74.170.1:43700",
               "--json", str(path)], 600)
@@ -383,9 +383,9 @@ def test_foreign_profile_over_socketcan_vcan0(tmp_path):
     """29-bit frames through the kernel (extended-ID filters), plant and MCU in their own processes: the
     first seconds of S1, equal to the bus-free simulation bit for bit (the whole cycle on this profile is
     run over udp_multicast above; syscalls in user-mode Linux are slow)."""
-    from exhil.run import RunConfig
-    from exhil.sim import simulate
-    from exhil.tune import short_scenario
+    from exhil.running.run import RunConfig
+    from exhil.running.sim import simulate
+    from exhil.studies.tune import short_scenario
     scenario = short_scenario("s1", 5.0, tmp_path)
     path = tmp_path / "out.json"
     _run_cli(["run", "--profile", "foreign-j1939", "--bus", "socketcan:vcan0", "--mode", "lockstep",

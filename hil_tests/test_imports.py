@@ -160,7 +160,7 @@ def test_the_graph_is_read_from_the_source():
 
 # synthetic modules: what each way of importing resolves to, and that the rules see it
 _SYNTHETIC = {
-    "exhil.run": ("", False), "exhil.tools": ("", True), "exhil.tools.x": ("", False),
+    "exhil.running.run": ("", False), "exhil.tools": ("", True), "exhil.tools.x": ("", False),
     "gateway": ("", True), "gateway.node": ("", False), "gateway.supervisor": ("", False),
     "gateway.controllers": ("", True), "gateway.controllers.base": ("", False),
     "plant_server.model": ("", False), "exhil_lib.clock": ("", False), "dbc.codec": ("", False),
@@ -196,15 +196,15 @@ def test_a_relative_import_resolves_as_python_resolves_it():
 
 
 @pytest.mark.parametrize("source,bad", [
-    ("import importlib\nimportlib.import_module('exhil.run')", ["gateway.node -> exhil.run"]),
+    ("import importlib\nimportlib.import_module('exhil.running.run')", ["gateway.node -> exhil.running.run"]),
     ("from importlib import import_module\nm = import_module('plant_server.model')",
      ["gateway.node -> plant_server.model"]),
-    ("run = __import__('exhil.run', fromlist=['main'])", ["gateway.node -> exhil.run"]),
+    ("run = __import__('exhil.running.run', fromlist=['main'])", ["gateway.node -> exhil.running.run"]),
     ("import builtins\nbuiltins.__import__('exhil.tools.x')", ["gateway.node -> exhil.tools.x"]),
-    ("import importlib\nimportlib.import_module('.run', package='exhil')", ["gateway.node -> exhil.run"]),
+    ("import importlib\nimportlib.import_module('.run', package='exhil.running')", ["gateway.node -> exhil.running.run"]),
     ("import importlib\nimportlib.import_module('.supervisor', package=__package__)", []),
     ("import importlib\nimportlib.import_module('exhil_lib.clock')", []),
-    ("import importlib\nname = 'exhil.run'\nimportlib.import_module(name)", []),   # computed: not known
+    ("import importlib\nname = 'exhil.running.run'\nimportlib.import_module(name)", []),   # computed: not known
 ])
 def test_an_import_through_importlib_with_a_literal_name_is_read(source, bad):
     assert _violations("gateway.node", source) == bad
@@ -255,13 +255,13 @@ def layering_violations(graph: dict[str, set[str]]) -> list[str]:
 
 
 def test_the_layering_rule_says_what_docs_architecture_says():
-    assert may_import("exhil.run", "gateway.node") and may_import("gateway.node", "exhil_lib.clock")
+    assert may_import("exhil.running.run", "gateway.node") and may_import("gateway.node", "exhil_lib.clock")
     assert may_import("gateway.node", "dbc.codec") and may_import("dbc.codec", "exhil_lib.errors")
-    assert not may_import("gateway.node", "exhil.run")            # a node never imports the shell
+    assert not may_import("gateway.node", "exhil.running.run")            # a node never imports the shell
     assert not may_import("gateway.node", "plant_server.model")   # nor another node
     assert not may_import("exhil_lib.profile", "dbc.codec")       # the library imports only itself
-    assert not may_import("exhil_lib.machine", "exhil.run")
-    assert may_import("exhil_dev.uml", "exhil.run") and not may_import("exhil.cli", "exhil_dev.uml")
+    assert not may_import("exhil_lib.machine", "exhil.running.run")
+    assert may_import("exhil_dev.uml", "exhil.running.run") and not may_import("exhil.cli", "exhil_dev.uml")
     assert may_import("gateway.controllers.pid", "gateway.controllers.base")
     assert may_import("gateway.controllers.pid", "exhil_lib.machine") and may_import("gateway.node", "gateway.controllers.pid")
     assert not may_import("gateway.controllers.pid", "gateway.node")   # a law is pure math
@@ -297,3 +297,27 @@ def test_the_contract_imports_no_bus_library():
     assert library_violations({"gateway.x": "import can"}) == []
     bad = library_violations({m: f.read_text() for m, f in project_modules().items()})
     assert not bad, "the contract (dbc/) imports a bus library:\n" + "\n".join(bad)
+
+
+MOST_MODULES_SIDE_BY_SIDE = 15    # issue 23: the shell's folders read as its capabilities, none a heap
+
+
+def crowded_folders(top: Path, most: int = MOST_MODULES_SIDE_BY_SIDE) -> dict[str, int]:
+    """Folders under `top` holding more than `most` modules side by side (`__init__.py` not counted)."""
+    counts = {}
+    for folder in [top, *(d for d in top.rglob("*") if d.is_dir() and d.name != "__pycache__")]:
+        n = sum(1 for f in folder.glob("*.py") if f.name != "__init__.py")
+        if n > most:
+            counts[str(folder.relative_to(top.parent))] = n
+    return counts
+
+
+def test_no_folder_of_the_shell_holds_more_than_15_modules_side_by_side(tmp_path):
+    heap = tmp_path / "shell" / "heap"
+    heap.mkdir(parents=True)
+    for i in range(MOST_MODULES_SIDE_BY_SIDE + 1):
+        (heap / f"m{i}.py").write_text("")
+    (heap / "__init__.py").write_text("")
+    assert crowded_folders(tmp_path / "shell") == {"shell/heap": 16}          # the check finds a heap
+    assert crowded_folders(tmp_path / "shell", most=16) == {}
+    assert not crowded_folders(ROOT / "exhil"), crowded_folders(ROOT / "exhil")

@@ -1,4 +1,4 @@
-"""The launcher (exhil/launch.py): the one place that starts node processes. A node dies with the tool
+"""The launcher (exhil/running/launch.py): the one place that starts node processes. A node dies with the tool
 that started it however the tool dies (SIGKILL: no clean-up of its own runs), a node that ends early is
 reported with its code and the last line of its log, and no other module of the shell starts one.
 
@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from exhil import launch
+from exhil.running import launch
 
 ROOT = Path(__file__).resolve().parent.parent
 BUS = "udp_multicast:239.74.177.9:43977"
@@ -25,7 +25,7 @@ BUS = "udp_multicast:239.74.177.9:43977"
 PARENT = r"""
 import sys, time
 from pathlib import Path
-from exhil import launch
+from exhil.running import launch
 work, bus = Path(sys.argv[1]), sys.argv[2]
 argv = ["plant", "--bus", bus, "--mode", "realtime", "--no-telemetry"]
 fresh = launch.start_node("plant", argv, work / "plant.log")
@@ -91,11 +91,11 @@ def test_an_early_exit_is_reported_with_its_code_and_last_log_line(tmp_path):
 
 
 # ---------------------------------------------------------------------------- one launcher
-# What may start a process without exhil/launch.py, and why: none of these is a node.
+# What may start a process without exhil/running/launch.py, and why: none of these is a node.
 NOT_NODES = {
-    "exhil/bench_udp_send.py": "the benchmark's receivers are multiprocessing targets sharing Events with it, "
+    "exhil/benchmarks/udp_send.py": "the benchmark's receivers are multiprocessing targets sharing Events with it, "
                                "measuring python-can's udp_multicast, not nodes",
-    "exhil/bench_estop.py": "its listener and traffic are multiprocessing targets sharing a Queue of receive "
+    "exhil/benchmarks/estop.py": "its listener and traffic are multiprocessing targets sharing a Queue of receive "
                             "stamps with the benchmark (daemon processes), not nodes",
 }
 STARTERS = {("subprocess", "Popen"), ("multiprocessing", "Process"), ("mp", "Process"), ("ctx", "Process"),
@@ -117,9 +117,9 @@ def _starts(path: Path) -> list[str]:
 
 def test_only_the_launcher_starts_processes():
     found = [s for p in sorted((ROOT / "exhil").rglob("*.py"))
-             if str(p.relative_to(ROOT)) not in ("exhil/launch.py", "exhil/launch_warm.py", *NOT_NODES) for s in _starts(p)]
-    assert found == [], "start these through exhil/launch.py:\n" + "\n".join(found)
+             if str(p.relative_to(ROOT)) not in ("exhil/running/launch.py", "exhil/running/launch_warm.py", *NOT_NODES) for s in _starts(p)]
+    assert found == [], "start these through exhil/running/launch.py:\n" + "\n".join(found)
     # the exceptions still are what they say (a stale one is no exception)
     for rel in NOT_NODES:
         assert _starts(ROOT / rel), f"{rel} no longer starts a process itself: drop it from NOT_NODES"
-    assert _starts(ROOT / "exhil" / "launch_warm.py")          # the check finds what it looks for (its fork)
+    assert _starts(ROOT / "exhil" / "running" / "launch_warm.py")          # the check finds what it looks for (its fork)

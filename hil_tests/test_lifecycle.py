@@ -1,12 +1,12 @@
 """The lifecycle model test (issue 9): random sequences of operator requests (two terminals), node kills,
 graceful stops, restarts, late joins and pauses, with plant, ECU and gateway in separate processes on a
 real bus (udp_multicast, one group per sequence), judged after every step from the frames a second
-listener recorded (exhil/judge.py: Invariants).
+listener recorded (exhil/judging/judge.py: Invariants).
 
 hypothesis drives it as a RuleBasedStateMachine: LIFECYCLE_SEQUENCES (default 200) sequences of at least
 20 steps each. The data is derandomised, so CI runs the same sequences every time (set
 EXHIL_LIFECYCLE_EXPLORE=1 to draw new ones). A failing sequence is shrunk and kept as a named regression in
-exhil.lifecycle.LIFECYCLE_CASES, which the second test runs.
+exhil.judging.lifecycle.LIFECYCLE_CASES, which the second test runs.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, rule, run_stat
 import can
 
 from dbc.codec import BusContract, choice_table
-from exhil.judge import MARKER_ID, NODES, Event, Invariants
-from exhil.launch import WarmLauncher
-from exhil.lifecycle import ACTIONS, LIFECYCLE_CASES, RECORDING_RETRIES, LifecycleRig, run_steps, start_all
+from exhil.judging.judge import MARKER_ID, NODES, Event, Invariants
+from exhil.running.launch import WarmLauncher
+from exhil.judging.lifecycle import ACTIONS, LIFECYCLE_CASES, RECORDING_RETRIES, LifecycleRig, run_steps, start_all
 from exhil_lib.frames import CanFrame
 from exhil_lib.profile import load_profile
 
@@ -103,7 +103,7 @@ def test_random_sequences_keep_every_invariant(launcher, tmp_path):
 # ---------------------------------------------------------------------------- named sequences
 # The sequences the issue describes, and the ones that failed while this was built (an E-stop acted on 3
 # valve frames late by a real-time loop that read the bus in a second thread; a RESET in AUTO mid-cycle),
-# kept as regressions: exhil.lifecycle.LIFECYCLE_CASES.
+# kept as regressions: exhil.judging.lifecycle.LIFECYCLE_CASES.
 @pytest.mark.slow
 @pytest.mark.beside_vcan
 @pytest.mark.parametrize("case", LIFECYCLE_CASES, ids=lambda c: c.name)

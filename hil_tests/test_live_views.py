@@ -139,7 +139,7 @@ def test_the_scene_puts_the_links_and_cylinders_where_the_linkage_does():
 def test_a_recording_has_the_bridges_channels_and_schemas(tmp_path):
     """`exhil record` writes what the bridge serves: the same topics, schemas and messages."""
     from mcap.reader import make_reader
-    from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
     from exhil.telemetry.publish.publisher import Telemetry
     rv = f"tcp/127.0.0.1:{free_tcp_port()}"
     f, ready = tmp_path / "r.mcap", tmp_path / "r.ready"
@@ -426,7 +426,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
 
 
 def test_wrong_credentials_and_a_machine_profile_are_refused(tmp_path):
-    from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
     from exhil.telemetry.publish.publisher import Telemetry
     with Rig(tmp_path) as rig:
         rig.start_router()

@@ -11,7 +11,7 @@ from __future__ import annotations
 import gc
 import tracemalloc
 
-from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
 
 WARM_UP = 2_000          # ticks before the first count: the caches of the first ticks fill
 TICKS = 10_000

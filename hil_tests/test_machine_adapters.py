@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from dbc.codec import BusContract
-from exhil.run import PLANT_READS, build_plant, open_node_bus
+from exhil.running.run import PLANT_READS, build_plant, open_node_bus
 from exhil_lib.errors import NotFound
 from exhil_lib.profile import load_profile
 from plant_server.machine_adapter import ENTRY_POINT_GROUP, plant_adapter_class
@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_the_word_canopen_is_not_in_the_plant_node_nor_the_run():
     # issue 23: what differs for a CANopen machine is its adapters', not a branch in these files
-    for path in ("plant_server/node.py", "exhil/run.py"):
+    for path in ("plant_server/node.py", "exhil/running/run.py"):
         text = (ROOT / path).read_text().lower()
         assert "canopen" not in text, f"{path} line {text[:text.index('canopen')].count(chr(10)) + 1}"
 
@@ -116,7 +116,7 @@ def test_an_adapter_from_an_installed_package_is_the_one_its_profile_names(tmp_p
     import importlib
     import textwrap
     import uuid
-    from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
     tag = uuid.uuid4().hex[:8]
     name, module, dist = f"counting-can-{tag}", f"exhil_test_adapter_{tag}", f"exhil-test-adapter-{tag}"
     src = tmp_path / "src"

@@ -36,7 +36,7 @@ from exhil_lib.errors import BadValue
 from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import BusSpec, load_profile
-from exhil.run import ECU_READS, GATEWAY_READS, PLANT_READS, RunConfig, build_ecu, build_gateway, build_plant, open_node_bus
+from exhil.running.run import ECU_READS, GATEWAY_READS, PLANT_READS, RunConfig, build_ecu, build_gateway, build_plant, open_node_bus
 
 ROOT = Path(__file__).resolve().parent.parent
 PROFILE = load_profile("bench")
@@ -163,7 +163,7 @@ def test_a_counter_gap_after_a_stall_of_the_gateway_is_a_new_sequence_not_a_faul
 
 # ---------------------------------------------------------------------------- a late, stalled gateway
 def _spawn(log: Path, *argv, **kw):
-    from exhil.launch import start_node
+    from exhil.running.launch import start_node
     return start_node(log.stem, list(argv), log, cwd=ROOT, **kw)
 
 
@@ -179,7 +179,7 @@ def _stop(*procs) -> None:
 
 
 def _hogs(n: int):
-    from exhil.launch import cpu_hogs
+    from exhil.running.launch import cpu_hogs
     return cpu_hogs(n)
 
 
@@ -237,7 +237,7 @@ def test_a_gateway_stalled_before_and_in_its_loop_latches_nothing_and_says_what_
     drops = loop["kernel_drops"]
     assert drops["at_start"] > 0 and drops["in_loop"] > 0, drops
     assert "Traceback" not in out
-    from exhil.framelog import read_log
+    from exhil.judging.framelog import read_log
     frames, meta = read_log(log)
     rx = [m.timestamp for m in frames if m.is_rx]
     assert rx and t_start < rx[0] and max(rx) < t_end
@@ -465,7 +465,7 @@ def test_a_forger_in_estop_and_off_moves_nothing_and_the_gateway_latches_at_once
     FOREIGN_SENDER before its next valve frame after the first forged one (within one period). Before the
     fix the forger moved the arm 79-82 mm, the bucket 68 mm and the boom 30 mm in each (measured here with
     these relaxed timeouts; the issue saw the arm move 12.6 mm in ESTOP). Costs ~20 s."""
-    from exhil.bus_recorder import Recorder
+    from exhil.judging.bus_recorder import Recorder
     spec = BusSpec.parse("udp_multicast:239.74.179.70:44870")
     common = ["--bus", str(spec), "--mode", "realtime", "--no-telemetry", *RELAXED]
     contract = BusContract.from_profile(PROFILE.with_bus(spec))
@@ -544,7 +544,7 @@ def test_a_forger_in_estop_and_off_moves_nothing_and_the_gateway_latches_at_once
 
 # ---------------------------------------------------------------------------- the fault matrix's judge
 def test_a_case_that_does_not_recover_says_which_step_did_not_happen():
-    from exhil.judge import Timeline, recovery
+    from exhil.judging.judge import Timeline, recovery
     tl = Timeline(PERIOD, "boom")
     assert recovery(tl)[1] == "no ECU status in the recording"
     tl.ecu = [(0, 2, False, 0), (100, 2, False, 0)]
@@ -570,7 +570,7 @@ def test_a_recorder_that_fell_behind_keeps_the_end_of_the_run():
     user-mode Linux most) the listener falls behind, and the end of the run is still in its socket when
     the bench stops it: before the fix the recording was cut there, and a recovery that had happened, or a
     gateway's last status, was not in it (the vcan matrix's recovered=False with nothing to say)."""
-    from exhil.bus_recorder import Recorder
+    from exhil.judging.bus_recorder import Recorder
     spec = _udp(80)
     rec = Recorder(spec)
     tx = open_bus(spec)

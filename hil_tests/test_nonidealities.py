@@ -255,7 +255,7 @@ def test_line_edge_is_an_orifice_in_series_with_a_laminar_line():
 def test_hoses_soften_the_oil_spring_as_their_volume_and_wall_say(paper, realistic):
     """Hydraulic stiffness A1^2/C1 + A2^2/C2 with each chamber's compliance C = V/beta + the hose's
     V_h (1/beta + 1/beta_wall): the cylinder's oscillation frequency in the linearised plant."""
-    from exhil import plant_linearize as lz
+    from exhil.studies import plant_linearize as lz
     lengths = {f"cylinders.{j}.hose_length": realistic.cylinders[j].hose_length for j in JOINTS}
     hosed = with_plant_overrides(paper, lengths)
     pose = np.array([0.5, 0.4, 0.5])
@@ -419,7 +419,7 @@ def test_the_bucket_fills_with_what_it_cuts_and_empties_when_opened(realistic):
     """S1's cycle on the realistic machine's plant, followed by a plain feedforward + proportional
     loop: the soil in the bucket rises while the tip is below the surface, stays while it is
     carried, and falls out during discharging."""
-    from exhil.run import build_cycle
+    from exhil.running.run import build_cycle
     from exhil_lib.scenario import load_scenario
     from gateway.feedforward import VelocityFeedforward
 

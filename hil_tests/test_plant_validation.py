@@ -2,7 +2,7 @@
 
 The plant's own equations (ExcavatorPlant.derivatives, what `advance` integrates) are linearised
 numerically at operating points along the S1 dig cycle; Eq. 7's coefficients are built from the
-machine's parameters at the same points (exhil/plant_linearize.py, docs/plant-validation.md). The
+machine's parameters at the same points (exhil/studies/plant_linearize.py, docs/plant-validation.md). The
 hydraulic natural frequency and damping of each cylinder must agree within 10 %.
 """
 
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from exhil_lib.machine import JOINTS, load_machine
-from exhil.run import build_cycle
+from exhil.running.run import build_cycle
 from exhil_lib.scenario import load_scenario
-from exhil import plant_linearize as lz
+from exhil.studies import plant_linearize as lz
 from plant_server.model import ExcavatorPlant
 
 TOLERANCE = 0.10
@@ -109,7 +109,7 @@ def test_the_hose_estimates_move_the_realistic_booms_frequency_as_the_docs_say()
     # docs/plant-validation.md, "What it shows, and what it does not": the validation against Eq. 7 cannot
     # see a wrong parameter (both sides are built from it); the hose wall modulus, an estimate, moves the
     # realistic boom's hydraulic frequency by about a quarter (7.70 Hz at 11 s of S1, 9.46 with a rigid wall)
-    from exhil.plant_validation import SENSITIVITY, estimate_sensitivity
+    from exhil.studies.plant_validation import SENSITIVITY, estimate_sensitivity
 
     rows = {(r["variant"], r["t"]): r for r in estimate_sensitivity(variants=list(SENSITIVITY)[:2], times=(11.0,))}
     base, rigid = (rows[(v, 11.0)] for v in list(SENSITIVITY)[:2])

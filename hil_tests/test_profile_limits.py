@@ -11,7 +11,7 @@ import pytest
 
 from exhil_lib.errors import BadValue
 from exhil_lib.profile import load_profile
-from exhil.run import RunConfig, check_config, resolve_profile, run_embedded_lockstep
+from exhil.running.run import RunConfig, check_config, resolve_profile, run_embedded_lockstep
 from gateway.supervisor import Fault, Limits
 
 

@@ -1,6 +1,6 @@
-"""exhil.profile_shares: the shares docs/performance.md reports, from py-spy's raw (collapsed) stacks."""
+"""exhil.benchmarks.profile_shares: the shares docs/performance.md reports, from py-spy's raw (collapsed) stacks."""
 
-from exhil.profile_shares import shares
+from exhil.benchmarks.profile_shares import shares
 
 
 def test_shares_count_each_sample_once_under_the_root_and_the_leaf_as_own_time():

@@ -15,8 +15,8 @@ import pytest
 
 from exhil_lib.machine import JOINTS, load_machine
 from exhil_lib.profile import load_profile
-from exhil.run import RunConfig, gain_set, resolve_profile, run_embedded_lockstep
-from exhil.sim import simulate
+from exhil.running.run import RunConfig, gain_set, resolve_profile, run_embedded_lockstep
+from exhil.running.sim import simulate
 
 pytestmark = pytest.mark.slow
 

@@ -11,7 +11,7 @@
   has passed;
 - an E-stop leaves before the client reads anything, even with its receive buffer full (a client open
   for minutes): the E-stop frame is the client's first operation on the bus, and how long after the call
-  it left is printed (`python -m exhil.bench_estop` measures it as a benchmark).
+  it left is printed (`python -m exhil.benchmarks.estop` measures it as a benchmark).
 
 The Zenoh path through the same rules: hil_tests/test_telemetry_process.py and test_command_access.py.
 """
@@ -130,8 +130,8 @@ def test_a_start_while_one_is_under_way_is_refused_and_one_after_the_cycle_is_ta
     """In lockstep on the embedded bus, the operator's requests through the ECU's rules (as a bench request
     frame or a Zenoh request reaches them). Before the fix two STARTs 84 ms apart both started a cycle: the
     gateway ran the second after the first."""
-    from exhil import run as run_mod
-    from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running import run as run_mod
+    from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
 
     out: dict = {}
     phases: list[str] = []
@@ -261,9 +261,9 @@ def test_two_clients_each_get_their_own_answer_and_the_spacing_is_kept():
 def test_an_estop_leaves_before_the_client_reads_anything_even_with_a_full_receive_buffer():
     """A client open, unread, while the bus carried 20 000 frames: its socket is full (as a terminal's
     open for minutes). Before the fix it read all of that before sending the E-stop: 200-290 ms late on
-    a busy bench, 60-240 ms here (python -m exhil.bench_estop). Now the E-stop is its first operation."""
+    a busy bench, 60-240 ms here (python -m exhil.benchmarks.estop). Now the E-stop is its first operation."""
     from ecu_sim.client import EcuClient
-    from exhil.bench_estop import _queued
+    from exhil.benchmarks.estop import _queued
     from exhil_lib.busio import open_bus
     port = 44000 + os.getpid() % 1000
     spec = BusSpec.parse(f"udp_multicast:239.74.19.{os.getpid() % 200 + 20}:{port}")

@@ -192,7 +192,7 @@ def test_gc_freeze_really_freezes_and_restore_collects():
 def test_the_loop_makes_no_cyclic_garbage():
     """2000 lockstep ticks of plant, ECU and gateway with the collector off: reference counting frees
     everything they drop, so freezing the collector in the loop leaks nothing."""
-    from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
     found = {}
 
     def on_tick(t, plant, ecu, gateway):
@@ -323,7 +323,7 @@ def test_the_bench_plant_ticks_plant_lead_before_each_gateway_deadline_and_a_mac
     import can
 
     from exhil_lib.profile import MACHINE_TIMING
-    from exhil.run import RunConfig, build_ecu, build_gateway, build_plant, make_clock, resolve_profile
+    from exhil.running.run import RunConfig, build_ecu, build_gateway, build_plant, make_clock, resolve_profile
     assert MACHINE_TIMING.plant_lead == 0.0
     for overrides in ({}, {"plant_lead": 0.0}):
         cfg = RunConfig(profile="bench", mode="realtime", timing_overrides=overrides)

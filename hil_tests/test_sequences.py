@@ -30,7 +30,7 @@ from dbc.codec import BusContract, choice_table
 from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import MACHINE_TIMING, BusSpec, load_profile
-from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
 
 ROOT = Path(__file__).resolve().parent.parent
 PROFILE = load_profile("bench")
@@ -45,7 +45,7 @@ def _exhil(*argv, timeout=120, **kw) -> subprocess.CompletedProcess:
 
 
 def _spawn(log: Path, *argv):
-    from exhil.launch import start_node
+    from exhil.running.launch import start_node
     return start_node(log.stem, list(argv), log, cwd=ROOT)
 
 
@@ -108,7 +108,7 @@ def test_requests_from_separate_shell_commands_each_take_effect_in_order(tmp_pat
 
 # ---------------------------------------------------------------------------- 2. no motion without START
 def _embedded(cfg=None, *, autostart=False, on_tick=None, max_time=1.0):
-    from exhil import run as run_mod
+    from exhil.running import run as run_mod
     orig = run_mod.build_ecu
     run_mod.build_ecu = lambda bus, profile, **kw: orig(bus, profile, autostart=autostart)
     frames = []
@@ -186,7 +186,7 @@ def test_a_start_before_a_reset_is_spent_and_a_start_after_it_runs():
 
 def test_a_gateway_that_joins_after_a_start_does_not_run_it():
     """The START happened before this gateway heard the ECU: it is where the count stands, not a request."""
-    from exhil.run import build_ecu, build_gateway, build_plant, open_node_bus, PLANT_READS, ECU_READS
+    from exhil.running.run import build_ecu, build_gateway, build_plant, open_node_bus, PLANT_READS, ECU_READS
     from exhil_lib.clock import LockstepClock
     profile = PROFILE.with_bus(BusSpec.parse("virtual:late-join"))
     buses = [open_node_bus(profile, r) for r in (PLANT_READS, ECU_READS, None)]
@@ -246,7 +246,7 @@ def test_a_latched_fault_is_on_the_bus_in_the_tick_it_is_latched():
     ends says E2E_CRC (before the fix the loop ended in the fault's own tick, the last status on the bus
     read ACTIVE, fault NONE)."""
     cfg = RunConfig()
-    from exhil import run as run_mod
+    from exhil.running import run as run_mod
     orig = run_mod.build_plant
     run_mod.build_plant = lambda bus, profile, scenario, **kw: orig(bus, profile, scenario, faults=["crc:boom@0.5"])
     try:
@@ -273,7 +273,7 @@ def test_a_spoofed_tick_moves_no_nodes_time_and_the_gateway_says_what_it_was():
     +65535-tick jump for the gateway. Now the ECU does not follow it and the gateway latches
     LOCKSTEP_CLOCK, naming the frame; real ticks go on being followed."""
     from ecu_sim.node import EcuNode
-    from exhil.run import build_gateway
+    from exhil.running.run import build_gateway
     profile = PROFILE.with_bus(BusSpec.parse("virtual:spoof"))
     contract = BusContract.from_profile(profile)
     ecu_bus, gw_bus, plant_bus = (can.Bus(interface="virtual", channel="spoof") for _ in range(3))
@@ -313,7 +313,7 @@ def test_a_tick_that_goes_back_is_not_followed():
 def test_a_valve_that_timed_out_takes_a_restarted_gateways_first_frame():
     """A gateway restarted: its counter begins at 0 again. A valve whose commands timed out takes it as
     a new start, as E2E does after NODATA (before the fix: NEUTRAL_E2E)."""
-    from exhil.run import build_plant
+    from exhil.running.run import build_plant
     # a real machine's valve timeout (2 ms): the bench profile's is longer
     profile = dataclasses.replace(PROFILE, timing=MACHINE_TIMING).with_bus(BusSpec.parse("virtual:valve-resync"))
     plant_bus, gw_bus = (can.Bus(interface="virtual", channel="valve-resync") for _ in range(2))
@@ -349,7 +349,7 @@ def test_a_run_whose_cycle_never_starts_says_why_in_one_line_and_in_its_json(tmp
     every 10 ms, so the ECU never finds it fresh and never goes to AUTO): exit code 1, one line that says
     why, the --json written with the reason. Before: a traceback, no JSON. (A timeout shorter than the
     period, which this test used before, is now refused as the user's mistake.)"""
-    from exhil.tune import short_scenario
+    from exhil.studies.tune import short_scenario
     out = tmp_path / "r.json"
     r = _exhil("run", "--mode", "realtime", "--bus", "udp_multicast:239.74.171.4:43714",
                "--scenario", short_scenario("s1", 2.6, tmp_path),

@@ -33,7 +33,7 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 
 from exhil_lib.machine import JOINTS  # noqa: E402
-from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep, run_embedded_realtime  # noqa: E402
+from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep, run_embedded_realtime  # noqa: E402
 from exhil.telemetry import schema  # noqa: E402
 from exhil.telemetry.client import StreamCheck, TelemetryClient  # noqa: E402
 from exhil.telemetry.config import ZenohSettings, free_tcp_port  # noqa: E402
@@ -338,7 +338,7 @@ finally:
 
 def test_a_subscriber_that_never_reads_does_not_block_the_loop(tmp_path, rendezvous):
     # a shared machine stalls for milliseconds: no timing fault may end the run (the jitter figures are
-    # the benchmark's business: python -m exhil.telemetry.bench)
+    # the benchmark's business: python -m exhil.benchmarks.telemetry)
     cfg = RunConfig(scenario=short_scenario(tmp_path), mode="realtime",
                     timing_overrides={"sensor_timeout": 0.5, "valve_timeout": 0.5, "heartbeat_timeout": 1.0,
                                       "max_counter_delta": 15, "overrun_streak": 1_000_000})
@@ -444,7 +444,7 @@ def _client_file(tmp_path: Path, who: str, password: str, port: int) -> str:
 def test_access_control_refuses_a_denied_identity(tmp_path):
     import can
     from dbc.codec import BusContract
-    from exhil.run import ECU_READS, build_ecu, node_filters
+    from exhil.running.run import ECU_READS, build_ecu, node_filters
     from exhil_lib.profile import load_profile
 
     port = free_tcp_port()
@@ -511,9 +511,9 @@ def test_access_control_refuses_a_denied_identity(tmp_path):
 # ---------------------------------------------------------------------------- the full cycle
 @pytest.mark.slow
 def test_full_s1_cycle_recorded_in_another_process(tmp_path, rendezvous):
-    """exhil.run.run as `exhil run --telemetry` calls it; `exhil record` in another process; the report
+    """exhil.running.run.run as `exhil run --telemetry` calls it; `exhil record` in another process; the report
     has the run's --json figures."""
-    from exhil.run import run
+    from exhil.running.run import run
     f = tmp_path / "s1.mcap"
     rec_proc = start_recorder(f, rendezvous)
     try:

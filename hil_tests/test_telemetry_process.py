@@ -28,8 +28,8 @@ import pytest
 
 pytest.importorskip("zenoh")
 
-from exhil.framelog import FrameLog, read_log  # noqa: E402
-from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep, run_embedded_realtime  # noqa: E402
+from exhil.judging.framelog import FrameLog, read_log  # noqa: E402
+from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep, run_embedded_realtime  # noqa: E402
 from exhil.telemetry import schema  # noqa: E402
 from exhil.telemetry.publish import sinks  # noqa: E402
 from exhil.telemetry.config import ZenohSettings, free_tcp_port  # noqa: E402
@@ -74,7 +74,7 @@ def _resume_later(pid: int, after: float) -> subprocess.Popen:
 # ---------------------------------------------------------------------------- the loop's process
 THREADS = r"""
 import json, sys, threading
-from exhil.run import RunConfig, resolve_profile, run_embedded_lockstep
+from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
 from exhil.telemetry.config import ZenohSettings
 from exhil.telemetry.publish.publisher import Telemetry
 seen = {"threads": set(), "zenoh": False, "ticks": 0}
@@ -177,7 +177,7 @@ def test_a_note_longer_than_a_record_comes_back_whole():
 # ---------------------------------------------------------------------------- helper processes
 PARENT = r"""
 import sys, time
-from exhil.framelog import FrameLog
+from exhil.judging.framelog import FrameLog
 from exhil.telemetry.config import ZenohSettings
 from exhil.telemetry.publish.publisher import Telemetry
 tel = Telemetry("bench", ZenohSettings(rendezvous=sys.argv[1])).open()
@@ -300,7 +300,7 @@ def test_a_real_time_frame_log_never_waits_and_counts_what_it_could_not_keep(tmp
 def test_an_ecu_request_is_carried_out_in_the_ecu_tick_or_refused_if_it_does_not_tick():
     from dbc.codec import BusContract
     from exhil_lib.profile import load_profile
-    from exhil.run import ECU_READS, build_ecu, node_filters
+    from exhil.running.run import ECU_READS, build_ecu, node_filters
     from exhil.telemetry.client import TelemetryClient
 
     s = settings()

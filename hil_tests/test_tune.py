@@ -1,4 +1,4 @@
-"""exhil.tune: the search-space convention, the objective's bookkeeping, and a tiny tuning run.
+"""exhil.studies.tune: the search-space convention, the objective's bookkeeping, and a tiny tuning run.
 
 The tuning run uses a short horizon (the first 1.95 s of S1: the scenario file is truncated to the
 waypoints before it) and a budget of 6 closed-loop runs over 2 workers; twice with the same seed to
@@ -12,7 +12,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from exhil.tune import (ObjectiveWeights, Param, apply_values, candidate_gains, evaluate, search_space,
+from exhil.studies.tune import (ObjectiveWeights, Param, apply_values, candidate_gains, evaluate, search_space,
                         short_scenario, toml_dumps, tune, write_gain_file)
 from gateway.controllers.base import load_gains, make_controller
 
@@ -88,7 +88,7 @@ def test_tiny_tuning_run_is_deterministic_respects_the_budget_and_writes_a_loada
             section, name = key.split(".")
             assert g[section][name] == pytest.approx(v)
         text = out.read_text()
-        assert text.startswith("# fo-astsmc gains obtained by exhil.tune.tune()")
+        assert text.startswith("# fo-astsmc gains obtained by exhil.studies.tune.tune()")
         assert "budget 6" in text and "objective J" in text and "RMSE / MAXE" in text
     a, b = runs
     assert a.objective == b.objective and a.values == b.values

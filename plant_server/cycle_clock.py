@@ -1,6 +1,6 @@
 """The plant's view of the gateway's dig-cycle clock, learnt from the gateway's status frames: the
 digging loads follow the cycle the gateway runs, not the plant's own time. The plant node and the
-bus-free simulation (exhil/sim.py) both follow it with this code."""
+bus-free simulation (exhil/running/sim.py) both follow it with this code."""
 
 from __future__ import annotations
 

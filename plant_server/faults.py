@@ -1,4 +1,4 @@
-"""Fault injection on the plant and bus side, for the fault matrix (exhil/faults.py) and for the CLI.
+"""Fault injection on the plant and bus side, for the fault matrix (exhil/judging/faults.py) and for the CLI.
 
 A fault is written as ``KIND[:JOINT][@START[+DURATION]][,key=value,...]``; START and DURATION are in
 seconds of the plant's own time (its tick count times the period), DURATION absent means "until the end".

@@ -22,7 +22,7 @@ FMU's last log message). An FMI 3.0 FMU whose modelDescription says mightReturnE
 return early: the period is then finished with more DoSteps from where it stopped.
 
 The period's path is three ctypes calls on buffers made once, through prototypes bound here to the
-FMU's own library (fmpy loads and instantiates it); `exhil bench --profile` measures what the adapter
+FMU's own library (fmpy loads and instantiates it); `exhil benchmark --profile` measures what the adapter
 adds to the FMU's own DoStep.
 """
 
@@ -64,7 +64,7 @@ class FmuPlant(PlantModel):
     the implementation for the FMU's version: Fmi2Plant or Fmi3Plant, which differ only in their calls."""
 
     fmi_version = 0
-    #: the calls of the period and of set-up, by role (messages, `exhil fmu check`, `exhil bench`)
+    #: the calls of the period and of set-up, by role (messages, `exhil fmu check`, `exhil benchmark`)
     calls: dict = {}
     STATUS: tuple = STATUS
 

@@ -972,7 +972,7 @@ def derivatives(z, cyl, par, ga, u, fext, dz_out):
     no delay; the hysteresis play is held where it is).
 
     Not used by `advance`; it exists to check the integrator against an independent stiff solver and
-    to linearise the plant (exhil/plant_linearize.py).
+    to linearise the plant (exhil/studies/plant_linearize.py).
     """
     g = geometry_from_array(ga)
     beta = par[P_BETA]

@@ -478,7 +478,7 @@ class ExcavatorPlant(PlantModel):
     def load_state(self, z) -> PlantState:
         """Continue from the integrator state z, a `state_vector()` of a plant of the same machine (time
         and the valve drivers' command history stay this plant's): to restart one integration from
-        another's state (exhil/plant_accuracy.py)."""
+        another's state (exhil/studies/plant_accuracy.py)."""
         z = np.asarray(z, dtype=np.float64)
         if z.shape != self._z.shape:
             raise ValueError(f"state vector must have {self._z.size} values, got shape {z.shape}")

@@ -90,7 +90,7 @@ class PlantNode(NodeRuntime):
         self._ecu_seen = False
         self.trace: list[tuple] = []
         # the position sensors as the plant's machine has them (noise, conditioner, own clocks, frame
-        # timing; seeded: lockstep runs stay deterministic), the same model as exhil/sim.py's
+        # timing; seeded: lockstep runs stay deterministic), the same model as exhil/running/sim.py's
         self.sensors = SensorModel(plant.sensors, self.period)
         # the model could not advance (an FMU's DoStep failed): its one-line account; from then on the
         # sensors are silent and the model stands still, so that the gateway times them out and puts the

@@ -1,4 +1,4 @@
-"""The one factory of plant models: the plant node (through exhil/run.py), the bus-free simulation and
+"""The one factory of plant models: the plant node (through exhil/running/run.py), the bus-free simulation and
 every tool get their plant here, chosen by the profile's [plant] table (plant_server/plant_model.py has
 the interface, docs/fmu.md the story)."""
 

@@ -2,7 +2,7 @@
 it reaches the gateway. Pure math: no I/O, no clock (it counts the ticks it is called on).
 
 Both the plant node (plant_server/node.py, `PlantNode._send_positions`) and the bus-free simulation
-(exhil/sim.py) call `SensorModel.readings` once per tick with the plant's true positions at that tick,
+(exhil/running/sim.py) call `SensorModel.readings` once per tick with the plant's true positions at that tick,
 and get the same frames with the same random draws in the same order; that is what keeps the
 simulation bit-identical to the lockstep run over the bus (hil_tests/test_sensor_model.py,
 test_realistic_machine.py).

@@ -1,7 +1,7 @@
 """Robustness campaigns: `exhil campaign`.
 
 A campaign file (campaigns/*.toml) draws machines from distributions of tolerances and runs each of them
-with every scenario and controller it lists; the samples run on Dask (exhil/engine.py), rows stream into
+with every scenario and controller it lists; the samples run on Dask (exhil/running/engine.py), rows stream into
 a table, and a report gives per controller and scenario the spread of RMSE and MAXE, the failure rate and
 the worst samples, each rerun alone with `exhil run --sample CAMPAIGN:K`.
 

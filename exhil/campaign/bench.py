@@ -83,7 +83,7 @@ def _sample_and_kernel(job: dict, repeats: int) -> dict:
     import numpy as np
 
     from exhil.campaign.runner import run_sample
-    from exhil.plant_accuracy import recorded_plants
+    from exhil.studies.plant_accuracy import recorded_plants
     from plant_server.bench_plant import kernel_replay
     from plant_server.model import ExcavatorPlant
 
@@ -147,7 +147,7 @@ def measure(campaign, *, samples: int = 16, repeats: int = 3, over_bus: bool = F
     from exhil.campaign.driver import run_campaign
     from exhil.campaign.runner import base_scenarios, gain_dicts, make_job
     from exhil.campaign.spec import check_campaign
-    from exhil.engine import Engine
+    from exhil.running.engine import Engine
 
     check_campaign(campaign)
     n = min(int(samples), campaign.size)

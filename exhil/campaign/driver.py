@@ -130,7 +130,7 @@ def _warm_up(job: dict) -> float:
 
 def warm_up_job(job: dict) -> dict:
     """The job cut to its scenario's first waypoint (0.65 s of S1)."""
-    from exhil.tune import truncated_scenario
+    from exhil.studies.tune import truncated_scenario
 
     sc = job["scenario_content"]
     first = min(float(w["t"]) for ph in sc["phases"] for w in ph["waypoints"])
@@ -148,7 +148,7 @@ def run_campaign(campaign: Campaign, out: str | Path, *, engine=None, workers: i
     (the samples done are in the table; the next call resumes). warm_up: each worker first runs the
     first sample up to its first waypoint, its node logs quieted.
     Returns {"total", "already", "ran", "failed", "lost", "engine_errors", "wall_s", "table", "workers_lost"}."""
-    from exhil.engine import Engine
+    from exhil.running.engine import Engine
 
     check_campaign(campaign)
     table = ResultTable(out, campaign)

@@ -162,7 +162,7 @@ def markdown(campaign, rows: list[dict], summary: dict, *, command: str = "", pn
             + (" (each sample's random streams its own, seeded from it and the sample's index)"
                if not campaign.draws_own_seed() else " (the campaign draws the sensors' seed itself)")
             + f", fingerprint `{campaign.fingerprint()}`, run "
-            + ("bus-free (exhil.sim, bit-identical to the lockstep bus run)" if modes == ["sim"] else
+            + ("bus-free (exhil.running.sim, bit-identical to the lockstep bus run)" if modes == ["sim"] else
                "over the embedded bus" if modes == ["bus"] else "partly bus-free, partly over the bus")
             + (f", first {campaign.horizon:g} s of each scenario" if campaign.horizon is not None else ""),
             f"- computed by code version `{there.get('code', '?')}` and data version `{there.get('data', '?')}` "

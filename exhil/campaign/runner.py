@@ -5,13 +5,13 @@
 
 A job carries everything its run needs (the scenario's content with the sample's [plant] values merged
 in, the gain dict), so a worker on another machine needs only the installed package. The run is the
-bus-free simulation (exhil.sim.simulate, which equals the lockstep run over the bus bit for bit), or with
-over_bus the lockstep run over the embedded bus (exhil.run.run_embedded_lockstep).
+bus-free simulation (exhil.running.sim.simulate, which equals the lockstep run over the bus bit for bit), or with
+over_bus the lockstep run over the embedded bus (exhil.running.run.run_embedded_lockstep).
 
 A sample fails, with its reason, when
 - its run raises (status "error": the exception), or
 - the gateway's supervisor latched a fault (status "failed": its code and reason), over the bus or
-  bus-free (exhil/sim.py runs the same supervisor and E2E counter check: a lost sensor frame under
+  bus-free (exhil/running/sim.py runs the same supervisor and E2E counter check: a lost sensor frame under
   max_counter_delta = 1 is an E2E_SEQUENCE fault in both; the run stops there, and its metrics are those
   of the cycle up to the fault), or over the bus the cycle gave no result for another reason (the
   gateway's why_no_result), or
@@ -37,9 +37,9 @@ METRICS = ("rmse_mm", "maxe_mm") + tuple(f"{j}_{m}" for j in JOINTS for m in ("r
 
 def base_scenarios(campaign) -> dict:
     """{name: content} of the campaign's scenarios, cut to its horizon, ready to travel."""
-    from exhil.engine import shipped_scenario
+    from exhil.running.engine import shipped_scenario
     from exhil_lib.scenario import load_scenario
-    from exhil.tune import truncated_scenario
+    from exhil.studies.tune import truncated_scenario
 
     out = {}
     for name in campaign.scenarios:
@@ -81,9 +81,9 @@ def make_job(campaign, k: int, scenarios: dict, gains: dict, *, over_bus: bool =
 
 def run_config(job: dict, folder=None):
     """The RunConfig of a job, its scenario written to a file of this machine's (in `folder`, or in the
-    shared temporary one: exhil.engine.scenario_file)."""
-    from exhil.engine import scenario_file
-    from exhil.run import RunConfig
+    shared temporary one: exhil.running.engine.scenario_file)."""
+    from exhil.running.engine import scenario_file
+    from exhil.running.run import RunConfig
 
     return RunConfig(scenario=scenario_file(job["scenario_content"], folder), controller=job["controller"],
                      gains=job["gains"], feedforward=job["feedforward"], profile=job["profile"])
@@ -124,7 +124,7 @@ def run_sample(job: dict) -> dict:
     try:
         cfg = run_config(job, folder.name)
         if job["over_bus"]:
-            from exhil.run import resolve_profile, run_embedded_lockstep
+            from exhil.running.run import resolve_profile, run_embedded_lockstep
             gateway, _, _, _ = run_embedded_lockstep(cfg, resolve_profile(cfg))
             sup, why = gateway.supervisor, gateway.why_no_result()
             if sup.fault_code:
@@ -135,7 +135,7 @@ def run_sample(job: dict) -> dict:
             if gateway.record.samples:
                 metrics = gateway.metrics()
         else:
-            from exhil.sim import simulate
+            from exhil.running.sim import simulate
             r = simulate(cfg)             # the gateway's own supervisor judges it, as over the bus
             metrics = r.metrics
             if r.fault is not None:

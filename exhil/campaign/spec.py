@@ -38,7 +38,7 @@ Paths. `plant.<key>...` sets a key of the scenario's [plant] table, over what th
 valve_flow_scale.<joint>, cylinders.<joint>.<field>, sensor_noise, noise_seed. `machine.<path>` is
 any parameter of the machine description, by its path in the machine file (exhil_lib.machine.parameter_paths:
 valves.overlap, valves.hysteresis, cylinders.boom.bristle_stiffness, fluid.temperature, payload.mass,
-sensors.frame_loss, ...) or in exhil_lib.machine.Machine (exhil/machine_paths.py: bulk_modulus), applied to
+sensors.frame_loss, ...) or in exhil_lib.machine.Machine (exhil/running/machine_paths.py: bulk_modulus), applied to
 the plant only, through [plant.machine] (exhil_lib.machine.set_parameter). `fmu.<name>` is a parameter of
 the profile's FMU plant (its [plant] table, docs/fmu.md), by the FMU's own name, set through [plant.fmu]
 (relative draws multiply its [plant.parameters] value, else its start value). A machine parameter added to the
@@ -297,7 +297,7 @@ class Campaign:
 def plant_table(values: dict, seed: int | None = None) -> dict:
     """{path: value} -> the [plant] table it sets: plant.x.y -> [plant] x.y, machine.p -> [plant.machine] p;
     a sample's seed -> [plant.machine.sensors] seed (applied last: over the scenario's own)."""
-    from exhil.machine_paths import nest
+    from exhil.running.machine_paths import nest
 
     flat, fmu = {}, {}
     for path, v in values.items():
@@ -406,7 +406,7 @@ def _fmu_parameter(p: dict, ref: str, name: str, profile, dist, relative: bool) 
 
 def _parameter(p: dict, ref: str, machine, profile=None) -> Parameter:
     from exhil_lib.machine import parameter_paths, set_parameter
-    from exhil.machine_paths import get_value, is_table
+    from exhil.running.machine_paths import get_value, is_table
 
     path = p.get("path")
     if not isinstance(path, str) or not path:

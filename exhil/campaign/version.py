@@ -30,12 +30,12 @@ from pathlib import Path
 # (module, names) or (module, None: all of it); a name is top-level (a function, class or constant) or a
 # class's method ("Campaign.sample"); a package name ending in ".*": its every module
 CODE = (
-    ("exhil.sim", None),
-    ("exhil.run", ("START_DELAY", "RunConfig", "resolve_profile", "build_cycle", "gain_set", "resolve_gains",
-                   "build_control", "cycle_table")),
-    ("exhil.engine", ("shipped_scenario", "scenario_file")),
-    ("exhil.toml_writer", None),
-    ("exhil.machine_paths", None),
+    ("exhil.running.sim", None),
+    ("exhil.running.run", ("START_DELAY", "RunConfig", "resolve_profile", "build_cycle", "gain_set",
+                           "resolve_gains", "build_control", "cycle_table")),
+    ("exhil.running.engine", ("shipped_scenario", "scenario_file")),
+    ("exhil.running.toml_writer", None),
+    ("exhil.running.machine_paths", None),
     ("exhil.campaign.spec", ("Distribution", "Parameter", "Sample", "STREAM_SEED", "SEED_PATHS", "STREAMS",
                              "Campaign.locate", "Campaign.draw_values", "Campaign.draws_own_seed",
                              "Campaign.sample_seed", "Campaign.sample", "Campaign.gain_set", "plant_table")),

@@ -151,7 +151,7 @@ def _open_loop(model, start, period: float, joint: int, command: float, seconds:
 
 def cmd_check(args) -> int:
     from exhil.fmu.cost import replay_commands, step_costs
-    from exhil.run import RunConfig, build_cycle, resolve_profile
+    from exhil.running.run import RunConfig, build_cycle, resolve_profile
     from exhil_lib.machine import load_machine
     from exhil_lib.scenario import load_scenario
     from fmpy.validation import validate_fmu
@@ -228,9 +228,9 @@ def cmd_export(args) -> int:
 
 
 def cmd_probe(args) -> int:
-    """Load, initialise at the scenario's start and step once (exhil.run.check_plant, in a child)."""
+    """Load, initialise at the scenario's start and step once (exhil.running.run.check_plant, in a child)."""
     import dataclasses
-    from exhil.run import check_plant
+    from exhil.running.run import check_plant
     from exhil_lib.profile import load_profile
     profile = load_profile(args.profile)
     profile = dataclasses.replace(profile, timing=dataclasses.replace(profile.timing, period=args.period))
@@ -239,7 +239,7 @@ def cmd_probe(args) -> int:
 
 
 def add_parser(sub) -> None:
-    from exhil.cli_args import output_file, profile_arg, scenario_arg
+    from exhil.cli.args import output_file, profile_arg, scenario_arg
     from exhil_lib.errors import number, positive
     f = sub.add_parser("fmu", help="FMUs as the plant: info, check a profile's mapping, export the built-in plant")
     fs = f.add_subparsers(dest="fmu_command", required=True, parser_class=type(f))
@@ -263,7 +263,7 @@ def add_parser(sub) -> None:
 
 
 def main(argv=None) -> int:
-    from exhil.cli_common import _Parser, run_command
+    from exhil.cli.common import _Parser, run_command
     p = _Parser(prog="exhil", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--log-level", default="warning")
     add_parser(p.add_subparsers(dest="command", required=True, parser_class=_Parser))

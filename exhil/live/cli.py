@@ -1,6 +1,6 @@
 """Command-line side of the live views: `exhil foxglove` and `exhil panel`.
 
-exhil/cli.py calls `add_commands(subparsers)`, as it does exhil/telemetry/cli.py's. The same commands
+exhil/cli/commands.py calls `add_commands(subparsers)`, as it does exhil/telemetry/cli.py's. The same commands
 run without it: `python -m exhil.live foxglove|panel ...`.
 """
 
@@ -87,7 +87,7 @@ def _cmd_panel(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m exhil.live foxglove|panel ...`"""
-    from exhil.cli_common import _Parser, run_command
+    from exhil.cli.common import _Parser, run_command
     p = _Parser(prog="python -m exhil.live", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--log-level", default="warning")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)

@@ -21,7 +21,7 @@ import threading
 import time
 from pathlib import Path
 
-from exhil import launch
+from exhil.running import launch
 from exhil.telemetry.config import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[2]

@@ -2,7 +2,7 @@
 
     from exhil.telemetry import Telemetry, decode_batch
     with Telemetry("bench") as tel:              # one Zenoh session per process (see config.py)
-        result = exhil.run.run(cfg, telemetry=tel)
+        result = exhil.running.run.run(cfg, telemetry=tel)
 
 See docs/telemetry.md for the key expressions, the encoding and the Zenoh configuration.
 """

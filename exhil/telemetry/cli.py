@@ -1,13 +1,13 @@
 """Command-line side of the telemetry: the shared flags, `exhil monitor`, `exhil record`, `exhil report`.
 
-exhil/cli.py calls:
+exhil/cli/commands.py calls:
     add_node_arguments(parser)     on run, gateway, plant and ecu: --telemetry/--no-telemetry, --machine,
                                    the Zenoh flags
-    telemetry_from_args(args)      a context manager: the Telemetry to pass to exhil.run (None if off)
+    telemetry_from_args(args)      a context manager: the Telemetry to pass to exhil.running.run (None if off)
     open_telemetry(args)           the same, opened, or None (close it in a finally)
     add_commands(subparsers)       monitor, record, report
 
-The same commands also run without exhil/cli.py: `python -m exhil.telemetry monitor|record|report ...`.
+The same commands also run without exhil/cli/commands.py: `python -m exhil.telemetry monitor|record|report ...`.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def _add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("Zenoh (telemetry transport; see docs/telemetry.md)")
     g.add_argument("--machine", default=os.environ.get("EXHIL_MACHINE", "bench"),
                    help="machine name in the key expressions excavator/<machine>/... (default: bench)")
-    from exhil.cli_args import zenoh_config_arg
+    from exhil.cli.args import zenoh_config_arg
     g.add_argument("--zenoh-config", metavar="FILE", type=zenoh_config_arg,
                    help="a Zenoh JSON5 configuration (mode, endpoints, TLS, user/password, access control); "
                         "examples in zenoh/")
@@ -97,7 +97,7 @@ def add_commands(sub) -> None:
     r = sub.add_parser("record", help="record a run's telemetry to a file (MCAP: Foxglove, exhil report)",
                        description="Record all telemetry of a machine to an MCAP file, until the run it watches "
                                    "ends (its gateway ends its stream or disappears), or Ctrl-C.")
-    from exhil.cli_args import mcap_arg, output_dir, output_file
+    from exhil.cli.args import mcap_arg, output_dir, output_file
     r.add_argument("file", type=output_file, help="output file (.mcap)")
     _add_zenoh_arguments(r)
     r.add_argument("--wait", type=positive(float, 86400.0), default=None,

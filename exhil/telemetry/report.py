@@ -297,7 +297,7 @@ def main(args) -> int:
         except ImportError as exc:
             print(f"exhil report: no plots ({exc}); pip install matplotlib", file=sys.stderr)
     if args.json:
-        from exhil.run_result import write_json
+        from exhil.running.run_result import write_json
         write_json(result, args.json)
         print(f"wrote {args.json}")
     return 0

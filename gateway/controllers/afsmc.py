@@ -25,7 +25,7 @@ DEFAULTS = {
     **hosm.GAIN_DEFAULTS,
 }
 
-# Search space of the shared tuner (exhil/tune.py): "section.gain": (low, high, scale). Per joint: the
+# Search space of the shared tuner (exhil/studies/tune.py): "section.gain": (low, high, scale). Per joint: the
 # switching gain and the adaptation rate (the joints' loads and flow gains differ); common: the surface,
 # the normalisation, the leakage and the differentiator's L (the same L range as every other law).
 SEARCH_SPACE = {

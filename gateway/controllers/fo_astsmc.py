@@ -34,7 +34,7 @@ DEFAULTS = {
 }
 
 
-# The tuner's search space (exhil/tune.py documents the convention): 10 parameters, the paper's law
+# The tuner's search space (exhil/studies/tune.py documents the convention): 10 parameters, the paper's law
 # (alpha fixed at the paper's 0.9; sigma and k_min fixed, so that gamma sets the scale of the adapted
 # k ~ k_min + gamma |s| / sigma and k_max caps it). Bounds in SI units, wide around the scales that
 # the S1 sweeps found (docs/tuning.md): the super-twisting gains are 2-4 decades below the paper's

@@ -16,7 +16,7 @@ DEFAULTS = {
     **hosm.GAIN_DEFAULTS,
 }
 
-# Search space of the shared tuner (exhil/tune.py): "section.gain": (low, high, scale). Same convention and
+# Search space of the shared tuner (exhil/studies/tune.py): "section.gain": (low, high, scale). Same convention and
 # the same kind of ranges as the other laws: per-joint where the joints differ (kp, ki), common otherwise,
 # the differentiator's L over the same range for every law.
 SEARCH_SPACE = {

@@ -24,7 +24,7 @@ DEFAULTS = {
     **hosm.GAIN_DEFAULTS,
 }
 
-# Search space of the shared tuner (exhil/tune.py): "section.gain": (low, high, scale). Per joint: the
+# Search space of the shared tuner (exhil/studies/tune.py): "section.gain": (low, high, scale). Per joint: the
 # switching and integral gains (the joints' loads and flow gains differ); common: the surface, the
 # boundary layer, the nominal gain and the differentiator's L (the same L range as every other law).
 SEARCH_SPACE = {

@@ -23,7 +23,7 @@ import logging
 import os
 import sys
 
-from exhil.helper_process import Helper, HelperError
+from exhil.running.helper_process import Helper, HelperError
 from exhil.telemetry import schema
 from exhil.telemetry.access import LOOPBACK_FLAG, CommandsRefused, command_access
 from exhil.telemetry.config import ZenohSettings
@@ -133,13 +133,13 @@ class Telemetry:
 
     # ------------------------------------------------------------------ composition hooks
     def for_run(self, cfg=None, profile=None, *, declared: bool = False) -> "Telemetry":
-        """What the run is (for the nodes' `info`, and `exhil report`). exhil.run.run calls it with the
+        """What the run is (for the nodes' `info`, and `exhil report`). exhil.running.run.run calls it with the
         profile as given (declared=True: the keys of its --json); the builders call it again with the
         profile a node actually got (an embedded run's private channel): that one only fills in what
         is missing, and adds `bus_actual`."""
         info = {}
         if cfg is not None:
-            from exhil.run import gain_set      # here: exhil.run builds the nodes that bind to this module
+            from exhil.running.run import gain_set      # here: exhil.running.run builds the nodes that bind to this module
             info.update({"scenario": cfg.scenario, "controller": cfg.controller, "mode": cfg.mode,
                          "feedforward": cfg.feedforward, "gains": gain_set(cfg)})
         if profile is not None:
@@ -149,7 +149,7 @@ class Telemetry:
                          "bus": {"interface": profile.bus.interface, "channel": profile.bus.channel}})
             if cfg is not None:
                 try:
-                    from exhil.run import choose_processes
+                    from exhil.running.run import choose_processes
                     info["processes"] = choose_processes(cfg, profile)
                 except Exception:  # noqa: BLE001 - descriptive only
                     pass

@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 
-from exhil.helper_process import ParentLink, child_setup, leave_parent_cpus
+from exhil.running.helper_process import ParentLink, child_setup, leave_parent_cpus
 from exhil.telemetry import shm
 from exhil.telemetry.access import probe_router_access
 from exhil.telemetry.publish.ecu_reader import EcuReader

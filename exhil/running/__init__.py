@@ -1,0 +1,1 @@
+"""Running nodes: composition, the bus-free simulation, the launcher, the engine, results."""

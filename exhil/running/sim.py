@@ -1,0 +1,167 @@
+"""The closed loop without frames: the same plant, controller and gateway math, no bus.
+
+For tuning and sweeps, where thousands of closed-loop runs are needed. It reproduces what the bus does
+to the signals, and nothing else, in the same order as the embedded lockstep run (exhil/running/run.py):
+- positions are clamped and quantised exactly as the DBC encodes them (BusContract.quantise), valve
+  commands too;
+- the spool command applied over [t_k, t_k+1] is the one computed at t_k-1 (one-period delay);
+- each sensor frame's E2E counter advances whether or not the frame is lost, and the gateway's
+  counter check (dbc/e2e.py) and supervisor (gateway/supervisor.py) judge what arrives, as over the bus;
+  the ECU enables the valves throughout and the lockstep handshake's START comes before tick 0;
+- the tick's update is the gateway's own (gateway/drive.py: the START interlock, the sequencer that
+  holds where the machine stands, runs the cycle after START_DELAY and holds its end pose, the control
+  core): it drives from the first tick at which every sensor has delivered a frame, and a fault the
+  supervisor latches ends the run there, as it ends a run over the bus (SimResult.fault says which;
+  the metrics are those of the rows recorded until then, None if none);
+- the plant's load schedule follows the gateway's cycle clock through the status frames, with the
+  plant node's own code (plant_server/cycle_clock.py): each status frame, its cycle time quantised as
+  the DBC carries it, heard at the plant's next tick.
+On a CANopen machine with SYNC (profiles/canopen.toml) the sensors' TPDOs answer the gateway's SYNC of
+the tick before, which gives the same one-period delay, except at tick 0, which no position reaches.
+hil_tests check that it gives the same numbers as the lockstep run over the bus, to the last digit (the
+bench and the CANopen profiles: hil_tests/test_canopen.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dbc.canopen_map import canopen_config
+from dbc.codec import BusContract
+from exhil_lib.machine import JOINTS
+from exhil_lib.metrics import tracking_metrics
+from exhil.running.run import START_DELAY, RunConfig, build_control, resolve_profile
+from exhil_lib.scenario import external_forces
+from dbc.e2e import SequenceChecker
+from gateway.core import ControlCore
+from gateway.drive import Drive
+from gateway import outputs
+from gateway.feedforward import ValveOutputStage
+from gateway.interlock import StartInterlock
+from gateway.sequencer import Sequencer
+from gateway.supervisor import Limits, Supervisor
+from exhil_lib import roles
+from plant_server.cycle_clock import CycleClock
+from plant_server.plant_factory import make_plant_model
+from plant_server.plant_model import PlantModelFailed
+from plant_server.sensor_model import SensorModel
+
+
+@dataclass
+class SimResult:
+    metrics: dict
+    t: np.ndarray             # cycle time of each recorded tick, s
+    reference: np.ndarray     # (n, 3) m
+    position: np.ndarray      # (n, 3) m, as the gateway measured it
+    command: np.ndarray       # (n, 3) valve commands sent
+    true_position: np.ndarray  # (n, 3) m, the plant's own state at the same instants
+    loads: np.ndarray         # (n, 3) N
+    saturated: np.ndarray     # (n, 3) bool: |command| at its limit
+    sensor_frames: dict = field(default_factory=dict)   # frames late / lost (plant_server/sensor_model.py)
+    fault: dict | None = None  # the fault the supervisor latched: {"fault", "joint", "reason", "t"}; None: none
+    plant_failure: str | None = None   # the plant model failed (an FMU's DoStep): what and when
+
+
+def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
+    profile = profile or resolve_profile(cfg)
+    machine, scenario, controller, table, ff = build_control(profile, cfg)
+    contract = BusContract.from_profile(profile)
+    plant = make_plant_model(profile, machine, scenario.get("plant", {}))   # the plant node's, by the profile
+    try:
+        return _simulate(profile, contract, machine, scenario, controller, table, ff, plant)
+    finally:
+        plant.close()
+
+
+def _simulate(profile, contract, machine, scenario, controller, table, ff, plant) -> SimResult:
+    cal = [profile.calibration[j] for j in JOINTS]
+    limit = np.array([profile.valves[j].limit for j in JOINTS])
+    q_pos = [contract.quantiser(r) for r in roles.POSITION]
+    q_cmd = [contract.quantiser(r) for r in roles.VALVE_COMMAND]
+    q_cycle_time = contract.quantiser(roles.GATEWAY_CYCLE_TIME)
+    timing = profile.timing
+    T = timing.period
+    sensors = SensorModel(plant.sensors, T)                  # the plant node's sensor model
+    state = plant.reset(table.position[0])
+    # the gateway's parts, as GatewayNode wires them
+    strokes = np.array([machine.cylinders[j].stroke for j in JOINTS])
+    supervisor = Supervisor(timing, strokes, Limits.from_profile(profile))
+    sequencer = Sequencer(table, START_DELAY)
+    interlock = StartInterlock(sequencer)
+    drive = Drive(supervisor, sequencer, interlock, ControlCore(controller, ff, ValveOutputStage(profile.valves)),
+                  strokes)
+    interlock.on_ecu(0, False, rejoined=True)         # the lockstep handshake: the ECU heard, then START
+    interlock.on_ecu(1, True, rejoined=False)
+    # the E2E counter check of each position frame that carries a counter (None: no counter to check)
+    counter_check = [SequenceChecker(max_delta=timing.max_counter_delta, resync_after=timing.sensor_timeout)
+                     if contract.codec_for_role(r).e2e.counter_signal else None for r in roles.POSITION]
+    counters = [0, 0, 0]                              # each sensor frame's E2E counter, lost or not
+    # a CANopen machine with SYNC: its sensors send when the gateway's SYNC of the tick before has come,
+    # so no position reaches tick 0 (the first SYNC follows the gateway's tick 0)
+    canopen = canopen_config(profile)
+    no_frames_before = 1 if canopen is not None and canopen.sync else 0
+    cycle_clock = CycleClock()
+    status_every = outputs.status_every(contract, T)
+    n = table.n
+    rec = {k: np.zeros((n, 3)) for k in ("ref", "pos", "cmd", "true", "load")}
+    rows = 0                                          # rows of the cycle recorded so far
+    applied = np.zeros(3)
+    measured = np.full(3, np.nan)
+    measured_time = np.full(3, -np.inf)
+    neutral = np.zeros(3)
+    last_tick = math.ceil(START_DELAY / T) + n + int(round(10.0 / T))
+    failure = None                                    # the plant model's, once it failed
+    k = -1
+    while sequencer.phase != "done":
+        k += 1
+        if k > last_tick:
+            raise RuntimeError("no whole dig cycle: a sensor's first frame came too late (or never)")
+        t = k * T
+        # plant tick k: the valves take the newest command, the sensors sample, the model integrates
+        for i, position, lost in (sensors.readings(state.positions) if failure is None else ()):  # read now
+            counter, counters[i] = counters[i], (counters[i] + 1) % 16
+            if lost or k < no_frames_before or (counter_check[i] is not None and not supervisor.position_counter_ok(
+                    i, counter_check[i].check(counter, t), counter, t)):
+                continue
+            measured[i] = cal[i].to_position(q_pos[i](cal[i].to_signal(position)))
+            measured_time[i] = t
+            supervisor.on_position_value(i, measured[i], 0, t)
+        true_pos = state.positions
+        cycle_time = cycle_clock.at(t)
+        loads = external_forces(scenario, cycle_time) if cycle_time is not None else np.zeros(3)
+        if failure is None:
+            try:
+                state = plant.step(T, applied, loads)
+            except PlantModelFailed as exc:     # as the plant node: the sensors stop, the gateway times them out
+                failure = str(exc)
+        # gateway tick k: supervise, update (the ECU enables the valves throughout)
+        verdict = supervisor.evaluate(t, measured, measured_time, ecu_age=0.0, ecu_enabled=True, estop=False,
+                                      last_command=drive.command)
+        if supervisor.fault_code:
+            break                         # the valves to neutral and the run ends, as over the bus
+        if not drive.update(t, verdict, measured):
+            applied = neutral             # valves neutral, enable off: no position from every sensor yet
+            continue
+        command = drive.command
+        applied = np.array([q_cmd[j](float(command[j])) for j in range(3)])
+        if sequencer.phase == "cycle":
+            i = drive.index
+            rec["ref"][i] = drive.reference
+            rec["pos"][i] = measured
+            rec["cmd"][i] = command
+            rec["true"][i] = true_pos
+            rec["load"][i] = loads
+            rows = i + 1
+        if status_every and k % status_every == 0:    # the status frame, heard at the plant's next tick
+            cycle_clock.on_status(q_cycle_time(drive.reported_cycle_time), (k + 1) * T)
+    fault = None
+    if supervisor.fault_code:
+        fault = {"fault": supervisor.fault.name, "joint": supervisor.fault_joint,
+                 "reason": supervisor.fault_reason, "t": supervisor.fault_time}
+        rec = {key: v[:rows] for key, v in rec.items()}
+    metrics = tracking_metrics(rec["ref"], rec["pos"]) if len(rec["ref"]) else None
+    return SimResult(metrics, np.arange(len(rec["ref"])) * T, rec["ref"], rec["pos"], rec["cmd"], rec["true"],
+                     rec["load"], np.abs(rec["cmd"]) >= limit - 1e-9, sensors.summary(), fault, failure)

@@ -1,0 +1,1 @@
+"""Studies: tuning, the paper's comparison, the plant's linearisation, accuracy and validation."""
