@@ -135,7 +135,7 @@ def test_every_command_answers_bad_arguments_in_one_line_without_a_traceback():
 def test_a_real_bug_still_shows_its_traceback():
     """The one-line answer is for the user's mistakes only: an error that is not one keeps its traceback
     (here a TypeError from inside a command, which no user input can cause)."""
-    code = ("import sys, exhil.cli as c; c.cmd_busload = lambda args: (_ for _ in ()).throw(TypeError('a bug')); "
+    code = ("import sys, exhil.cli.commands as c; c.cmd_busload = lambda args: (_ for _ in ()).throw(TypeError('a bug')); "
             "sys.exit(c.main(['busload']))")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "Traceback" in r.stderr and "TypeError: a bug" in r.stderr

@@ -147,7 +147,7 @@ def rewrite(text: str) -> str:
     # exhil.cli.commands
     text = re.sub(r"\bfrom exhil\.cli import (?!main(?: as \w+)?[ \t]*(?:#.*)?$)", "from exhil.cli.commands import ",
                   text, flags=re.M)
-    text = re.sub(r"\bimport exhil\.cli as\b", "import exhil.cli.commands as", text)
+    text = re.sub(r"(?<![\w.])exhil\.cli as\b", "exhil.cli.commands as", text)       # import [x, ]exhil.cli as c
     text = re.sub(r"(?<![\w.])exhil\.cli\.(?!(?:%s)\b)(?=[A-Za-z_])" % "|".join(CLI_SUBMODULES),
                   "exhil.cli.commands.", text)
 
