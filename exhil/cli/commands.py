@@ -24,93 +24,20 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
-import time
 from pathlib import Path
 
-from exhil.cli.common import (_add_controller_args, _add_log_args, _add_node_args, _Parser, _run_config,
+from exhil.cli.common import (_add_controller_args, _add_log_args, _add_node_args, _Parser,
                               refuse_in_process_bus, run_command)
 from exhil_lib.errors import BadValue, NotFound, number, positive
 from exhil.cli.args import (bus_arg, controller_arg, dbc_arg, frame_log_arg, output_dir, output_file, profile_arg,
                              scenario_arg)
-from exhil.cli.nodes import add_node_commands, live_view, print_result
+from exhil.cli.nodes import add_node_commands
 
 
 def cmd_run(args) -> int:
-    from exhil.running.run import check_config, run
-    from exhil.running.run_result import write_json
-    cfg = _run_config(args)
-    title = None
-    if args.sample:                          # a campaign's sample: its scenario, machine and controller
-        from exhil.campaign.cli import sample_run_config
-        cfg, title = sample_run_config(args.sample, cfg, horizon=args.horizon)
-    elif args.horizon is not None:           # the scenario's first HORIZON s, cut as a campaign cuts it
-        from exhil.running.engine import scenario_file, shipped_scenario
-        from exhil.studies.tune import truncated_scenario
-        from exhil_lib.scenario import load_scenario
-        try:
-            short = truncated_scenario(load_scenario(cfg.scenario), args.horizon, cfg.scenario)
-        except ValueError as exc:
-            raise BadValue(f"--horizon {args.horizon:g}: {exc}") from None
-        title = f"{Path(str(cfg.scenario)).stem.upper()}, first {args.horizon:g} s"
-        cfg = dataclasses.replace(cfg, scenario=scenario_file(shipped_scenario(short)))
-    profile = check_config(cfg)
-    from exhil.telemetry.cli import telemetry_from_args
-    telemetry = telemetry_from_args(args)         # its Zenoh settings checked before anything starts
-    from exhil.running.run import choose_processes
-    if profile.plant is not None and choose_processes(cfg, profile) == "single":
-        print(f"exhil run: the plant's FMU {profile.plant.name} runs in this one process with the gateway and "
-              f"the ECU: a crash in its library ends the whole run (it cannot protect them); with --bus "
-              f"udp_multicast:239.74.163.2 the plant runs in a process of its own", file=sys.stderr, flush=True)
-    print(f"exhil run: {title or 'scenario ' + str(cfg.scenario)}, controller {cfg.controller}, {cfg.mode}, "
-          f"profile {profile.name}, "
-          f"bus {profile.bus}" + ("" if cfg.bus else " (the profile's)"), flush=True)
-    from exhil.running.warm_up import warm_up
-    warm_up(cfg, profile, lambda line: print(line, flush=True))
-    from exhil_lib.rt import apply_realtime
-    rt = apply_realtime(args.rt_priority, args.cpu, args.mlockall, args.gc_freeze)
-    if rt.lines():
-        print("\n".join(rt.lines()), file=sys.stderr, flush=True)
-    from exhil.running.run import PeerFailed
-    try:
-        with telemetry as tel:
-            result = run(cfg, telemetry=tel)
-    except PeerFailed as exc:
-        print(f"exhil run: {exc}", file=sys.stderr)
-        return 1
-    if title:
-        result["title"] = title
-    if args.json:                        # a run with no result says why in its JSON too
-        write_json(result, args.json)
-    if not result["completed"]:
-        # the plant's model failed or its process ended: that first, then what the gateway did of it
-        cause = (f"plant model failed: {result['plant_failure']}" if result.get("plant_failure")
-                 else result.get("node_exited"))
-        print(f"exhil run: no result: {cause}; the gateway: {result['why']} (valves neutral)" if cause
-              else f"exhil run: no result: {result['why']}", file=sys.stderr)
-        if result.get("until_fault"):    # what a campaign's row of a faulted sample holds
-            a = result["until_fault"]["average"]
-            print(f"exhil run: the cycle up to the fault at t = {result['fault']['t']:.3f} s: average RMSE "
-                  f"{a['rmse_mm']:.3f} mm, MAXE {a['maxe_mm']:.3f} mm (not a whole cycle)", file=sys.stderr)
-        timing = ("SENSOR_TIMEOUT", "OVERRUN_STREAK", "ECU_HEARTBEAT_LOST", "E2E_SEQUENCE")
-        if cfg.mode == "realtime" and result["fault"]["code"] in timing and not cause:
-            # the supervisor did its job; on a shared or loaded machine the simulated nodes stall too
-            print("exhil run: in real time the timeouts are a real machine's (3 ms for a sensor). A loaded or "
-                  "shared computer stalls the simulated nodes for several ms now and then: see `exhil benchmark` "
-                  "for this machine's floor, run --mode lockstep, or relax the timeouts for a bench run, e.g. "
-                  "--timing sensor_timeout=0.05 --timing valve_timeout=0.05 --timing heartbeat_timeout=0.2 "
-                  "--timing overrun_streak=50", file=sys.stderr)
-        if args.json:
-            print(f"wrote {args.json}")
-        return 1
-    print_result(result)
-    if args.json:
-        print(f"wrote {args.json}")
-    if args.strict and not result["valid"]:
-        print("exhil run: --strict: the result is not valid: " + "; ".join(result["invalid_because"]), file=sys.stderr)
-        return 1
-    return 0
+    from exhil.running.one_run import main as run_main
+    return run_main(args)
 
 
 def cmd_preflight(args) -> int:
@@ -133,93 +60,8 @@ def cmd_preflight(args) -> int:
 
 
 def cmd_jog(args) -> int:
-    from exhil_lib.clock import RealTimeClock
-    from exhil.running.run import GATEWAY_READS, build_gateway, check_config, open_node_bus
-    from gateway.jog import JogRequest
-    cfg = _run_config(args)
-    profile = check_config(cfg, bus=False)
-    refuse_in_process_bus(profile, "jog")
-    where = f"--bus {profile.bus}" + (f" --profile {args.profile}" if args.profile else "")
-    bus = open_node_bus(profile, GATEWAY_READS)
-    state = {"enabled": False, "said": -10.0}
-
-    def view(gw, t):
-        # while the ECU has not enabled the gateway: what it says, every 5 s; a live line while it jogs
-        if gw.jog.started is None and not state["enabled"]:
-            if t - state["said"] >= 5.0:
-                from dbc.codec import choice_table
-                modes = {v: k for k, v in choice_table(gw.contract, "ecu.mode").items()}
-                heard = gw.ecu_mode is not None and gw.ecu_mode in modes
-                print(f"  waiting for AUTO: " + (f"the ECU is in {modes[gw.ecu_mode]}" if heard else
-                                                 "no ECU heard on the bus yet")
-                      + f", {max(0.0, args.wait - t):.0f} s left", flush=True)
-                state["said"] = t
-            return
-        live_view(gw, t)
-
-    def stop():
-        if gw.jog.started is not None and not state["enabled"]:
-            state["enabled"] = True
-            print(f"ECU enabled: jogging {args.joint} at {gw.jog.value:+.3f}", flush=True)
-        return gw.supervisor.fault_code != 0           # a latched fault ends the jog at once
-
-    try:
-        gw = build_gateway(bus, profile, cfg)
-        alive = None
-        if args.deadman and sys.stdin.isatty():
-            alive = _deadman_keyboard(args.deadman)
-            print(f"hold Enter (repeatedly) to keep jogging; let go for {args.deadman} s and it stops", flush=True)
-        gw.jog = JogRequest(args.joint, args.command, args.duration, limit=args.limit, alive=alive)
-        print(f"jog {args.joint} {gw.jog.value:+.3f} for at most {gw.jog.duration:g} s: waiting up to {args.wait:g} s "
-              f"for the ECU's enable (AUTO). The ECU accepts AUTO only while it hears this gateway: switch it "
-              f"now, from a second terminal (`exhil ecu auto {where}` on a bench, the machine's AUTO switch on "
-              f"a machine)", flush=True)
-        clock = RealTimeClock(profile.timing.period)
-        gw.run(clock, until_cycle_done=False, max_time=args.duration + args.wait, stop=stop, every=view, every_s=0.25)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        bus.shutdown()
-    j, sup = gw.jog, gw.supervisor
-    if sup.fault_code:
-        print(f"jog stopped: fault {sup.fault.name} latched: {sup.fault_reason}. The valves are at neutral. Find the cause (`exhil preflight {where}`), "
-              f"then jog again: a new jog starts with no fault; a gateway that keeps running clears a latched "
-              f"fault only on an ECU reset (`exhil ecu reset {where}`)")
-        return 1
-    if j.started is None:
-        print(f"jog did not run: no enable from the ECU within {args.wait:g} s (is it in AUTO? `exhil ecu status "
-              f"{where}`; switch it with `exhil ecu auto {where}` while the jog waits)")
-        return 1
-    summary = (f"jog {args.joint} at {j.value:+.3f} stopped: {j.why}; it drove {j.elapsed:.2f} s and the "
-               f"{args.joint} cylinder moved {j.moved * 1000:+.2f} mm ({j.start_position * 1000:.2f} -> "
-               f"{j.position * 1000:.2f} mm)")
-    print(summary)
-    d = profile.valves[args.joint].deadband
-    if d > 0:
-        from gateway.feedforward import ValveOutputStage
-        u = [0.0, 0.0, 0.0]
-        u[j.index] = j.value
-        on_bus = float(ValveOutputStage(profile.valves).apply(u, [0.0, 0.0, 0.0])[j.index])
-        print(f"on the bus the command was {on_bus:+.3f}, not {j.value:+.3f}: the valve stage adds its dead-band "
-              f"compensation, (1 - d) u + d tanh(u / (d / 4)) with d = {d:g} (deadband in [valves.{args.joint}] "
-              f"of profile {profile.name}), so that the spool opens as far as a valve without a dead zone would")
-    return 0
-
-
-def _deadman_keyboard(timeout: float):
-    """A dead man's handle on the terminal: alive while Enter was pressed within `timeout` s."""
-    import select
-    import threading
-    last = [time.monotonic()]
-
-    def reader():
-        while True:
-            r, _, _ = select.select([sys.stdin], [], [], 0.1)
-            if r:
-                sys.stdin.readline()
-                last[0] = time.monotonic()
-    threading.Thread(target=reader, daemon=True).start()
-    return lambda: time.monotonic() - last[0] <= timeout
+    from exhil.running.jog import main as jog_main
+    return jog_main(args)
 
 
 def cmd_busload(args) -> int:
@@ -256,33 +98,8 @@ def cmd_faults(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from exhil.studies.tune import search_space, tune
-    search_space(args.controller)           # an unknown controller is said before the header
-    if args.profile:
-        from exhil_lib.profile import load_profile
-        load_profile(args.profile)          # an unknown profile too
-    output = args.output or f"{args.controller}-tuned.toml"
-    print(f"tune {args.controller} on {args.scenario.upper()}"
-          + (f" on profile {args.profile}'s machine" if args.profile else "") + f", feedforward {args.feedforward}: {args.budget} "
-          f"closed-loop runs (bus-free, "
-          f"bit-identical to lockstep over the bus), {args.workers} workers, seed {args.seed}", flush=True)
-
-    def progress(info):
-        if info.get("stage") == "start":
-            return
-        best = info.get("best")
-        eta = info.get("eta_s")
-        print(f"[{info['i']}/{info['n']}] {info['stage']}: J {info['objective']:.4f}, best {best:.4f}"
-              + (f", {info['elapsed_s']:.0f} s elapsed, about {eta:.0f} s left" if eta is not None else ""),
-              flush=True)
-
-    r = tune(args.controller, args.budget, workers=args.workers, seed=args.seed, scenario=args.scenario,
-             progress=progress, output=output, horizon=args.horizon, feedforward=args.feedforward,
-             scheduler=args.scheduler, profile=args.profile)
-    a = r.metrics["metrics"]["average"]
-    print(f"best J {r.objective:.4f}: {args.scenario.upper()} average RMSE {a['rmse_mm']:.3f} mm, "
-          f"MAXE {a['maxe_mm']:.3f} mm; wrote {r.path}")
-    return 0
+    from exhil.studies.tune import main as tune_main
+    return tune_main(args)
 
 
 def cmd_compare(args) -> int:

@@ -1,5 +1,5 @@
 """What a run's result is worth, and its file: a real-time result whose loop missed its deadlines measured
-the computer as much as the controller (`validity`, `judge`); `write_json` writes a result (`--json`)."""
+the computer as much as the controller (`validity`, `judge`); `write_json` writes a result (`--json`), `print_result` prints it; `live_view`: a gateway's live line."""
 
 from __future__ import annotations
 
@@ -60,3 +60,46 @@ def _json_default(o):
     if isinstance(o, np.ndarray):
         return o.tolist()
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def live_view(gw, t: float) -> None:
+    """One line of what the gateway sees (listen-only, --verbose)."""
+    from dbc.codec import choice_table
+    pos = " ".join(f"{j} {p * 1000:8.2f}" for j, p in zip(("boom", "arm", "bucket"), gw.positions))
+    modes = {v: k for k, v in choice_table(gw.contract, "ecu.mode").items()}
+    mode = modes.get(gw.ecu_mode, "-")
+    cmd = " ".join(f"{c:+.3f}" for c in gw.last_command)
+    print(f"t {t:7.2f} s | mm: {pos} | ECU mode {mode} enable {int(gw.ecu_enable)} | "
+          f"{gw.state} {gw.supervisor.fault.name} | cmd {cmd}", flush=True)
+
+
+def print_result(result: dict) -> None:
+    from exhil_lib.metrics import format_table
+    loop = result["loop"]
+    print()
+    print(format_table(result, f"{result.get('title') or result['scenario'].upper()} with {result['controller']} over "
+                               f"{result['bus']['interface']}:{result['bus']['channel']} ({result['mode']}, "
+                               f"{result['processes']} process{'es' if result['processes'] == 'multi' else ''})"))
+    if not result.get("valid", True):
+        print("NOT VALID: " + "; ".join(result["invalid_because"]) + ". These figures measure this computer's "
+              "stalls as much as the controller: see `exhil benchmark` for its floor, or run --mode lockstep")
+    print()
+    c = loop["compute_us"]
+    frames = f"frames in {loop['frames_in']} / out {loop['frames_out']}"
+    if result["mode"] == "lockstep":
+        # simulated time: a tick waits for the plant, not for a deadline; nothing here can overrun
+        print(f"loop: {loop['ticks']} ticks in simulated time (lockstep: no deadline, so no overrun; the compute "
+              f"times are this computer's, not real-time figures): compute p50 {c['p50']:.1f} us, "
+              f"p99 {c['p99']:.1f} us, {frames}")
+    else:
+        print(f"loop: {loop['ticks']} ticks on the wall clock, compute p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, "
+              f"overruns {loop['overruns']} ({100 * loop['overruns'] / max(loop['ticks'], 1):.2f} % of the ticks), "
+              f"skipped deadlines {loop['skipped_deadlines']}, {frames}")
+    if "jitter_us" in loop:
+        j = loop["jitter_us"]
+        print(f"period jitter |T - {loop['period_s'] * 1000:g} ms|: p50 {j['p50']:.0f} us, p99 {j['p99']:.0f} us, "
+              f"p99.9 {j['p999']:.0f} us")
+    faults = loop.get("faults", {})
+    if faults.get("latched", "NONE") != "NONE":
+        print(f"fault latched: {faults['latched']}: {faults['reason']}")
+    print(f"wall time {result['wall_time_s']:.1f} s ({result['speed_x_realtime']:.1f}x real time)")

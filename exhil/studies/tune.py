@@ -538,3 +538,31 @@ def write_gain_file(path: str | Path, gains: dict, controller: str, header: list
     return path
 
 
+def main(args) -> int:
+    """`exhil tune`: the parsed arguments' search, its progress printed, the best gains written."""
+    search_space(args.controller)           # an unknown controller is said before the header
+    if args.profile:
+        from exhil_lib.profile import load_profile
+        load_profile(args.profile)          # an unknown profile too
+    output = args.output or f"{args.controller}-tuned.toml"
+    print(f"tune {args.controller} on {args.scenario.upper()}"
+          + (f" on profile {args.profile}'s machine" if args.profile else "") + f", feedforward {args.feedforward}: {args.budget} "
+          f"closed-loop runs (bus-free, "
+          f"bit-identical to lockstep over the bus), {args.workers} workers, seed {args.seed}", flush=True)
+
+    def progress(info):
+        if info.get("stage") == "start":
+            return
+        best = info.get("best")
+        eta = info.get("eta_s")
+        print(f"[{info['i']}/{info['n']}] {info['stage']}: J {info['objective']:.4f}, best {best:.4f}"
+              + (f", {info['elapsed_s']:.0f} s elapsed, about {eta:.0f} s left" if eta is not None else ""),
+              flush=True)
+
+    r = tune(args.controller, args.budget, workers=args.workers, seed=args.seed, scenario=args.scenario,
+             progress=progress, output=output, horizon=args.horizon, feedforward=args.feedforward,
+             scheduler=args.scheduler, profile=args.profile)
+    a = r.metrics["metrics"]["average"]
+    print(f"best J {r.objective:.4f}: {args.scenario.upper()} average RMSE {a['rmse_mm']:.3f} mm, "
+          f"MAXE {a['maxe_mm']:.3f} mm; wrote {r.path}")
+    return 0
