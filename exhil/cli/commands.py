@@ -24,10 +24,11 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
-from exhil.cli.common import (_add_controller_args, _add_log_args, _add_node_args, _Parser,
+from exhil.cli.common import (_add_controller_args, _add_log_args, _add_node_args, _Parser, _run_config,
                               refuse_in_process_bus, run_command)
 from exhil_lib.errors import BadValue, NotFound, number, positive
 from exhil.cli.args import (bus_arg, controller_arg, dbc_arg, frame_log_arg, output_dir, output_file, profile_arg,
@@ -36,8 +37,28 @@ from exhil.cli.nodes import add_node_commands
 
 
 def cmd_run(args) -> int:
-    from exhil.running.one_run import main as run_main
-    return run_main(args)
+    from exhil.running.one_run import run_and_report
+    from exhil.running.run import check_config
+    cfg = _run_config(args)
+    title = None
+    if args.sample:                          # a campaign's sample: its scenario, machine and controller
+        from exhil.campaign.cli import sample_run_config
+        cfg, title = sample_run_config(args.sample, cfg, horizon=args.horizon)
+    elif args.horizon is not None:           # the scenario's first HORIZON s, cut as a campaign cuts it
+        from exhil.running.engine import scenario_file, shipped_scenario
+        from exhil.studies.tune import truncated_scenario
+        from exhil_lib.scenario import load_scenario
+        try:
+            short = truncated_scenario(load_scenario(cfg.scenario), args.horizon, cfg.scenario)
+        except ValueError as exc:
+            raise BadValue(f"--horizon {args.horizon:g}: {exc}") from None
+        title = f"{Path(str(cfg.scenario)).stem.upper()}, first {args.horizon:g} s"
+        cfg = dataclasses.replace(cfg, scenario=scenario_file(shipped_scenario(short)))
+    profile = check_config(cfg)
+    from exhil.telemetry.cli import telemetry_from_args
+    telemetry = telemetry_from_args(args)         # its Zenoh settings checked before anything starts
+    return run_and_report(cfg, profile, telemetry, title=title, json_path=args.json, strict=args.strict,
+                          realtime=(args.rt_priority, args.cpu, args.mlockall, args.gc_freeze))
 
 
 def cmd_preflight(args) -> int:
@@ -60,8 +81,12 @@ def cmd_preflight(args) -> int:
 
 
 def cmd_jog(args) -> int:
-    from exhil.running.jog import main as jog_main
-    return jog_main(args)
+    from exhil.running.jog import jog
+    from exhil.running.run import check_config
+    cfg = _run_config(args)
+    profile = check_config(cfg, bus=False)
+    refuse_in_process_bus(profile, "jog")
+    return jog(args, cfg, profile)
 
 
 def cmd_busload(args) -> int:

@@ -5,18 +5,15 @@ from __future__ import annotations
 import sys
 import time
 
-from exhil.cli.common import _run_config, refuse_in_process_bus
 from exhil.running.run_result import live_view
 
 
-def main(args) -> int:
-    """`exhil jog`: the parsed request run against the machine's ECU enable, and what it moved."""
+def jog(args, cfg, profile) -> int:
+    """`exhil jog` (args: its parsed request; cfg checked into profile, on a bus that crosses processes):
+    the request run against the machine's ECU enable, and what it moved."""
     from exhil_lib.clock import RealTimeClock
-    from exhil.running.run import GATEWAY_READS, build_gateway, check_config, open_node_bus
+    from exhil.running.run import GATEWAY_READS, build_gateway, open_node_bus
     from gateway.jog import JogRequest
-    cfg = _run_config(args)
-    profile = check_config(cfg, bus=False)
-    refuse_in_process_bus(profile, "jog")
     where = f"--bus {profile.bus}" + (f" --profile {args.profile}" if args.profile else "")
     bus = open_node_bus(profile, GATEWAY_READS)
     state = {"enabled": False, "said": -10.0}

@@ -1,39 +1,19 @@
-"""`exhil run`: one run as the command line asked for it: its configuration checked, the machine warmed up,
-the run, its result printed (`print_result`) and written (`--json`); exit 1 for a run with no result."""
+"""`exhil run`: one run as the command line resolved it: the machine warmed up, the run, its result printed
+(`print_result`) and written (`--json`); exit 1 for a run with no result."""
 
 from __future__ import annotations
 
-import dataclasses
 import sys
-from pathlib import Path
 
-from exhil.cli.common import _run_config
 from exhil.running.run_result import print_result
-from exhil_lib.errors import BadValue
 
 
-def main(args) -> int:
-    """`exhil run`: the run the parsed arguments ask for, said as it starts, its result printed and written."""
-    from exhil.running.run import check_config, run
+def run_and_report(cfg, profile, telemetry, *, title: str | None = None, realtime=(None, None, False, False),
+                   json_path=None, strict: bool = False) -> int:
+    """`exhil run` once its arguments are resolved (cfg checked into `profile`, `telemetry` a context):
+    said as it starts, run, its result printed and written. realtime: (priority, cpu, mlockall, gc_freeze)."""
+    from exhil.running.run import run
     from exhil.running.run_result import write_json
-    cfg = _run_config(args)
-    title = None
-    if args.sample:                          # a campaign's sample: its scenario, machine and controller
-        from exhil.campaign.cli import sample_run_config
-        cfg, title = sample_run_config(args.sample, cfg, horizon=args.horizon)
-    elif args.horizon is not None:           # the scenario's first HORIZON s, cut as a campaign cuts it
-        from exhil.running.engine import scenario_file, shipped_scenario
-        from exhil.studies.tune import truncated_scenario
-        from exhil_lib.scenario import load_scenario
-        try:
-            short = truncated_scenario(load_scenario(cfg.scenario), args.horizon, cfg.scenario)
-        except ValueError as exc:
-            raise BadValue(f"--horizon {args.horizon:g}: {exc}") from None
-        title = f"{Path(str(cfg.scenario)).stem.upper()}, first {args.horizon:g} s"
-        cfg = dataclasses.replace(cfg, scenario=scenario_file(shipped_scenario(short)))
-    profile = check_config(cfg)
-    from exhil.telemetry.cli import telemetry_from_args
-    telemetry = telemetry_from_args(args)         # its Zenoh settings checked before anything starts
     from exhil.running.run import choose_processes
     if profile.plant is not None and choose_processes(cfg, profile) == "single":
         print(f"exhil run: the plant's FMU {profile.plant.name} runs in this one process with the gateway and "
@@ -45,7 +25,7 @@ def main(args) -> int:
     from exhil.running.warm_up import warm_up
     warm_up(cfg, profile, lambda line: print(line, flush=True))
     from exhil_lib.rt import apply_realtime
-    rt = apply_realtime(args.rt_priority, args.cpu, args.mlockall, args.gc_freeze)
+    rt = apply_realtime(*realtime)
     if rt.lines():
         print("\n".join(rt.lines()), file=sys.stderr, flush=True)
     from exhil.running.run import PeerFailed
@@ -57,8 +37,8 @@ def main(args) -> int:
         return 1
     if title:
         result["title"] = title
-    if args.json:                        # a run with no result says why in its JSON too
-        write_json(result, args.json)
+    if json_path:                        # a run with no result says why in its JSON too
+        write_json(result, json_path)
     if not result["completed"]:
         # the plant's model failed or its process ended: that first, then what the gateway did of it
         cause = (f"plant model failed: {result['plant_failure']}" if result.get("plant_failure")
@@ -77,13 +57,13 @@ def main(args) -> int:
                   "for this machine's floor, run --mode lockstep, or relax the timeouts for a bench run, e.g. "
                   "--timing sensor_timeout=0.05 --timing valve_timeout=0.05 --timing heartbeat_timeout=0.2 "
                   "--timing overrun_streak=50", file=sys.stderr)
-        if args.json:
-            print(f"wrote {args.json}")
+        if json_path:
+            print(f"wrote {json_path}")
         return 1
     print_result(result)
-    if args.json:
-        print(f"wrote {args.json}")
-    if args.strict and not result["valid"]:
+    if json_path:
+        print(f"wrote {json_path}")
+    if strict and not result["valid"]:
         print("exhil run: --strict: the result is not valid: " + "; ".join(result["invalid_because"]), file=sys.stderr)
         return 1
     return 0
