@@ -197,6 +197,12 @@ FIXUPS["hil_tests/test_imports.py"] = [
     ("importlib.import_module('.run', package='exhil')", "importlib.import_module('.run', package='exhil.running')"),
 ]
 
+FIXUPS["docs/telemetry.md"] = [
+    ("`monitor.py`, `record.py`, `report.py`, `bench.py` (what it costs), `router.py` (a router without\nzenohd).",
+     "`monitor.py`, `record.py`, `report.py`, `router.py` (a router without zenohd); what it costs:\n"
+     "`exhil/benchmarks/telemetry.py`."),
+]
+
 #: other files moved with the names (tests named for what they test)
 FILE_MOVES = {"hil_tests/test_bench.py": "hil_tests/test_benchmarks.py"}
 
