@@ -151,7 +151,7 @@ def test_exhil_uml_is_the_development_package_s_runner(kernel):
 
 
 def test_a_development_tool_that_is_not_installed_says_how_to_install_it(capsys):
-    from exhil.cli.commands import commands as cli
+    import exhil.cli.commands as cli
     assert cli.dev_command("no-such-tool", ["--check"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "a development tool, not installed here: pip install -e devtools" in err

@@ -138,6 +138,8 @@ def rewrite(text: str) -> str:
         if name not in MOVES or "." in name:
             return m.group(0)
         pkg, leaf = MOVES[name].rsplit(".", 1)
+        if name == "cli":                  # the package stays exhil.cli; what `cli.X` named is in commands
+            return f"import exhil.cli.commands{alias or ' as cli'}"
         if alias:
             return f"from exhil.{pkg} import {leaf}{alias}"
         return f"from exhil.{pkg} import {leaf}" + (f" as {name}" if leaf != name else "")
@@ -201,6 +203,10 @@ FIXUPS["docs/telemetry.md"] = [
     ("`monitor.py`, `record.py`, `report.py`, `bench.py` (what it costs), `router.py` (a router without\nzenohd).",
      "`monitor.py`, `record.py`, `report.py`, `router.py` (a router without zenohd); what it costs:\n"
      "`exhil/benchmarks/telemetry.py`."),
+]
+
+FIXUPS["hil_tests/test_uml_runner.py"] = [       # an earlier regroup.py got `from exhil import cli` wrong
+    ("from exhil.cli.commands import commands as cli", "import exhil.cli.commands as cli"),
 ]
 
 #: other files moved with the names (tests named for what they test)
