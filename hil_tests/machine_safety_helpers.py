@@ -14,7 +14,7 @@ import can
 
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import BusSpec, load_profile
-from exhil.run import ECU_READS, PLANT_READS, build_ecu, build_plant, open_node_bus
+from exhil.running.run import ECU_READS, PLANT_READS, build_ecu, build_plant, open_node_bus
 
 ROOT = Path(__file__).resolve().parent.parent
 PROFILE = load_profile("bench")
@@ -30,7 +30,7 @@ def _udp(n: int) -> BusSpec:
 
 
 def _spawn(log: Path, *argv, **kw):
-    from exhil.launch import start_node
+    from exhil.running.launch import start_node
     return start_node(log.stem, list(argv), log, cwd=ROOT, **kw)
 
 

@@ -185,7 +185,7 @@ def test_devices_in_their_own_process_over_udp_multicast(cfg, profile):
 
 
 def test_the_device_runner_refuses_a_malformed_injection():
-    from exhil.canopen_cli import inject_arg
+    from exhil.cli.canopen import inject_arg
     from exhil_lib.errors import BadValue
     assert inject_arg("arm_valve:wrong_identity:product=0x409") == ("arm_valve", "wrong_identity", {"product": 0x409})
     with pytest.raises(BadValue, match="NODE:ACTION"):
@@ -196,7 +196,7 @@ def test_a_listen_only_gateway_brings_up_nothing_and_configures_nothing(profile,
     """exhil gateway --listen-only on a CANopen profile: its bring-up sends nothing (no NMT, no SDO),
     and its finish neither; the devices stay pre-operational."""
     from dataclasses import replace
-    from exhil.run import RunConfig, build_gateway
+    from exhil.running.run import RunConfig, build_gateway
     channel = _channel()
     prof = profile.with_bus(replace(profile.bus, interface="embedded", channel=channel))
     devices_bus = can.Bus(interface="embedded", channel=channel)
@@ -250,7 +250,7 @@ def test_a_gateway_whose_devices_do_not_answer_refuses_to_start_on_one_line():
 def test_bench_fault_injection_on_a_canopen_profile_is_refused_on_one_line(profile):
     """exhil plant --fault on a CANopen profile: the bench's sensor and valve nodes it injects into are not
     in that plant's loop, so it refuses (one line, pointing at the CANopen fault cases) instead of ignoring it."""
-    from exhil.run import build_plant
+    from exhil.running.run import build_plant
     from exhil_lib.errors import BadValue
     with pytest.raises(BadValue) as e:
         build_plant(None, profile, "s1", faults=["frozen:arm@1.0"])

@@ -21,7 +21,7 @@ from hil_tests.canopen_helpers import _channel, cfg, profile
 
 # ------------------------------------------------------------------------------------------- the closed loop
 def _run_canopen(profile_name="canopen", **kw):
-    from exhil.run import RunConfig, run
+    from exhil.running.run import RunConfig, run
     return run(RunConfig(scenario="s1", controller="fo-astsmc", profile=profile_name, **kw))
 
 
@@ -36,11 +36,11 @@ def test_the_closed_loop_runs_s1_over_the_canopen_devices_in_lockstep(name):
     assert out["average"]["rmse_mm"] <= 2.0
     assert all(j["maxe_mm"] <= 10.0 for j in out["joints"].values()), out["joints"]
     assert out["loop"]["ticks"] > 22000
-    # the bus-free simulation (exhil/sim.py) gives the same numbers to the last digit: the same one-period
+    # the bus-free simulation (exhil/running/sim.py) gives the same numbers to the last digit: the same one-period
     # delay through the SYNC-triggered TPDOs and the synchronous RPDO as through the bench's frames, the
     # same quantisation (6005h:01 steps, 1/6311h:01 set points), and no position at tick 0 under SYNC
-    from exhil.run import RunConfig
-    from exhil.sim import simulate
+    from exhil.running.run import RunConfig
+    from exhil.running.sim import simulate
     sim = simulate(RunConfig(scenario="s1", controller="fo-astsmc", profile=name))
     assert sim.fault is None
     assert sim.metrics["joints"] == out["joints"] and sim.metrics["average"] == out["average"]
@@ -50,7 +50,7 @@ def test_the_plant_reads_what_its_canopen_devices_read(profile, cfg):
     """The plant's receive filter on a CANopen profile passes NMT, SYNC, the set-point RPDO and every
     node's SDO requests besides its own frames, and nothing the gateway alone reads."""
     from dataclasses import replace
-    from exhil.run import PLANT_READS, open_node_bus
+    from exhil.running.run import PLANT_READS, open_node_bus
     prof = profile.with_bus(replace(profile.bus, interface="embedded", channel=_channel()))
     bus = open_node_bus(prof, PLANT_READS)
     peer = can.Bus(interface="embedded", channel=prof.bus.channel)
@@ -106,10 +106,10 @@ def test_the_closed_loop_over_udp_multicast_with_the_nodes_in_their_own_processe
 
 
 def test_the_canopen_frame_path_costs_the_gateway_at_most_10_percent_more_than_the_bench():
-    """exhil bench --profile canopen's frame path (python -m exhil.bench_canopen): the gateway's read,
+    """exhil benchmark --profile canopen's frame path (python -m exhil.benchmarks.canopen): the gateway's read,
     device supervision and writes (set points and SYNC) per tick on each profile's own traffic, measured
     in alternating blocks, through the node's own parts; no fault latched on either."""
-    from exhil.bench_canopen import measure
+    from exhil.benchmarks.canopen import measure
     out = measure(200, ("bench", "canopen"))
     assert out["faults"] == {"bench": "NONE", "canopen": "NONE"}
     assert out["unknown_frames"] == {"bench": 0, "canopen": 0}
@@ -121,8 +121,8 @@ def test_the_closed_loop_over_socketcan_vcan0_with_the_nodes_in_their_own_proces
     """exhil run --profile canopen --bus socketcan:vcan0 on a real kernel (inside user-mode-linux where
     this one has no SocketCAN): the bring-up and the loop through the kernel's bus; the numbers of the
     bus-free simulation, to the last digit."""
-    from exhil.run import RunConfig
-    from exhil.sim import simulate
+    from exhil.running.run import RunConfig
+    from exhil.running.sim import simulate
     path = tmp_path / "out.json"
     p = subprocess.run([sys.executable, "-m", "exhil.cli", "run", "--profile", "canopen", "--bus", "socketcan:vcan0",
                         "--json", str(path)], capture_output=True, text=True, timeout=1500)

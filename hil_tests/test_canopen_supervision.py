@@ -225,7 +225,7 @@ def test_the_fault_matrix_has_the_canopen_cases(profile):
     """exhil faults --profile canopen: each device fault detected with its own code, the set points on the
     bus neutral within 2 periods of the frame (or the silence) that shows it, and the emulated valves'
     spools one period later; a fault at bring-up refuses to start the loop, on one line naming the node."""
-    from exhil import faults_canopen
+    from exhil.judging import faults_canopen
     results = faults_canopen.run_matrix(profile, progress=lambda *a: None)
     by_code = {r.code: r for r in results}
     assert set(by_code) == {"CANOPEN_HEARTBEAT_LOST", "CANOPEN_EMCY", "CANOPEN_NMT_STATE", "CANOPEN_VALVE_NOT_ACTIVE",

@@ -24,7 +24,7 @@ from exhil_lib.enable_chain import SafetySpec, valve_supply, wire_dir, wire_name
 from exhil_lib.errors import BadValue
 from exhil_lib.frames import CanFrame
 from exhil_lib.profile import BusSpec, load_profile
-from exhil.run import GATEWAY_READS, PLANT_READS, RunConfig, build_gateway, build_plant, open_node_bus
+from exhil.running.run import GATEWAY_READS, PLANT_READS, RunConfig, build_gateway, build_plant, open_node_bus
 from hil_tests.machine_safety_helpers import ENABLED, PERIOD, PROFILE, ROOT, _machine, _udp
 
 

@@ -22,7 +22,7 @@ from exhil_lib.busio import open_bus
 from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import BusSpec
-from exhil.run import GATEWAY_READS, RunConfig, build_gateway, open_node_bus
+from exhil.running.run import GATEWAY_READS, RunConfig, build_gateway, open_node_bus
 from hil_tests.machine_safety_helpers import (ENABLED, PERIOD, PROFILE, RELAXED, ROOT, _machine, _spawn, _stop,
                                               _udp)
 
@@ -113,7 +113,7 @@ def test_a_forger_in_estop_and_off_moves_nothing_and_the_gateway_latches_at_once
     FOREIGN_SENDER before its next valve frame after the first forged one (within one period). Before the
     fix the forger moved the arm 79-82 mm, the bucket 68 mm and the boom 30 mm in each (measured here with
     these relaxed timeouts; the issue saw the arm move 12.6 mm in ESTOP). Costs ~20 s."""
-    from exhil.bus_recorder import Recorder
+    from exhil.judging.bus_recorder import Recorder
     spec = BusSpec.parse("udp_multicast:239.74.179.70:44870")
     common = ["--bus", str(spec), "--mode", "realtime", "--no-telemetry", *RELAXED]
     contract = BusContract.from_profile(PROFILE.with_bus(spec))

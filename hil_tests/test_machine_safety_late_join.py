@@ -25,7 +25,7 @@ from dbc.codec import BusContract
 from exhil_lib.busio import Inbox, kernel_drops, open_bus
 from exhil_lib.frames import CanFrame
 from exhil_lib.profile import BusSpec
-from exhil.run import GATEWAY_READS, RunConfig, build_gateway, open_node_bus
+from exhil.running.run import GATEWAY_READS, RunConfig, build_gateway, open_node_bus
 from hil_tests.machine_safety_helpers import PERIOD, PROFILE, RELAXED, _spawn, _stop, _udp
 
 
@@ -143,7 +143,7 @@ def test_a_counter_gap_after_a_stall_of_the_gateway_is_a_new_sequence_not_a_faul
 # ---------------------------------------------------------------------------- a late, stalled gateway
 
 def _hogs(n: int):
-    from exhil.launch import cpu_hogs
+    from exhil.running.launch import cpu_hogs
     return cpu_hogs(n)
 
 
@@ -201,7 +201,7 @@ def test_a_gateway_stalled_before_and_in_its_loop_latches_nothing_and_says_what_
     drops = loop["kernel_drops"]
     assert drops["at_start"] > 0 and drops["in_loop"] > 0, drops
     assert "Traceback" not in out
-    from exhil.framelog import read_log
+    from exhil.judging.framelog import read_log
     frames, meta = read_log(log)
     rx = [m.timestamp for m in frames if m.is_rx]
     assert rx and t_start < rx[0] and max(rx) < t_end
@@ -211,7 +211,7 @@ def test_a_gateway_stalled_before_and_in_its_loop_latches_nothing_and_says_what_
 
 # ---------------------------------------------------------------------------- the fault matrix's judge
 def test_a_case_that_does_not_recover_says_which_step_did_not_happen():
-    from exhil.judge import Timeline, recovery
+    from exhil.judging.judge import Timeline, recovery
     tl = Timeline(PERIOD, "boom")
     assert recovery(tl)[1] == "no ECU status in the recording"
     tl.ecu = [(0, 2, False, 0), (100, 2, False, 0)]
@@ -237,7 +237,7 @@ def test_a_recorder_that_fell_behind_keeps_the_end_of_the_run():
     user-mode Linux most) the listener falls behind, and the end of the run is still in its socket when
     the bench stops it: before the fix the recording was cut there, and a recovery that had happened, or a
     gateway's last status, was not in it (the vcan matrix's recovered=False with nothing to say)."""
-    from exhil.bus_recorder import Recorder
+    from exhil.judging.bus_recorder import Recorder
     spec = _udp(80)
     rec = Recorder(spec)
     tx = open_bus(spec)
