@@ -5,8 +5,8 @@ frames count at their rates), through the gateway node's own parts (exhil/run.py
 - read: every frame the gateway receives, handed over as its inbox does (exhil_lib/busio.py): positions on
   their compiled fast paths (gateway/inputs.py: E2E counter where it has one, the Supervisor's checks),
   every other frame decoded by the contract; on the CANopen profile the heartbeats, EMCY and valve status
-  words go to the device supervision (gateway/canopen_loop.py `on_frame`, from the node's inputs), which
-  the tick then polls once (`check`), as the node does;
+  words go to the device supervision (the machine adapter's `on_frame`, gateway/canopen_loop.py, from the
+  node's inputs), which the tick then polls once (`before_verdict`), as the node does;
 - write: the node's valve frames (gateway/outputs.py) on an embedded bus with one receiver (bench: one
   frame for the three spools; CANopen: one shared set-point RPDO and a SYNC; canopen-cyclic: three
   RPDOs), and the gateway status every 10 ms.
@@ -82,12 +82,10 @@ class _Gateway:
         self.node = build_gateway(self.bus, self.profile, RunConfig(profile=profile_name))
         self.contract = self.node.contract
         cfg = canopen_config(self.profile)
-        # the node's own CANopen part (gateway/canopen_loop.py): its inputs hand it the device frames, its
-        # outputs send the SYNC after the set points
-        self.canopen = self.node.canopen
+        # the node's own machine adapter (gateway/machine_adapter.py): its inputs hand it the device
+        # frames, it sends the SYNC after the set points
+        self.adapter = self.node.adapter
         self.traffic = _Traffic(self.contract, cfg)
-        if self.canopen is not None:
-            self.canopen.start(0.0)
         self.handle = self.node.inbox._handle          # what drain() does with each frame it takes
         self.command = [0.1, 0.1, 0.1]
         self.k = 0
@@ -102,11 +100,14 @@ class _Gateway:
         node, handle = self.node, self.handle
         for msg in frames:
             handle(msg, t)
-        if self.canopen is not None:
-            self.canopen.check(t, node.supervisor)
-        node.outputs.valves(self.command)              # (and the SYNC, on a profile that has one)
+        self.adapter.before_verdict(t, node.supervisor)
+        send = node.send
+        for msg in node.outputs.valves(self.command):
+            send(msg)
+        self.adapter.after_commands(t, send)            # the SYNC, on a profile that has one
         if self.k % 10 == 0:
-            node.outputs.status("ACTIVE", 0, 0, 1.0, 0, 20.0, 0)
+            for msg in node.outputs.status("ACTIVE", 0, 0, 1.0, 0, 20.0, 0):
+                send(msg)
         self.k += 1
 
     def drain_peer(self) -> None:

@@ -107,10 +107,10 @@ def _scan(args) -> int:
 
 def _bringup(args) -> int:
     from dbc.codec import BusContract
-    from gateway.canopen_loop import CanopenGateway
+    from gateway.canopen_loop import CanopenAdapter
     profile, cfg, bus = _setup(args, listen_only=False)
     try:
-        gw = CanopenGateway(cfg, BusContract.from_profile(profile))
+        gw = CanopenAdapter(cfg, BusContract.from_profile(profile))
         report = gw.bring_up(bus)
         print("\n".join(report.lines()))
         print(f"bring-up: {len(report.nodes)} nodes operational in {report.seconds:.2f} s")

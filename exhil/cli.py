@@ -144,12 +144,12 @@ def cmd_jog(args) -> int:
 
     def view(gw, t):
         # while the ECU has not enabled the gateway: what it says, every 5 s; a live line while it jogs
-        if gw.jog.started is None and not state["enabled"]:
+        if gw.drive.jog.started is None and not state["enabled"]:
             if t - state["said"] >= 5.0:
                 from dbc.codec import choice_table
                 modes = {v: k for k, v in choice_table(gw.contract, "ecu.mode").items()}
-                heard = gw.ecu_mode is not None and gw.ecu_mode in modes
-                print(f"  waiting for AUTO: " + (f"the ECU is in {modes[gw.ecu_mode]}" if heard else
+                heard = gw.measurements.ecu_mode is not None and gw.measurements.ecu_mode in modes
+                print(f"  waiting for AUTO: " + (f"the ECU is in {modes[gw.measurements.ecu_mode]}" if heard else
                                                  "no ECU heard on the bus yet")
                       + f", {max(0.0, args.wait - t):.0f} s left", flush=True)
                 state["said"] = t
@@ -157,9 +157,9 @@ def cmd_jog(args) -> int:
         live_view(gw, t)
 
     def stop():
-        if gw.jog.started is not None and not state["enabled"]:
+        if gw.drive.jog.started is not None and not state["enabled"]:
             state["enabled"] = True
-            print(f"ECU enabled: jogging {args.joint} at {gw.jog.value:+.3f}", flush=True)
+            print(f"ECU enabled: jogging {args.joint} at {gw.drive.jog.value:+.3f}", flush=True)
         return gw.supervisor.fault_code != 0           # a latched fault ends the jog at once
 
     try:
@@ -168,8 +168,8 @@ def cmd_jog(args) -> int:
         if args.deadman and sys.stdin.isatty():
             alive = _deadman_keyboard(args.deadman)
             print(f"hold Enter (repeatedly) to keep jogging; let go for {args.deadman} s and it stops", flush=True)
-        gw.jog = JogRequest(args.joint, args.command, args.duration, limit=args.limit, alive=alive)
-        print(f"jog {args.joint} {gw.jog.value:+.3f} for at most {gw.jog.duration:g} s: waiting up to {args.wait:g} s "
+        gw.drive.jog = JogRequest(args.joint, args.command, args.duration, limit=args.limit, alive=alive)
+        print(f"jog {args.joint} {gw.drive.jog.value:+.3f} for at most {gw.drive.jog.duration:g} s: waiting up to {args.wait:g} s "
               f"for the ECU's enable (AUTO). The ECU accepts AUTO only while it hears this gateway: switch it "
               f"now, from a second terminal (`exhil ecu auto {where}` on a bench, the machine's AUTO switch on "
               f"a machine)", flush=True)
@@ -179,7 +179,7 @@ def cmd_jog(args) -> int:
         pass
     finally:
         bus.shutdown()
-    j, sup = gw.jog, gw.supervisor
+    j, sup = gw.drive.jog, gw.supervisor
     if sup.fault_code:
         print(f"jog stopped: fault {sup.fault.name} latched: {sup.fault_reason}. The valves are at neutral. Find the cause (`exhil preflight {where}`), "
               f"then jog again: a new jog starts with no fault; a gateway that keeps running clears a latched "

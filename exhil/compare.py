@@ -82,8 +82,8 @@ def run_job(job: Job) -> dict:
     t0 = time.perf_counter()
     max_time = START_DELAY + job.horizon if job.horizon is not None else None
     gateway, clock, wall, nodes = run_embedded_lockstep(cfg, profile, max_time=max_time)
-    if gateway.cycle_aborted:
-        return {"job": job.__dict__, "aborted": gateway.cycle_aborted}
+    if gateway.sequencer.cycle_aborted:
+        return {"job": job.__dict__, "aborted": gateway.sequencer.cycle_aborted}
     rec = gateway.recording()
     metrics = gateway.metrics()
     return {"job": job.__dict__, "metrics": metrics, "t": rec["t"], "reference": rec["reference"],

@@ -90,7 +90,7 @@ def _gateway(args, stop) -> int:
         return _stalled("gateway", profile, stalled)
     if not result["completed"]:
         print(f"gateway stopped{' by Ctrl-C' if interrupted else ''}: no result: {result['why']}")
-        return 130 if interrupted else (1 if gw.cycle_aborted or gw.supervisor.fault_code else 0)
+        return 130 if interrupted else (1 if gw.sequencer.cycle_aborted or gw.supervisor.fault_code else 0)
     print_result(result)
     if args.strict and not result["valid"]:
         print("gateway: --strict: the result is not valid: " + "; ".join(result["invalid_because"]))
@@ -101,11 +101,11 @@ def _gateway(args, stop) -> int:
 def live_view(gw, t: float) -> None:
     """One line of what the gateway sees (listen-only, --verbose)."""
     from dbc.codec import choice_table
-    pos = " ".join(f"{j} {p * 1000:8.2f}" for j, p in zip(("boom", "arm", "bucket"), gw.positions))
+    pos = " ".join(f"{j} {p * 1000:8.2f}" for j, p in zip(("boom", "arm", "bucket"), gw.measurements.position))
     modes = {v: k for k, v in choice_table(gw.contract, "ecu.mode").items()}
-    mode = modes.get(gw.ecu_mode, "-")
-    cmd = " ".join(f"{c:+.3f}" for c in gw.last_command)
-    print(f"t {t:7.2f} s | mm: {pos} | ECU mode {mode} enable {int(gw.ecu_enable)} | "
+    mode = modes.get(gw.measurements.ecu_mode, "-")
+    cmd = " ".join(f"{c:+.3f}" for c in gw.command.command)
+    print(f"t {t:7.2f} s | mm: {pos} | ECU mode {mode} enable {int(gw.measurements.ecu_enable)} | "
           f"{gw.state} {gw.supervisor.fault.name} | cmd {cmd}", flush=True)
 
 

@@ -16,10 +16,11 @@ to the signals, and nothing else, in the same order as the embedded lockstep run
 - the plant's load schedule follows the gateway's cycle clock through the status frames, with the
   plant node's own code (plant_server/cycle_clock.py): each status frame, its cycle time quantised as
   the DBC carries it, heard at the plant's next tick.
-On a CANopen machine with SYNC (profiles/canopen.toml) the sensors' TPDOs answer the gateway's SYNC of
-the tick before, which gives the same one-period delay, except at tick 0, which no position reaches.
-hil_tests check that it gives the same numbers as the lockstep run over the bus, to the last digit (the
-bench and the CANopen profiles: hil_tests/test_canopen.py).
+The gateway's parts are the node's own, built by the same builder (gateway/assembly.py, without the
+frames in and out) and ticked by the same update; a machine whose sensors answer only the gateway's
+request of the tick before (its machine adapter's `no_positions_before_tick`) has no position at the
+first ticks. hil_tests check that it gives the same numbers as the lockstep run over the bus, to the
+last digit (the bench and the other machine profiles).
 """
 
 from __future__ import annotations
@@ -29,20 +30,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dbc.canopen_map import canopen_config
 from dbc.codec import BusContract
 from exhil_lib.machine import JOINTS
 from exhil_lib.metrics import tracking_metrics
 from exhil.run import START_DELAY, RunConfig, build_control, resolve_profile
 from exhil_lib.scenario import external_forces
-from dbc.e2e import SequenceChecker
-from gateway.core import ControlCore
-from gateway.drive import Drive
-from gateway import outputs
-from gateway.feedforward import ValveOutputStage
-from gateway.interlock import StartInterlock
-from gateway.sequencer import Sequencer
-from gateway.supervisor import Limits, Supervisor
+from gateway.assembly import build_parts
 from exhil_lib import roles
 from plant_server.cycle_clock import CycleClock
 from plant_server.plant_factory import make_plant_model
@@ -86,31 +79,22 @@ def _simulate(profile, contract, machine, scenario, controller, table, ff, plant
     T = timing.period
     sensors = SensorModel(plant.sensors, T)                  # the plant node's sensor model
     state = plant.reset(table.position[0])
-    # the gateway's parts, as GatewayNode wires them
-    strokes = np.array([machine.cylinders[j].stroke for j in JOINTS])
-    supervisor = Supervisor(timing, strokes, Limits.from_profile(profile))
-    sequencer = Sequencer(table, START_DELAY)
-    interlock = StartInterlock(sequencer)
-    drive = Drive(supervisor, sequencer, interlock, ControlCore(controller, ff, ValveOutputStage(profile.valves)),
-                  strokes)
-    interlock.on_ecu(0, False, rejoined=True)         # the lockstep handshake: the ECU heard, then START
-    interlock.on_ecu(1, True, rejoined=False)
+    # the gateway's parts, the node's own (no frames in or out)
+    parts = build_parts(profile, contract, machine, controller, table, ff, start_delay=START_DELAY, frames=False)
+    supervisor, sequencer, meas, cmd = parts.supervisor, parts.sequencer, parts.measurements, parts.command
+    parts.on_ecu_cycle(0, False, True)     # the lockstep handshake: the ECU heard, then START
+    parts.on_ecu_cycle(1, True, False)
     # the E2E counter check of each position frame that carries a counter (None: no counter to check)
-    counter_check = [SequenceChecker(max_delta=timing.max_counter_delta, resync_after=timing.sensor_timeout)
-                     if contract.codec_for_role(r).e2e.counter_signal else None for r in roles.POSITION]
+    counter_check = [parts.position_counter_check(contract, i) for i in range(3)]
     counters = [0, 0, 0]                              # each sensor frame's E2E counter, lost or not
-    # a CANopen machine with SYNC: its sensors send when the gateway's SYNC of the tick before has come,
-    # so no position reaches tick 0 (the first SYNC follows the gateway's tick 0)
-    canopen = canopen_config(profile)
-    no_frames_before = 1 if canopen is not None and canopen.sync else 0
+    no_frames_before = parts.adapter.no_positions_before_tick
     cycle_clock = CycleClock()
-    status_every = outputs.status_every(contract, T)
+    status_every = parts.status_every
     n = table.n
     rec = {k: np.zeros((n, 3)) for k in ("ref", "pos", "cmd", "true", "load")}
     rows = 0                                          # rows of the cycle recorded so far
     applied = np.zeros(3)
-    measured = np.full(3, np.nan)
-    measured_time = np.full(3, -np.inf)
+    measured, measured_time = meas.position, meas.position_time      # the inputs' record: what arrived
     neutral = np.zeros(3)
     last_tick = math.ceil(START_DELAY / T) + n + int(round(10.0 / T))
     failure = None                                    # the plant model's, once it failed
@@ -138,25 +122,24 @@ def _simulate(profile, contract, machine, scenario, controller, table, ff, plant
             except PlantModelFailed as exc:     # as the plant node: the sensors stop, the gateway times them out
                 failure = str(exc)
         # gateway tick k: supervise, update (the ECU enables the valves throughout)
-        verdict = supervisor.evaluate(t, measured, measured_time, ecu_age=0.0, ecu_enabled=True, estop=False,
-                                      last_command=drive.command)
+        driving = parts.update(t, 0.0, True, False)
         if supervisor.fault_code:
             break                         # the valves to neutral and the run ends, as over the bus
-        if not drive.update(t, verdict, measured):
+        if not driving:
             applied = neutral             # valves neutral, enable off: no position from every sensor yet
             continue
-        command = drive.command
+        command = cmd.command
         applied = np.array([q_cmd[j](float(command[j])) for j in range(3)])
-        if sequencer.phase == "cycle":
-            i = drive.index
-            rec["ref"][i] = drive.reference
+        if cmd.phase == "cycle":
+            i = cmd.index
+            rec["ref"][i] = cmd.reference
             rec["pos"][i] = measured
             rec["cmd"][i] = command
             rec["true"][i] = true_pos
             rec["load"][i] = loads
             rows = i + 1
         if status_every and k % status_every == 0:    # the status frame, heard at the plant's next tick
-            cycle_clock.on_status(q_cycle_time(drive.reported_cycle_time), (k + 1) * T)
+            cycle_clock.on_status(q_cycle_time(cmd.reported_cycle_time), (k + 1) * T)
     fault = None
     if supervisor.fault_code:
         fault = {"fault": supervisor.fault.name, "joint": supervisor.fault_joint,

@@ -11,13 +11,14 @@ from gateway.supervisor import Fault
 
 def status(gw) -> dict:
     """The gateway's state, as its telemetry status shows it (ecu_mode: the ecu.mode value)."""
-    sup = gw.supervisor
-    return {"state": gw.state, "phase": gw.phase,
+    sup, seq, meas = gw.supervisor, gw.sequencer, gw.measurements
+    return {"state": gw.state, "phase": seq.phase,
             "fault": {"code": int(sup.fault), "name": sup.fault.name, "joint": sup.fault_joint,
                       "reason": sup.fault_reason},
-            "ecu_mode": gw.ecu_mode, "ecu_enable": bool(gw.ecu_enable),
-            "cycle": {"seq": gw.cycle_seq, "start": gw.cycle_start, "done": bool(gw.cycle_done),
-                      "aborted": gw.cycle_aborted},
+            "ecu_mode": meas.ecu_mode, "ecu_enable": bool(meas.ecu_enable),
+            "cycle": {"seq": gw.interlock.cycle_seq, "start": seq.cycle_start, "done": bool(seq.cycle_done),
+                      "aborted": seq.cycle_aborted},
+            "armed": gw.interlock.armed, "driving": bool(gw.command.driving),
             "tick": gw.tick, "overruns": int(gw.overruns)}
 
 
@@ -34,28 +35,30 @@ def config(gw) -> dict:
 
 def report(gw, clock) -> dict:
     """The gateway's own account of a run: phase, supervisor history, loop figures."""
-    return {"phase": gw.phase, "cycle_aborted": gw.cycle_aborted, "cycle_done": gw.cycle_done,
-            "armed": gw.armed, "cycle_seq": gw.cycle_seq,
+    seq = gw.sequencer
+    return {"phase": seq.phase, "cycle_aborted": seq.cycle_aborted, "cycle_done": seq.cycle_done,
+            "armed": gw.interlock.armed, "cycle_seq": gw.interlock.cycle_seq,
             "state": gw.state, "loop": gw.loop_summary(clock)}
 
 
 def why_no_result(gw) -> str | None:
     """None when a dig cycle ran to its end; otherwise, in one line, why there is no result."""
-    if gw.cycle_done and not gw.cycle_aborted:
+    seq, meas = gw.sequencer, gw.measurements
+    if seq.cycle_done and not seq.cycle_aborted:
         return None
-    if gw.cycle_aborted:
-        return f"the dig cycle was aborted: {gw.cycle_aborted}"
+    if seq.cycle_aborted:
+        return f"the dig cycle was aborted: {seq.cycle_aborted}"
     sup = gw.supervisor
     if sup.fault is not Fault.NONE:
         return f"the dig cycle never started: {sup.fault.name}: {sup.fault_reason}"
-    if gw.sequencer.moving:
-        return (f"the dig cycle did not finish ({gw.phase}, {gw.record.samples} of {gw.table.n} "
+    if seq.moving:
+        return (f"the dig cycle did not finish ({seq.phase}, {gw.record.samples} of {gw.table.n} "
                 "samples)")
     if not sup.all_positions_seen:
         return "the dig cycle never started: no position frames from every sensor"
-    if gw.ecu_time == -math.inf:
+    if meas.ecu_time == -math.inf:
         return "the dig cycle never started: no ECU status on the bus"
-    if gw.ecu_mode != gw.inputs.ecu_auto or not gw.ecu_enable:
+    if meas.ecu_mode != gw.inputs.ecu_auto or not meas.ecu_enable:
         return "the dig cycle never started: the ECU never enabled the valves (not in AUTO)"
     return "the dig cycle never started: no START from the ECU (exhil ecu start)"
 

@@ -1,14 +1,16 @@
-"""What the gateway reads from the bus: the cylinder positions (each frame on its own compiled fast
-path, into plain lists), the ECU's mode, enable, E-stop and cycle requests, and, in lockstep, the
-plant's tick. Every frame goes through the contract's E2E checks and the supervisor first.
+"""What the gateway reads from the bus, into its measurements record (gateway/records.py): the cylinder
+positions (each frame on its own compiled fast path), the ECU's mode, enable, E-stop and cycle requests,
+and, in lockstep, the plant's tick. Every frame goes through the contract's E2E checks and the
+supervisor first. Built by gateway/assembly.py, which gives it its sinks.
 
-    inputs = GatewayInputs(contract, profile, supervisor, interlock, dry_run=False, canopen=None)
+    inputs = GatewayInputs(contract, profile, supervisor, measurements, counter_checks,
+                           on_ecu_cycle=..., on_ecu_reset=..., adapter=None, dry_run=False)
     inputs.route(inbox)              # once: the fast paths; every other frame: inputs.on_frame
     inputs.watch_own(inbox, frames, echoes)   # a transmitting gateway: a frame on its own identifiers
                                               # that it did not send is a fault
 
-On a CANopen profile (`canopen`: gateway/canopen_loop.py) a device's heartbeat, EMCY or valve status word
-goes to the device supervision first, and no further.
+A frame the machine adapter takes (gateway/machine_adapter.py: a device's heartbeat, EMCY or valve
+status word) goes no further.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import collections
 import math
 
 from dbc.codec import BusContract, choice_value
-from dbc.e2e import SequenceChecker, SequenceStatus
+from dbc.e2e import SequenceStatus
 from dbc.fastpath import BAD_LENGTH
 from exhil_lib.clock import TickFollower
 from exhil_lib.machine import JOINTS
@@ -27,37 +29,26 @@ from exhil_lib import roles
 ECHO_WINDOW = 256     # frames sent and not yet had back that an echoing bus is allowed (a few are usual)
 
 
+def _ignore(*args) -> None:
+    pass
+
+
 class GatewayInputs:
-    def __init__(self, contract: BusContract, profile, supervisor, interlock, *, dry_run: bool = False,
-                 canopen=None):
-        self.contract, self.supervisor, self.interlock, self.dry_run = contract, supervisor, interlock, dry_run
-        self.canopen = canopen
+    def __init__(self, contract: BusContract, profile, supervisor, measurements, counter_checks: dict, *,
+                 on_ecu_cycle=_ignore, on_ecu_reset=_ignore, adapter=None, dry_run: bool = False):
+        self.contract, self.supervisor, self.dry_run = contract, supervisor, dry_run
+        self.measurements = measurements
+        self._on_ecu_cycle, self._on_ecu_reset = on_ecu_cycle, on_ecu_reset
+        self._adapter_frame = adapter.on_frame if adapter is not None else None
         self.calibration = [profile.calibration[j] for j in JOINTS]
         self._position_roles = roles.POSITION
         self._status_roles = roles.SENSOR_STATUS
-        # a sender silent for longer than its timeout starts a new sequence (a sensor or an ECU that
-        # restarted); the plant's tick frame, the lockstep clock, is always compared with the last tick
-        timing = profile.timing
-        delta = timing.max_counter_delta
-        resync = {contract.message_for_role(r): timing.sensor_timeout for r in self._position_roles}
-        if contract.has_role(roles.ECU_MODE):
-            resync[contract.message_for_role(roles.ECU_MODE)] = timing.heartbeat_timeout
-        self._seq = {name: SequenceChecker(max_delta=delta, resync_after=resync.get(name))
-                     for name in contract.codecs}
-        self.pos = [math.nan] * 3                     # measured positions, m, as the frames write them
-        self.pos_time = [-math.inf] * 3               # when each arrived, on the node's clock
-        self.ecu_mode = None
-        self.ecu_enable = False
-        self.ecu_estop = False
-        self.ecu_time = -math.inf
-        self.ecu_cycle_seq: int | None = None
-        self.ecu_reset_seq: int | None = None
+        self._seq = counter_checks
         self.ecu_auto = choice_value(contract, roles.ECU_MODE, "AUTO")
         self._ecu_message = contract.message_for_role(roles.ECU_MODE)
         self._sim_message = contract.message_for_role(roles.LOCKSTEP_TICK) if contract.has_role(roles.LOCKSTEP_TICK) else None
-        self.sim_tick = TickFollower(max_step=max(1, delta))
+        self.sim_tick = TickFollower(max_step=max(1, profile.timing.max_counter_delta))
         self.sim_new = False                          # a new plant tick since the gateway last took one
-        self._dry_run_started = False
 
     def resync(self) -> None:
         """A backlog: frames dropped unread, or a frame that came while the gateway was stalled longer than
@@ -67,18 +58,6 @@ class GatewayInputs:
         for seq in self._seq.values():
             seq.reset()
         self.sim_tick.last_raw = None
-
-    def ecu_view(self, t: float, mode: str):
-        """What the supervisor weighs of the ECU this tick: (age of its last status, it enables the
-        valves, E-stop). A dry run transmits nothing: it computes as if enabled, and starts its cycle
-        by itself at its first tick."""
-        if mode == "dry-run":
-            if not self._dry_run_started:
-                self._dry_run_started = True
-                self.interlock.request(self.ecu_cycle_seq or 0)
-            return 0.0, True, False
-        return (t - self.ecu_time, self.ecu_mode == self.ecu_auto and self.ecu_enable and mode == "normal",
-                self.ecu_estop)
 
     def route(self, inbox) -> None:
         """The 1 kHz frames on their own fast path: each position frame to its reader; the valves'
@@ -126,7 +105,8 @@ class GatewayInputs:
         decode = codec.decoder([self._position_roles[idx]] + ([status_role] if has_status else []))
         check = self._seq[codec.name].check
         sup, cal, frame_id = self.supervisor, self.calibration[idx], codec.frame_id
-        positions, times = self.pos, self.pos_time
+        meas = self.measurements
+        positions, times, statuses = meas.position, meas.position_time, meas.sensor_status
         sign, scale, offset = cal.sign, cal.scale, cal.offset      # Calibration.to_position, inlined
 
         def read(msg, now: float) -> None:
@@ -139,14 +119,15 @@ class GatewayInputs:
                 return
             positions[idx] = p = sign * scale * (r[1] - offset)
             times[idx] = now
-            sup.on_position_value(idx, p, r[2] if has_status else 0, now)
+            statuses[idx] = status = r[2] if has_status else 0
+            sup.on_position_value(idx, p, status, now)
         return read
 
     def on_frame(self, frame, msg, now: float) -> None:
         if frame is None:
             self.supervisor.on_foreign_frame(msg, now)
             return
-        if self.canopen is not None and self.canopen.on_frame(frame, now, msg.data):
+        if self._adapter_frame is not None and self._adapter_frame(frame, now, msg.data):
             return
         seq = self._seq.get(frame.message)
         status = SequenceStatus.INITIAL
@@ -155,23 +136,22 @@ class GatewayInputs:
         if frame.message == self._ecu_message:
             if not self.supervisor.on_ecu(frame, status, now):
                 return
-            v = frame.values
-            self.ecu_mode = int(v[roles.ECU_MODE])
-            self.ecu_enable = bool(v.get(roles.ECU_ENABLE, 0))
-            self.ecu_estop = bool(v.get(roles.ECU_ESTOP, 0))
-            self.ecu_time = now
+            v, meas = frame.values, self.measurements
+            meas.ecu_mode = int(v[roles.ECU_MODE])
+            meas.ecu_enable = bool(v.get(roles.ECU_ENABLE, 0))
+            meas.ecu_estop = bool(v.get(roles.ECU_ESTOP, 0))
+            meas.ecu_time = now
             if roles.ECU_CYCLE_SEQ in v:
-                self.ecu_cycle_seq = int(v[roles.ECU_CYCLE_SEQ])
+                meas.ecu_cycle_seq = int(v[roles.ECU_CYCLE_SEQ])
             if roles.ECU_RESET_SEQ in v:
                 seq_reset = int(v[roles.ECU_RESET_SEQ])
-                if self.ecu_reset_seq is not None and seq_reset != self.ecu_reset_seq:
-                    self.supervisor.reset(now)
-                    self.interlock.on_reset(now)
-                self.ecu_reset_seq = seq_reset
+                if meas.ecu_reset_seq is not None and seq_reset != meas.ecu_reset_seq:
+                    self._on_ecu_reset(now)     # as it is read: a fault latched after it is not cleared
+                meas.ecu_reset_seq = seq_reset
             # an ECU heard for the first time, or again after a silence (it restarted: its count too)
             if not self.dry_run:                             # a dry run starts its cycle by itself
-                self.interlock.on_ecu(self.ecu_cycle_seq, bool(v.get(roles.ECU_CYCLE_REQUEST, 1)),
-                                      rejoined=status is SequenceStatus.INITIAL)
+                self._on_ecu_cycle(meas.ecu_cycle_seq, bool(v.get(roles.ECU_CYCLE_REQUEST, 1)),
+                                   status is SequenceStatus.INITIAL)
 
     def _sim_tick_reader(self):
         """Lockstep: the plant's tick, this node's clock. A corrupt or repeated frame is not followed; a

@@ -7,6 +7,9 @@ write -> observe:
   write      the valve command frame (neutral, enable off, when it may not drive) and the status
              frame, its heartbeat (outputs.py)
   observe    the cycle's recording (recording.py), a sample to telemetry (never blocking)
+Its parts are built by assembly.py (the bus-free simulation, exhil/sim.py, builds the same) and meet
+through per-tick records (records.py): the measurements, the verdict, the command, the status. What
+differs between kinds of machine is its machine adapter (machine_adapter.py, chosen by the profile).
 Its account of itself is account.py. It knows neither its bus nor its clock: `run(clock)` calls `step`
 at each tick the clock gives; in lockstep the clock waits on `lockstep_trigger` (the plant's next tick).
 """
@@ -18,28 +21,22 @@ import math
 import time
 
 import can
-import numpy as np
 
 from dbc.codec import BusContract
 from exhil_lib.node_runtime import NodeRuntime
-from exhil_lib.machine import JOINTS
 from gateway import account
-from gateway.canopen_loop import CanopenGateway, bring_up_devices
-from gateway.core import ControlCore
-from gateway.drive import Drive
-from gateway.feedforward import ValveOutputStage, VelocityFeedforward
-from gateway.inputs import GatewayInputs
-from gateway.interlock import StartInterlock
-from gateway.outputs import GatewayOutputs
+from gateway.assembly import build_parts
+from gateway.feedforward import VelocityFeedforward
 from gateway.recording import CycleRecording
-from gateway.sequencer import CycleTable, Sequencer
+from gateway.run_aliases import RunAliases
+from gateway.records import GatewayStatus
+from gateway.sequencer import CycleTable
 from gateway.stats import LoopStats
-from gateway.supervisor import Limits, Supervisor
 
 log = logging.getLogger("exhil.gateway")
 
 
-class GatewayNode(NodeRuntime):
+class GatewayNode(NodeRuntime, RunAliases):
     name = "gateway"
     lockstep_waits_for = "position frames from the plant"
     reads_between_ticks = True      # its tick finds the positions decoded (NodeRuntime)
@@ -57,23 +54,18 @@ class GatewayNode(NodeRuntime):
             raise ValueError(f"gateway mode {mode!r}: normal, listen-only or dry-run")
         self.mode = mode
         self.transmit = transmit and mode == "normal"
-        self.strokes = np.array([machine.cylinders[j].stroke for j in JOINTS])
-        self.supervisor = Supervisor(profile.timing, self.strokes, Limits.from_profile(profile))
         self.wake_early = profile.timing.wake_early      # the gateway's deadlines are the ones that matter
-        self.positions = np.full(3, np.nan)           # measured positions, m (the arrays, per tick)
-        self.position_time = np.full(3, -np.inf)      # when each arrived, on the node's clock
-
         self.record = CycleRecording(table.n, self.period)
-        self.sequencer = Sequencer(table, start_delay, on_cycle_begin=self.record.clear)
-        # motion needs a START seen after joining and after the last RESET (gateway/interlock.py)
-        self.interlock = StartInterlock(self.sequencer)
-        self.core = ControlCore(controller, feedforward or VelocityFeedforward(machine, "velocity"),
-                                ValveOutputStage(profile.valves))
-        self.drive = Drive(self.supervisor, self.sequencer, self.interlock, self.core, self.strokes)
-        self.canopen = co = CanopenGateway.for_profile(profile, contract)     # a CANopen machine: canopen_loop.py
-        self.inputs = GatewayInputs(contract, profile, self.supervisor, self.interlock, dry_run=mode == "dry-run",
-                                    canopen=co)
-        self.outputs = GatewayOutputs(contract, self.period, self, co.after_commands() if co else ())
+        parts = build_parts(profile, contract, machine, controller, table, feedforward, start_delay=start_delay,
+                            on_cycle_begin=self.record.clear, dry_run=mode == "dry-run")
+        self.parts = parts
+        self.supervisor, self.sequencer, self.interlock = parts.supervisor, parts.sequencer, parts.interlock
+        self.core, self.drive, self.adapter = parts.core, parts.drive, parts.adapter
+        self.inputs, self.outputs, self.strokes = parts.inputs, parts.outputs, parts.strokes
+        self.measurements, self.command = parts.measurements, parts.command     # the tick's records
+        self.status_record = GatewayStatus()                                    # what its status frame says
+        self._dry_run_started = mode != "dry-run"
+        self._ecu_auto = parts.inputs.ecu_auto       # the ECU's mode value that is AUTO
         self._tick = 0
         self.overrun_log: list[tuple[int, int]] = []
         cap = max_ticks if max_ticks is not None else table.n + int(5.0 / self.period)
@@ -84,13 +76,13 @@ class GatewayNode(NodeRuntime):
             self._echo = self.inputs.watch_own(self.inbox, self.own_frames(), bool(getattr(bus, "exhil_echoes_own", False)))
 
     def own_frames(self) -> list[tuple[int, bool]]:
-        """(id, extended) of every frame the gateway sends in its loop: valve commands (a CANopen machine's
-        set-point RPDOs), its status, a CANopen SYNC."""
+        """(id, extended) of every frame the gateway sends in its loop: valve commands, its status, the
+        machine adapter's frames after the commands (a SYNC)."""
         out = [(codec.frame_id, codec.message.is_extended_frame) for codec, _, _ in self.outputs.valve_frames]
         if self.contract.has_role("gateway.state"):
             codec = self.contract.codec_for_role("gateway.state")
             out.append((codec.frame_id, codec.message.is_extended_frame))
-        out += [(m.arbitration_id, m.is_extended_id) for m in self.outputs.after_valves]
+        out += [(m.arbitration_id, m.is_extended_id) for m in self.adapter.frames_after_commands]
         return sorted(set(out))
 
     _echo = None             # what it sent, by identifier, on a bus that hands it back (watch_own)
@@ -128,7 +120,8 @@ class GatewayNode(NodeRuntime):
         after the positions); returns the tick number. Before the first tick the gateway keeps
         announcing itself: the plant starts once it has heard the gateway and the ECU."""
         inputs = self.inputs
-        ready = lambda: inputs.sim_new and inputs.ecu_time > -math.inf  # noqa: E731
+        meas = self.measurements
+        ready = lambda: inputs.sim_new and meas.ecu_time > -math.inf  # noqa: E731
         idle = self.start if self._tick == 0 else None
         if not self.inbox.wait(ready, self.now, timeout, idle=idle):
             return False
@@ -146,36 +139,39 @@ class GatewayNode(NodeRuntime):
         self._t = t
         if not self.read_before_tick:     # read (in real time the wait for this deadline has read it all)
             self.inbox.drain(t)
-        if self.canopen is not None:      # ... and the devices' faults latch
-            self.canopen.tick(t, self.supervisor)
-        inputs, drive, outputs = self.inputs, self.drive, self.outputs
-        self.positions[:] = inputs.pos
-        self.position_time[:] = inputs.pos_time
-        ecu_age, ecu_enabled, estop = inputs.ecu_view(t, self.mode)
-        verdict = self.supervisor.evaluate(t, inputs.pos, inputs.pos_time, ecu_age=ecu_age,  # supervise
-                                           ecu_enabled=ecu_enabled, estop=estop, last_command=drive.command,
-                                           overruns=self.overruns)
-        driving = drive.update(t, verdict, self.positions)            # update (gateway/drive.py)
+        parts, meas, cmd, outputs = self.parts, self.measurements, self.command, self.outputs
+        parts.adapter.before_verdict(t, parts.supervisor)     # ... and the machine's devices' faults latch
+        if self.mode == "normal":                                          # supervise, update
+            driving = parts.update(t, t - meas.ecu_time, meas.ecu_mode == self._ecu_auto and meas.ecu_enable,
+                                   meas.ecu_estop, self.overruns)
+        else:
+            if not self._dry_run_started:        # a dry run starts its cycle by itself at its first tick
+                self._dry_run_started = True
+                parts.interlock.request(meas.ecu_cycle_seq or 0)
+            if self.mode == "dry-run":           # it computes as if enabled
+                driving = parts.update(t, 0.0, True, False, self.overruns)
+            else:
+                driving = parts.update(t, t - meas.ecu_time, False, meas.ecu_estop, self.overruns)
         if not driving:
             self.stats.neutral_ticks += 1
 
         # write. A fault latched (or cleared) goes out in its own tick, not at the next status slot. In
         # lockstep the status goes first (the plant moves on as soon as the command arrives); in real
         # time the valve frame does (the actuation does not wait for a status frame)
-        status_due = outputs.status_due(self._tick, self.supervisor.fault_code)
+        status_due = outputs.status_due(self._tick, parts.supervisor.fault_code)
         if status_due and not self._valves_first:
-            outputs.send_status(drive.reported_cycle_time)
-        self._send_valves(drive.command if driving else None)
+            self._send_status(cmd.reported_cycle_time)
+        self._send_valves(cmd.command if driving else None)
         t_valves = time.perf_counter()
         if status_due and self._valves_first:
-            outputs.send_status(drive.reported_cycle_time)
+            self._send_status(cmd.reported_cycle_time)
 
         # observe
-        if self.sequencer.phase == "cycle":
-            self.record.record(drive.index, drive.reference, self.positions, drive.command)
+        if cmd.phase == "cycle":
+            self.record.record(cmd.index, cmd.reference, meas.position, cmd.command)
         if self.telemetry is not None:
-            self.telemetry.offer(self, t, t_begin, drive.cycle_time, drive.reference, drive.ref_velocity,
-                                 drive.command, driving)
+            self.telemetry.offer(self, t, t_begin, cmd.cycle_time, cmd.reference, cmd.ref_velocity,
+                                 cmd.command, driving)
         self._tick += 1
         self.stats.ticks += 1
         # the tick, from its deadline (real time; on perf_counter's scale) to its valve frame sent
@@ -184,21 +180,45 @@ class GatewayNode(NodeRuntime):
 
     def _send_valves(self, command) -> None:
         if self.transmit:
-            self.outputs.valves(command)
+            send = self.send
+            for msg in self.outputs.valves(command):
+                send(msg)
+            self.adapter.after_commands(self._t, send)       # the machine's frames after them (a SYNC)
+
+    def _send_status(self, cycle_time: float) -> None:
+        """The node's status frame as it stands: state, latched fault, the cycle time (0 outside a cycle),
+        overruns, and the last tick's load in % of the period."""
+        sup = self.supervisor
+        if not self.transmit:
+            self.outputs.status_skipped(sup.fault_code)
+            return
+        st, stats = self.status_record, self.stats
+        st.state, st.fault, st.fault_joint, st.cycle_time = self.state, sup.fault_code, sup.fault_joint, cycle_time
+        st.overruns = self.overruns
+        st.load = 100.0 * (stats.compute[stats.n - 1] / self.period) if stats.n else 0.0
+        st.reset_seq = self.measurements.ecu_reset_seq or 0
+        for msg in self.outputs.status_of(st):
+            self.send(msg)
 
     def send_neutral(self) -> None:
         """One neutral, enable-off valve frame (the valves also time out on their own)."""
         self._send_valves(None)
 
-    bring_up = bring_up_devices        # a CANopen machine's devices started (gateway/canopen_loop.py)
+    def bring_up(self) -> None:
+        """Before the loop, the machine's devices configured and started by its adapter (a refusal: one
+        line with its fault code). A listen-only or dry-run gateway transmits nothing: it brings up
+        nothing and configures nothing; the devices stay as they are, and it only watches."""
+        if self.transmit:
+            self.adapter.bring_up(self.bus, self.send)
+            self.inbox.discard_pending()          # what the bring-up left queued
 
     def finish(self) -> None:
-        """On the way out: the last status, with any latched fault, then one neutral valve frame (and a
-        CANopen machine's nodes to pre-operational)."""
-        self.outputs.send_status(0.0)
+        """On the way out: the last status, with any latched fault, then one neutral valve frame (and the
+        machine adapter's shutdown: a CANopen machine's nodes to pre-operational)."""
+        self._send_status(0.0)
         self.send_neutral()
-        if self.canopen is not None and self.transmit:
-            self.canopen.shutdown(self.bus, self.send)
+        if self.transmit:
+            self.adapter.shutdown(self.bus, self.send)
 
     def on_send_error(self, msg: can.Message, exc: Exception) -> None:
         self.supervisor.bus_error(exc)          # the supervisor latches BUS_ERROR and says why
@@ -217,9 +237,9 @@ class GatewayNode(NodeRuntime):
     @property
     def state(self) -> str:
         """INIT until the ECU has been heard; then FAULT, ACTIVE (JOG) or STANDBY."""
-        if self.ecu_time == -math.inf:
+        if self.measurements.ecu_time == -math.inf:
             return "INIT"
-        state = self.supervisor.state_name(self.drive.driving)
+        state = self.supervisor.state_name(self.command.driving)
         return "JOG" if state == "ACTIVE" and self.drive.jog is not None else state
 
     def announce(self) -> None:
@@ -232,7 +252,7 @@ class GatewayNode(NodeRuntime):
 
     def start(self) -> None:
         """Announce the gateway on the bus before the first tick (peers wait for a first heartbeat)."""
-        self.outputs.send_status(0.0)
+        self._send_status(0.0)
 
     def run(self, clock, *, until_cycle_done: bool = True, max_time: float | None = None, stop=None,
             every=None, every_s: float = 1.0) -> None:
@@ -264,7 +284,8 @@ class GatewayNode(NodeRuntime):
             self._next_view = t + self._every_s
         if self.drive.jog is not None and self.drive.jog.done:
             return False
-        if self._until_cycle_done and (self.cycle_done or self.cycle_aborted or self.supervisor.fault_code):
+        seq = self.sequencer
+        if self._until_cycle_done and (seq.cycle_done or seq.cycle_aborted or self.supervisor.fault_code):
             return False
         return self._max_time is None or t < self._max_time
 
@@ -277,23 +298,3 @@ class GatewayNode(NodeRuntime):
     metrics = account.metrics
     loop_summary = account.loop_summary
     recording = account.recording
-
-    # what the drive decided, read by the shell, telemetry and tests (a jog is set here)
-    jog = property(lambda self: self.drive.jog, lambda self, jog: setattr(self.drive, "jog", jog))
-    driving = property(lambda self: self.drive.driving)           # False: the valves were neutral
-    last_command = property(lambda self: self.drive.command)
-    last_reference = property(lambda self: self.drive.reference)
-    # the sequencer's state
-    phase = property(lambda self: self.sequencer.phase)
-    cycle_start = property(lambda self: self.sequencer.cycle_start)
-    cycle_done = property(lambda self: self.sequencer.cycle_done)
-    cycle_aborted = property(lambda self: self.sequencer.cycle_aborted)
-    # ... the interlock's
-    armed = property(lambda self: self.interlock.armed)
-    cycle_seq = property(lambda self: self.interlock.cycle_seq)
-    disarmed_why = property(lambda self: self.interlock.disarmed_why)
-    # ... and what the inputs last heard from the ECU
-    ecu_mode = property(lambda self: self.inputs.ecu_mode)
-    ecu_enable = property(lambda self: self.inputs.ecu_enable)
-    ecu_time = property(lambda self: self.inputs.ecu_time)
-    ecu_cycle_seq = property(lambda self: self.inputs.ecu_cycle_seq)

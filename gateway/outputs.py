@@ -1,13 +1,13 @@
 """What the gateway writes on the bus: the valve command frames (one for all three spools on the bench,
 one per valve elsewhere) and its status frame, the heartbeat the ECU and the plant follow. Each frame
 has one compiled encoder, its values in a list reused every tick (nothing is built on the tick's path).
+It encodes, the node sends: each call returns the frames, in a list reused every call.
 
-    outputs = GatewayOutputs(contract, period, node, after_valves=())   # frames go out through node.send
-    outputs.valves(command)         # (3,) normalised spool commands; None: neutral, valve enable off; then
-                                    # the after_valves frames (a CANopen machine's SYNC)
+    outputs = GatewayOutputs(contract, period)
+    outputs.valves(command)         # (3,) normalised spool commands; None: neutral, valve enable off
     outputs.status(state, fault, fault_joint, cycle_time, overruns, load, reset_seq)
     outputs.status_due(tick, fault_code)  # a status slot, or a fault latched or cleared since the last
-    outputs.send_status(cycle_time)       # the node's status as it stands
+    outputs.status_of(record)       # the status frame of a GatewayStatus record (gateway/records.py)
 
 A value outside its signal's range is clamped by the encoder (a cycle time past 65.535 s reads 65.535).
 """
@@ -30,9 +30,7 @@ def status_every(contract: BusContract, period: float) -> int | None:
 
 
 class GatewayOutputs:
-    def __init__(self, contract: BusContract, period: float, node, after_valves=()):
-        self.node = node          # its send counts and logs each frame (and a replay takes them instead)
-        self.after_valves = list(after_valves)
+    def __init__(self, contract: BusContract, period: float):
         valve_roles = roles.VALVE_COMMAND
         enable_roles = [r for r in roles.VALVE_ENABLE if contract.has_role(r)]
         groups: dict[str, tuple] = {}
@@ -45,6 +43,7 @@ class GatewayOutputs:
         self._valve_encoders = [(codec.encoder([r for _, r in spools] + enables, CanFrame.build), [k for k, _ in spools],
                                  [0.0] * (len(spools) + len(enables)), len(spools))
                                 for codec, spools, enables in self.valve_frames]
+        self._valve_out = [None] * len(self._valve_encoders)     # the frames of the last call
         self.status_every = status_every(contract, period)    # ticks between status frames (None: none)
         self._status_fault = 0                        # the fault code in the last status frame sent
         if self.status_every:
@@ -55,9 +54,10 @@ class GatewayOutputs:
             self._status_values = [0] * len(carried)
             self._status_encoder = contract.encoder(carried, CanFrame.build)
 
-    def valves(self, command) -> None:
+    def valves(self, command) -> list:
         """Valve command frames; `command` None: neutral with the valve enable off."""
-        for encode, joints, values, n in self._valve_encoders:
+        out = self._valve_out
+        for f, (encode, joints, values, n) in enumerate(self._valve_encoders):
             if command is None:
                 for i in range(len(values)):
                     values[i] = 0.0 if i < n else 0
@@ -66,36 +66,34 @@ class GatewayOutputs:
                     values[i] = float(command[k])
                 for i in range(n, len(values)):
                     values[i] = 1
-            self.node.send(encode(*values))
-        for msg in self.after_valves:
-            self.node.send(msg)
+            out[f] = encode(*values)
+        return out
 
     def status(self, state: str, fault: int, fault_joint: int, cycle_time: float, overruns: int,
-               load: float, reset_seq: int) -> None:
+               load: float, reset_seq: int) -> list:
         """The status frame: state by name, cycle time s (0: no cycle running), load in % of the period."""
         full, values = self._status_all, self._status_values
         full[0], full[1], full[2] = self.state_codes.get(state, 0), fault, fault_joint
         full[3], full[4], full[5], full[6] = cycle_time, overruns & 0xFF, min(load, 127.0), reset_seq & 0x0F
         for i, k in enumerate(self._status_slots):
             values[i] = full[k]
-        for msg in self._status_encoder(values):
-            self.node.send(msg)
+        return self._status_encoder(values)
 
     def status_due(self, tick: int, fault_code: int) -> bool:
         """A status frame this tick: its slot, or a fault latched (or cleared) since the last one sent."""
         every = self.status_every
         return bool(every) and (tick % every == 0 or fault_code != self._status_fault)
 
-    def send_status(self, cycle_time: float) -> None:
-        """The node's status frame as it stands: state, latched fault, the cycle time (Drive.
-        reported_cycle_time: 0 outside a cycle), overruns, and the last tick's load in % of the period."""
+    def status_of(self, st) -> list:
+        """The status frame of a GatewayStatus record (gateway/records.py): state, latched fault, the cycle
+        time (0 outside a cycle), overruns, the last tick's load in % of the period, the ECU's reset
+        sequence; [] where the contract carries no status frame. It is the last status sent, for
+        `status_due`."""
         if not self.status_every:
-            return
-        node = self.node
-        stats, sup = node.stats, node.supervisor
-        self._status_fault = sup.fault_code
-        if node.transmit:
-            load = 100.0 * (stats.compute[stats.n - 1] / node.period) if stats.n else 0.0
-            self.status(node.state, sup.fault_code, sup.fault_joint,
-                        cycle_time, node.overruns, load,
-                        node.inputs.ecu_reset_seq or 0)
+            return []
+        self._status_fault = st.fault
+        return self.status(st.state, st.fault, st.fault_joint, st.cycle_time, st.overruns, st.load, st.reset_seq)
+
+    def status_skipped(self, fault_code: int) -> None:
+        """A gateway that transmits nothing: the status it would have sent (for `status_due`)."""
+        self._status_fault = fault_code

@@ -57,10 +57,10 @@ def test_listen_only_and_dry_run_put_no_frame_on_the_bus_for_a_whole_cycle(mode)
     assert np.max(np.abs(nodes["plant"].spools)) == 0.0
     if mode == "dry-run":
         # the commands were computed through the dig cycle, as if enabled
-        assert gateway.phase in ("cycle", "done") and gateway.record.samples > 20_000
+        assert gateway.sequencer.phase in ("cycle", "done") and gateway.record.samples > 20_000
         assert np.nanmax(np.abs(gateway.record.command)) > 0.1
     else:
-        assert gateway.phase == "idle" and gateway.record.samples == 0
+        assert gateway.sequencer.phase == "idle" and gateway.record.samples == 0
 
 
 def test_jog_moves_one_cylinder_a_bounded_amount_then_stops():
@@ -69,19 +69,19 @@ def test_jog_moves_one_cylinder_a_bounded_amount_then_stops():
 
     def on_tick(t, plant, ecu, gateway):
         if not state["set"] and t >= 0.2:
-            gateway.jog = JogRequest("arm", 0.5, 0.5, limit=0.1)       # asks for 0.5, gets 0.1
+            gateway.drive.jog = JogRequest("arm", 0.5, 0.5, limit=0.1)       # asks for 0.5, gets 0.1
             state.update(set=True, start=plant.state.positions.copy())
-        if state["set"] and "t_done" not in state and gateway.jog.done:
+        if state["set"] and "t_done" not in state and gateway.drive.jog.done:
             state["t_done"], state["end"] = t, plant.state.positions.copy()
 
     gateway, *_ = run_embedded_lockstep(cfg, resolve_profile(cfg), on_tick=on_tick, max_time=1.5)
-    jog = gateway.jog
+    jog = gateway.drive.jog
     assert jog.value == pytest.approx(0.1) and jog.done and "elapsed" in jog.why
     moved = state["end"] - state["start"]
     assert moved[1] > 0.003                               # the arm extended (positive command)
     assert abs(moved[0]) < 0.0005 and abs(moved[2]) < 0.0005   # the others held
     assert state["t_done"] - 0.2 == pytest.approx(0.5, abs=0.003)
-    assert np.all(gateway.last_command == 0.0)          # neutral afterwards
+    assert np.all(gateway.command.command == 0.0)          # neutral afterwards
 
 
 def test_jog_dead_mans_handle_and_stroke_end():

@@ -30,11 +30,13 @@ from exhil_lib.errors import RunFailed, UserError
 from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import load_profile
-from gateway.canopen_loop import CanopenGateway
+from gateway.assembly import counter_checks
+from gateway.canopen_loop import CanopenAdapter
 from gateway.canopen_master import BringUpRefused, CanopenMaster, scan
 from exhil_lib.busio import Inbox
 from gateway.device_supervision import DeviceSupervision
 from gateway.inputs import GatewayInputs
+from gateway.records import Measurements
 from gateway.supervisor import Fault, Limits, Supervisor
 from plant_server.canopen_devices import CanopenDevices
 
@@ -432,9 +434,11 @@ class MiniLoop:
         self.contract = BusContract.from_profile(profile)
         self.devices = CanopenDevices(cfg)
         self.cfg = cfg
-        self.canopen = CanopenGateway(cfg, self.contract)
+        self.canopen = CanopenAdapter(cfg, self.contract)
         self.supervisor = Supervisor(profile.timing, [1.0, 1.0, 1.0], Limits.from_profile(profile))
-        self.inputs = GatewayInputs(self.contract, profile, self.supervisor, interlock=None, canopen=self.canopen)
+        self.meas = Measurements()
+        self.inputs = GatewayInputs(self.contract, profile, self.supervisor, self.meas,
+                                    counter_checks(self.contract, profile.timing), adapter=self.canopen)
         self.inbox = Inbox(self.gw_bus, self.contract, self.inputs.on_frame)
         self.inputs.route(self.inbox)
         self.command = command
@@ -462,13 +466,15 @@ class MiniLoop:
         # gateway: read, supervise, write
         inputs = self.inputs
         self.inbox.drain(t)
-        positions = {j: inputs.pos[i] for i, j in enumerate(JOINTS) if inputs.pos_time[i] == t}   # read this tick
+        meas = self.meas
+        positions = {j: float(meas.position[i]) for i, j in enumerate(JOINTS) if meas.position_time[i] == t}   # read this tick
         self.canopen.check(t, self.supervisor)
-        verdict = self.supervisor.evaluate(t, inputs.pos, inputs.pos_time, ecu_age=0.0,
+        verdict = self.supervisor.evaluate(t, meas.position, meas.position_time, ecu_age=0.0,
                                            ecu_enabled=True, estop=False)
         values = {f"{j}.valve_command": (self.command[i] if verdict.drive else 0.0) for i, j in enumerate(JOINTS)}
-        for msg in self.contract.encode_roles(values, CanFrame.build) + self.canopen.after_commands():
+        for msg in self.contract.encode_roles(values, CanFrame.build):
             self.gw_bus.send(msg)
+        self.canopen.after_commands(t, self.gw_bus.send)
         self.sent.append((self.k, values))
         self.k += 1
         return positions, verdict
@@ -596,7 +602,7 @@ def test_cyclic_profile_sends_positions_on_the_event_timer_without_sync():
     lp = MiniLoop(profile, cfg)
     try:
         lp.bring_up()
-        assert lp.canopen.after_commands() == []
+        assert lp.canopen.frames_after_commands == ()
         seen = 0
         for _ in range(20):
             positions, verdict = lp.tick()
@@ -737,7 +743,7 @@ def test_a_listen_only_gateway_brings_up_nothing_and_configures_nothing(profile,
     try:
         for mode in ("listen-only", "dry-run"):
             gateway = build_gateway(gw_bus, prof, RunConfig(profile="canopen", gateway_mode=mode))
-            assert gateway.canopen is not None
+            assert gateway.adapter.name == "canopen"
             gateway.bring_up()
             gateway.finish()
         time.sleep(0.05)

@@ -91,7 +91,7 @@ def test_no_drive_without_the_ecu_enable():
     def on_tick(t, plant, ecu, gateway):
         if ecu.autostart:
             ecu.autostart = ecu._autostart_pending = False
-        seen.append((gateway.driving, float(np.max(np.abs(plant.spools)))))
+        seen.append((gateway.command.driving, float(np.max(np.abs(plant.spools)))))
 
     from exhil import run as run_mod
     orig = run_mod.build_ecu
@@ -221,7 +221,7 @@ def test_a_non_finite_controller_output_is_a_fault():
             ctrl.update = lambda e: original(e) * np.nan            # the law returns NaN from now on
     gateway, *_ = run_embedded_lockstep(cfg, profile, on_tick=on_tick, max_time=0.6)
     assert gateway.supervisor.fault is Fault.NONFINITE_OUTPUT
-    assert not gateway.driving and np.all(gateway.last_command == 0.0)
+    assert not gateway.command.driving and np.all(gateway.command.command == 0.0)
 
 
 # ---------------------------------------------------------------------------- random frames
@@ -244,18 +244,18 @@ def test_random_frames_never_raise_and_never_move_the_machine(batch):
     out = can.Bus(interface="virtual", channel="fuzz")
     try:
         gw = build_gateway(bus, profile, RunConfig())
-        gw.inputs.ecu_mode, gw.inputs.ecu_enable, gw.inputs.ecu_time = choice_value(gw.contract, "ecu.mode", "AUTO"), True, 0.0     # enabled from the start
+        gw.measurements.ecu_mode, gw.measurements.ecu_enable, gw.measurements.ecu_time = choice_value(gw.contract, "ecu.mode", "AUTO"), True, 0.0     # enabled from the start
         for k, msg in enumerate(batch):
             CONTRACT.decode(msg)                                             # must not raise
             out.send(msg)
             t = k * PERIOD
-            gw.inputs.ecu_time = t
+            gw.measurements.ecu_time = t
             gw.step(t)
-            sent = gw.last_command
+            sent = gw.command.command
             if np.any(sent != 0.0):
-                assert gw.driving
-                assert np.all(np.isfinite(gw.positions))
-                assert np.all(t - gw.position_time <= profile.timing.sensor_timeout + 1e-9)
+                assert gw.command.driving
+                assert np.all(np.isfinite(gw.measurements.position))
+                assert np.all(t - gw.measurements.position_time <= profile.timing.sensor_timeout + 1e-9)
                 assert gw.supervisor.fault is Fault.NONE
     finally:
         bus.shutdown()
@@ -292,12 +292,12 @@ def test_100k_random_frames_through_decoders_and_supervisor():
             valid += f is not None and f.valid
             out.send(msg)
             t = k * PERIOD
-            gw.inputs.ecu_mode, gw.inputs.ecu_enable, gw.inputs.ecu_time = choice_value(gw.contract, "ecu.mode", "AUTO"), True, t
+            gw.measurements.ecu_mode, gw.measurements.ecu_enable, gw.measurements.ecu_time = choice_value(gw.contract, "ecu.mode", "AUTO"), True, t
             gw.step(t)
-            if np.any(gw.last_command != 0.0):
+            if np.any(gw.command.command != 0.0):
                 driven += 1
-                assert np.all(np.isfinite(gw.positions))
-                assert np.all(t - gw.position_time <= profile.timing.sensor_timeout + 1e-9)
+                assert np.all(np.isfinite(gw.measurements.position))
+                assert np.all(t - gw.measurements.position_time <= profile.timing.sensor_timeout + 1e-9)
                 assert gw.supervisor.fault is Fault.NONE
         assert gw.stats.ticks == 100_000
         assert decoded > 50_000 and valid > 20_000          # the random frames did reach the checks

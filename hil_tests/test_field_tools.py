@@ -218,13 +218,15 @@ def _valve_log(path: Path, joint: int, command: float, seconds: float, period: f
             return True
 
     sink = Collect()
-    outputs = GatewayOutputs(BusContract.from_profile(load_profile("bench")), period, sink)
+    outputs = GatewayOutputs(BusContract.from_profile(load_profile("bench")), period)
     u = [0.0, 0.0, 0.0]
     for k in range(int(seconds / period)):
         u[joint] = command
-        outputs.valves(u)
+        for msg in outputs.valves(u):
+            sink.send(msg)
     for k in range(200):
-        outputs.valves([0.0, 0.0, 0.0])
+        for msg in outputs.valves([0.0, 0.0, 0.0]):
+            sink.send(msg)
     with can.Logger(str(path)) as log:
         for k, msg in enumerate(sink.frames):
             msg.timestamp = 1000.0 + k * period

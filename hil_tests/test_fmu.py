@@ -278,7 +278,7 @@ def test_an_fmu_that_fails_during_a_run_stops_the_sensors_and_the_valves_go_neut
     gateway, _, _, nodes = run_embedded_lockstep(cfg, resolve_profile(cfg))
     sup = gateway.supervisor
     assert sup.fault.name == "SENSOR_TIMEOUT" and 1.0 < sup.fault_time < 1.2
-    assert gateway.last_command.tolist() == [0.0, 0.0, 0.0]                    # valves neutral
+    assert gateway.command.command.tolist() == [0.0, 0.0, 0.0]                    # valves neutral
     assert what in nodes["plant"].model_failure
     # the bus-free simulation fails the same way at the same tick
     r = simulate(cfg)

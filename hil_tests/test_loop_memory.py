@@ -36,7 +36,7 @@ def test_ten_thousand_ticks_retain_no_memory_and_make_no_cyclic_garbage():
                                             max_time=(WARM_UP + TICKS + 10) * 0.001)
     finally:
         tracemalloc.stop()
-    assert gateway.stats.ticks > WARM_UP + TICKS and gateway.phase == "cycle"
+    assert gateway.stats.ticks > WARM_UP + TICKS and gateway.sequencer.phase == "cycle"
     grown = marks["end"] - marks["start"]
     # a few hundred bytes of noise (a float cached here or there); a leak of one object a tick is 10 000+
     assert grown < 8 * 1024, f"the loop retained {grown} bytes over {TICKS} ticks"

@@ -412,7 +412,7 @@ def test_the_gateway_latches_foreign_sender_on_a_frame_it_did_not_send():
             assert gw.supervisor.fault.name == "FOREIGN_SENDER" and "0x80" in gw.supervisor.fault_reason
             assert quiet.supervisor.fault.name == "NONE"
             gw.step(0.031)
-            assert not gw.driving and gw.last_command is not None
+            assert not gw.command.driving and gw.command.command is not None
         finally:
             for b in (bus, listen, other):
                 b.shutdown()

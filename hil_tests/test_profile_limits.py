@@ -34,7 +34,7 @@ def test_a_speed_limit_set_in_the_profile_is_the_one_the_gateway_applies(tmp_pat
     assert Limits.from_profile(profile).max_speed == 0.02
     gateway, *_ = run_embedded_lockstep(cfg, profile, max_time=6.0)
     assert gateway.supervisor.limits.max_speed == 0.02
-    assert gateway.supervisor.fault is Fault.IMPLAUSIBLE_RATE and gateway.cycle_aborted
+    assert gateway.supervisor.fault is Fault.IMPLAUSIBLE_RATE and gateway.sequencer.cycle_aborted
     default = RunConfig(scenario="s1")
     gateway, *_ = run_embedded_lockstep(default, resolve_profile(default), max_time=6.0)
     assert gateway.supervisor.fault is Fault.NONE        # the same 6 s under the default 1 m/s

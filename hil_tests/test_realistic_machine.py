@@ -47,7 +47,7 @@ def test_every_controller_completes_s1_on_the_realistic_machine_without_a_fault(
     cfg = RunConfig(scenario="s1", controller=controller, profile="realistic")
     gateway, clock, wall, nodes = run_embedded_lockstep(cfg, resolve_profile(cfg))
     loop = gateway.loop_summary(clock)
-    assert gateway.cycle_done and not gateway.cycle_aborted
+    assert gateway.sequencer.cycle_done and not gateway.sequencer.cycle_aborted
     assert loop["faults"]["latched"] == "NONE", loop["faults"]
     assert loop["neutral_ticks"] == 0
     m = gateway.metrics()

@@ -138,8 +138,8 @@ def test_a_start_while_one_is_under_way_is_refused_and_one_after_the_cycle_is_ta
 
     def on_tick(t, plant, ecu, gw):
         k = round(t / PERIOD)
-        if not phases or phases[-1] != gw.phase:
-            phases.append(gw.phase)
+        if not phases or phases[-1] != gw.sequencer.phase:
+            phases.append(gw.sequencer.phase)
         if k == 20:
             out["auto"] = ecu.operator_request("MODE_AUTO", t)
         elif k == 200:
@@ -147,8 +147,8 @@ def test_a_start_while_one_is_under_way_is_refused_and_one_after_the_cycle_is_ta
         elif k == 284:
             out["again 84 ms later"] = ecu.operator_request("START_CYCLE", t)
         elif k == 1500:
-            out["during the cycle"] = (gw.phase, ecu.operator_request("START_CYCLE", t))
-        if gw.phase == "done" and "done at" not in out:
+            out["during the cycle"] = (gw.sequencer.phase, ecu.operator_request("START_CYCLE", t))
+        if gw.sequencer.phase == "done" and "done at" not in out:
             out["done at"] = k
         elif "done at" in out and k == out["done at"] + 50:
             out["after the cycle"] = ecu.operator_request("START_CYCLE", t)

@@ -154,7 +154,7 @@ def test_auto_without_start_moves_nothing():
     contract = gateway.contract
     assert nodes["ecu"].mode == "AUTO"
     assert not any(en for _, en in _valve_enabled(frames, contract))
-    assert float(np.max(np.abs(nodes["plant"].spools))) == 0.0 and gateway.phase == "idle"
+    assert float(np.max(np.abs(nodes["plant"].spools))) == 0.0 and gateway.sequencer.phase == "idle"
     assert "no START" in gateway.why_no_result()
 
 
@@ -169,13 +169,13 @@ def test_a_start_before_a_reset_is_spent_and_a_start_after_it_runs():
         if k == 300:
             ecu.request("RESET")                      # no fault: the reset alone takes the START away
         if k == 310:
-            events["after_reset"] = gateway.armed
+            events["after_reset"] = gateway.interlock.armed
             ecu.request("MODE_AUTO")
         if k == 600:
-            events["before_start"] = gateway.armed
+            events["before_start"] = gateway.interlock.armed
             ecu.request("START_CYCLE")
         if k == 620:
-            events["after_start"] = gateway.armed
+            events["after_start"] = gateway.interlock.armed
 
     gateway, nodes, frames = _embedded(on_tick=on_tick, max_time=0.7)
     enabled = _valve_enabled(frames, gateway.contract)
@@ -212,7 +212,7 @@ def test_a_gateway_that_joins_after_a_start_does_not_run_it():
             plant.step(t)
             ecu.step(t)
             gateway.step(t)
-        assert gateway.cycle_seq == 1 and not gateway.armed and gateway.stats.neutral_ticks == gateway.stats.ticks
+        assert gateway.interlock.cycle_seq == 1 and not gateway.interlock.armed and gateway.stats.neutral_ticks == gateway.stats.ticks
     finally:
         for b in buses:
             b.shutdown()
@@ -256,7 +256,7 @@ def test_a_latched_fault_is_on_the_bus_in_the_tick_it_is_latched():
         run_mod.build_plant = orig
     contract = gateway.contract
     statuses = [contract.decode(m) for _, m in frames if m.arbitration_id == contract.frame_id("gateway.state")]
-    assert gateway.cycle_aborted and gateway.supervisor.fault.name == "E2E_CRC"
+    assert gateway.sequencer.cycle_aborted and gateway.supervisor.fault.name == "E2E_CRC"
     last = statuses[-1].values
     faults = {v: k for k, v in choice_table(contract, "gateway.fault").items()}
     assert faults[int(last["gateway.fault"])] == "E2E_CRC"

@@ -359,7 +359,7 @@ def test_a_subscriber_that_never_reads_does_not_block_the_loop(tmp_path, rendezv
         proc.kill()
         proc.wait()
     loop = gw.loop_summary(clock)
-    assert gw.cycle_done, gw.cycle_aborted
+    assert gw.sequencer.cycle_done, gw.sequencer.cycle_aborted
     assert elapsed < 2.6 + 0.1 + 4.0                   # nothing waited for the subscriber
     assert c["dropped"] == 0 and c["offer_errors"] == 0 and c["offered"] == gw.stats.ticks
     assert c["rows"] == gw.stats.ticks                 # everything was handed to Zenoh (which may drop it)

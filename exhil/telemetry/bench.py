@@ -187,7 +187,7 @@ def measure_offer(calls: int = 20000, *, max_time: float = 1.0) -> dict:
         sink._blocking = False                  # not a run: nobody needs every row
         ref = gw.table.position[100].copy()
         vel = gw.table.velocity[100].tolist()       # what the drive hands over: a list of 3 floats
-        cmd = np.array(gw.last_command, dtype=float)
+        cmd = np.array(gw.command.command, dtype=float)
         clock = time.perf_counter
         times = np.empty(calls)
         offer = sink.offer

@@ -298,7 +298,9 @@ class GatewaySink(_Sink):
             if clock is not self._clock:
                 self._adopt_clock(clock)
             tick = gw.tick
-            state = (gw.supervisor.fault, gw.phase, drive, gw.ecu_mode, gw.ecu_enable, gw.cycle_seq)
+            meas = gw.measurements
+            state = (gw.supervisor.fault, gw.command.phase, drive, meas.ecu_mode, meas.ecu_enable,
+                     gw.interlock.cycle_seq)
             if state != self._state:
                 self._changed(gw, tick, t, state)
             if not tick & 15:                              # COUNTERS_EVERY
@@ -310,7 +312,7 @@ class GatewaySink(_Sink):
                 feedback = self._checked_feedback(feedback)
             self._pack(self._buf, (h & self._mask) * self._size,
                        tick, t, clock.last_wake[1] if self._realtime else t_begin, cycle_time, gw.overruns,
-                       ref.tobytes(), *ref_velocity, gw.positions.tobytes(), d.error_rate.tobytes(),
+                       ref.tobytes(), *ref_velocity, meas.position.tobytes(), d.error_rate.tobytes(),
                        d.error_accel.tobytes(), d.sliding.tobytes(), d.gain.tobytes(), feedback.tobytes(),
                        *(core.feedforward_command if drive else core.feedforward.command(ref_velocity)),
                        command.tobytes(), gw.stats.last)
@@ -331,9 +333,9 @@ class GatewaySink(_Sink):
         # the arrays whose bytes go in the row are float64 (3,) by construction: checked once
         gw = self.node
         d = gw.controller.diagnostics
-        for name, a in (("positions", gw.positions), ("diagnostics.error_rate", d.error_rate),
+        for name, a in (("positions", gw.measurements.position), ("diagnostics.error_rate", d.error_rate),
                         ("diagnostics.error_accel", d.error_accel), ("diagnostics.sliding", d.sliding),
-                        ("diagnostics.gain", d.gain), ("last_command", gw.last_command)):
+                        ("diagnostics.gain", d.gain), ("command", gw.command.command)):
             if not is_raw_ok(a):
                 self._clock = False                 # every offer fails (counted) until it is
                 raise TypeError(f"telemetry: the gateway's {name} is not a float64 array of 3")

@@ -1,0 +1,85 @@
+"""What differs between kinds of machine on the gateway's side, behind one small interface: the machine
+adapter. The profile names it (`Profile.adapter`: "can", "canopen", or a plug-in's); adapters are found
+by that name in the entry-point group `exhil.gateway_adapters`, as python-can finds its interfaces, and
+built with `for_profile(profile, contract)`.
+
+    adapter = gateway_adapter(profile, contract)
+    adapter.name                         # "can", "canopen", ...
+    adapter.peers_before_bring_up()      # arbitration ids to hear on the bus before bring_up (heartbeats)
+    adapter.bring_up(bus, send)          # before the loop: its devices started (RunFailed on a refusal)
+    adapter.start_waits_for_positions    # a real-time start waits for the position frames (False: they
+                                         # come only when the gateway asks, e.g. on its SYNC)
+    adapter.no_positions_before_tick     # the first tick a position can reach (the bus-free simulation)
+    adapter.on_frame(frame, now, data)   # True: a frame the adapter took (a device's heartbeat, EMCY, ...)
+    adapter.before_verdict(t, supervisor)  # each tick, before the verdict: its devices' faults latch (a
+                                         # fault a frame of this tick shows is in this tick's verdict)
+    adapter.after_commands(t, send)      # each tick, after the valve commands: its frames (a SYNC)
+    adapter.frames_after_commands        # those frames, built before the loop (the node's own identifiers)
+    adapter.shutdown(bus, send)          # after the loop
+
+The plain adapter ("can": the positions and valve commands are frames of the DBC, nothing else) does
+nothing in each of them. Nothing here runs on the tick's path but `on_frame`, `before_verdict` and
+`after_commands`, which allocate nothing.
+"""
+
+from __future__ import annotations
+
+from exhil_lib.errors import BadValue, NotFound
+
+ENTRY_POINT_GROUP = "exhil.gateway_adapters"
+
+
+class MachineAdapter:
+    """The plain CAN machine's adapter, and the base of every other: each member a no-op."""
+
+    name = "can"
+    start_waits_for_positions = True
+    no_positions_before_tick = 0
+    frames_after_commands: tuple = ()
+
+    @classmethod
+    def for_profile(cls, profile, contract) -> "MachineAdapter":
+        return cls()
+
+    def peers_before_bring_up(self) -> set[int]:
+        return set()
+
+    def bring_up(self, bus, send) -> None:
+        pass
+
+    def on_frame(self, frame, now: float, data) -> bool:
+        return False
+
+    def before_verdict(self, t: float, supervisor) -> None:
+        pass
+
+    def after_commands(self, t: float, send) -> None:
+        for msg in self.frames_after_commands:
+            send(msg)
+
+    def shutdown(self, bus, send) -> None:
+        pass
+
+
+def adapter_class(name: str):
+    """The adapter registered as `name` in the entry-point group (its module loaded now); an unknown
+    name, or one that cannot be loaded, is one line."""
+    from importlib.metadata import entry_points
+    eps = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    ep = eps.get(name)
+    if ep is None:
+        hint = "" if eps else f" (no package registers one in {ENTRY_POINT_GROUP!r}: is excavator-hil installed?)"
+        raise NotFound(f"unknown machine adapter {name!r} (the profile's adapter); known: "
+                       f"{', '.join(sorted(eps)) or '(none)'}{hint}")
+    try:
+        cls = ep.load()
+    except Exception as exc:  # noqa: BLE001 - another package's code: say which and why, in one line
+        raise BadValue(f"machine adapter {name!r} ({ep.value}) cannot be loaded: {type(exc).__name__}: {exc}") from exc
+    if not callable(getattr(cls, "for_profile", None)):
+        raise BadValue(f"machine adapter {name!r}: {ep.value} has no for_profile(profile, contract)")
+    return cls
+
+
+def gateway_adapter(profile, contract) -> MachineAdapter:
+    """The profile's machine adapter, built for it."""
+    return adapter_class(getattr(profile, "adapter", "can")).for_profile(profile, contract)

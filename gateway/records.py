@@ -1,0 +1,61 @@
+"""The records a gateway tick passes between its parts, each made once and written in place (no
+allocation on the tick's path):
+
+    Measurements   inputs.py writes it as frames arrive: the positions, when each arrived and its sensor's
+                   status, and the ECU's view (mode, enable, E-stop, cycle and reset sequences)
+    Verdict        supervisor.py's, each tick: may the valves move, and the latched fault (supervisor.py)
+    DriveCommand   drive.py's, each tick: the command, the reference, the cycle's phase and time
+    GatewayStatus  what the status frame says, filled by the node before it is sent (outputs.py reads it)
+
+The positions live here only: the supervisor, the drive, the recording and telemetry read this record.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class Measurements:
+    __slots__ = ("position", "position_time", "sensor_status", "ecu_mode", "ecu_enable", "ecu_estop",
+                 "ecu_time", "ecu_cycle_seq", "ecu_reset_seq")
+
+    def __init__(self):
+        self.position = np.full(3, np.nan)          # measured positions, m
+        self.position_time = np.full(3, -np.inf)    # when each arrived, on the node's clock
+        self.sensor_status = [0, 0, 0]              # each sensor's status signal (0 where it has none)
+        self.ecu_mode: int | None = None            # the ECU's last status: its mode value (None: unheard)
+        self.ecu_enable = False
+        self.ecu_estop = False
+        self.ecu_time = -math.inf                   # when it arrived
+        self.ecu_cycle_seq: int | None = None
+        self.ecu_reset_seq: int | None = None
+
+
+class DriveCommand:
+    __slots__ = ("command", "reference", "ref_velocity", "index", "cycle_time", "reported_cycle_time",
+                 "phase", "driving")
+
+    def __init__(self, neutral: np.ndarray):
+        self.command = neutral            # this tick's command, normalised -1 .. 1 (neutral: shared, read-only)
+        self.reference = np.zeros(3)      # this tick's reference, m
+        self.ref_velocity = [0.0, 0.0, 0.0]
+        self.index = 0                    # this tick's row of the cycle table
+        self.cycle_time = 0.0             # s into the cycle (0 outside one)
+        self.reported_cycle_time = 0.0    # what the status frame carries: cycle_time in a cycle, else 0
+        self.phase = "idle"               # the sequencer's phase after this tick's update
+        self.driving = False              # the valves follow the controller (or a jog) this tick
+
+
+class GatewayStatus:
+    __slots__ = ("state", "fault", "fault_joint", "cycle_time", "overruns", "load", "reset_seq")
+
+    def __init__(self):
+        self.state = "INIT"
+        self.fault = 0
+        self.fault_joint = 0
+        self.cycle_time = 0.0
+        self.overruns = 0
+        self.load = 0.0          # the last tick's compute, % of the period
+        self.reset_seq = 0
