@@ -16,7 +16,6 @@ status word) goes no further.
 from __future__ import annotations
 
 import collections
-import math
 
 from dbc.codec import BusContract, choice_value
 from dbc.e2e import SequenceStatus
@@ -73,11 +72,12 @@ class GatewayInputs:
 
     def watch_own(self, inbox, frames, echoes: bool) -> dict | None:
         """Watch the gateway's own transmit identifiers (`frames`: (id, extended) it sends: the valve
-        commands, its status, a CANopen SYNC). A frame on one of them that it did not send is another
-        sender: FOREIGN_SENDER, latched as it is read (the valves to neutral in the next tick). Where the
-        bus hands a node its own frames back (`echoes`: udp_multicast's multicast loopback), a frame is
-        its own if it is one it sent and has not had back yet; elsewhere (SocketCAN, virtual, embedded:
-        a node does not receive its own frames) every frame on them is another's. Returns the record of
+        commands, its status, the machine adapter's frames after them). A frame on one of them that it
+        did not send is another sender: FOREIGN_SENDER, latched as it is read (the valves to neutral in
+        the next tick). Where the bus hands a node its own frames back (`echoes`: udp_multicast's
+        multicast loopback), a frame is its own if it is one it sent and has not had back yet;
+        elsewhere (SocketCAN, virtual, embedded: a node does not receive its own frames) every frame on
+        them is another's. Returns the record of
         what it sent, by identifier, that the node's send fills (echoes), or None."""
         sent = {key: collections.deque(maxlen=ECHO_WINDOW) for key in frames} if echoes else None
         sup = self.supervisor

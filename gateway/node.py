@@ -214,7 +214,7 @@ class GatewayNode(NodeRuntime, RunAliases):
 
     def finish(self) -> None:
         """On the way out: the last status, with any latched fault, then one neutral valve frame (and the
-        machine adapter's shutdown: a CANopen machine's nodes to pre-operational)."""
+        machine adapter's shutdown: its devices stopped)."""
         self._send_status(0.0)
         self.send_neutral()
         if self.transmit:

@@ -464,7 +464,6 @@ class MiniLoop:
         for f in self.devices.tick(t, POSITIONS, self.devices.spool_commands):
             self.plant_bus.send(f)
         # gateway: read, supervise, write
-        inputs = self.inputs
         self.inbox.drain(t)
         meas = self.meas
         positions = {j: float(meas.position[i]) for i, j in enumerate(JOINTS) if meas.position_time[i] == t}   # read this tick
