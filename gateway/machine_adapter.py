@@ -6,7 +6,8 @@ built with `for_profile(profile, contract)`.
     adapter = gateway_adapter(profile, contract)
     adapter.name                         # "can", "canopen", ...
     adapter.peers_before_bring_up()      # arbitration ids to hear on the bus before bring_up (heartbeats)
-    adapter.bring_up(bus, send)          # before the loop: its devices started (RunFailed on a refusal)
+    adapter.bring_up(bus, send)          # before the loop: its devices started (RunFailed on a refusal);
+                                         # its report, or None where there was nothing to bring up
     adapter.start_waits_for_positions    # a real-time start waits for the position frames (False: they
                                          # come only when the gateway asks, e.g. on its SYNC)
     adapter.no_positions_before_tick     # the first tick a position can reach (the bus-free simulation)
@@ -44,8 +45,8 @@ class MachineAdapter:
     def peers_before_bring_up(self) -> set[int]:
         return set()
 
-    def bring_up(self, bus, send) -> None:
-        pass
+    def bring_up(self, bus, send):
+        return None
 
     def on_frame(self, frame, now: float, data) -> bool:
         return False

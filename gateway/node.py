@@ -208,9 +208,8 @@ class GatewayNode(NodeRuntime, RunAliases):
         """Before the loop, the machine's devices configured and started by its adapter (a refusal: one
         line with its fault code). A listen-only or dry-run gateway transmits nothing: it brings up
         nothing and configures nothing; the devices stay as they are, and it only watches."""
-        if self.transmit:
-            self.adapter.bring_up(self.bus, self.send)
-            self.inbox.discard_pending()          # what the bring-up left queued
+        if self.transmit and self.adapter.bring_up(self.bus, self.send) is not None:
+            self.inbox.discard_pending()          # what a bring-up (its report) left queued
 
     def finish(self) -> None:
         """On the way out: the last status, with any latched fault, then one neutral valve frame (and the
