@@ -133,7 +133,7 @@ def _simulate(profile, contract, machine, scenario, controller, table, ff, plant
         if cmd.phase == "cycle":
             i = cmd.index
             rec["ref"][i] = cmd.reference
-            rec["pos"][i] = measured
+            rec["pos"][i] = meas.tick_position
             rec["cmd"][i] = command
             rec["true"][i] = true_pos
             rec["load"][i] = loads

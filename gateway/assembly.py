@@ -51,10 +51,12 @@ class GatewayParts:
     def update(self, t: float, ecu_age: float, ecu_enabled: bool, estop: bool, overruns: int = 0) -> bool:
         """Supervise (the verdict), then the drive (the command): True if the valves follow it."""
         meas = self.measurements
-        self.verdict = self.supervisor.evaluate(t, meas.position, meas.position_time, ecu_age=ecu_age,
-                                                ecu_enabled=ecu_enabled, estop=estop,
-                                                last_command=self.command.command, overruns=overruns)
-        return self.drive.update(t, self.verdict, meas.position)
+        positions = meas.tick_position
+        positions[:] = meas.position
+        self.verdict = verdict = self.supervisor.evaluate(t, meas.position, meas.position_time, ecu_age=ecu_age,
+                                                          ecu_enabled=ecu_enabled, estop=estop,
+                                                          last_command=self.command.command, overruns=overruns)
+        return self.drive.update(t, verdict, positions)
 
     def on_ecu_cycle(self, cycle_seq, cycle_request: bool, rejoined: bool) -> None:
         """The ECU's cycle sequence and request, from each of its status frames (gateway/interlock.py)."""

@@ -60,8 +60,8 @@ class Drive:
         else:
             driving = False
             command = self.neutral
-        out.command, out.reference, out.ref_velocity, out.driving = command, ref, ref_velocity, driving
-        out.phase = phase = sequencer.phase
-        out.cycle_time = cycle_time
+        phase = sequencer.phase
+        out.command, out.reference, out.ref_velocity, out.driving, out.phase, out.cycle_time = \
+            command, ref, ref_velocity, driving, phase, cycle_time
         out.reported_cycle_time = cycle_time if phase == "cycle" else 0.0
         return driving

@@ -38,7 +38,8 @@ class GatewayInputs:
         self.contract, self.supervisor, self.dry_run = contract, supervisor, dry_run
         self.measurements = measurements
         self._on_ecu_cycle, self._on_ecu_reset = on_ecu_cycle, on_ecu_reset
-        self._adapter_frame = adapter.on_frame if adapter is not None else None
+        # the adapter's frames (a device's heartbeat, ...); None where it takes none (a plain CAN machine)
+        self._adapter_frame = adapter.frame_step() if adapter is not None else None
         self.calibration = [profile.calibration[j] for j in JOINTS]
         self._position_roles = roles.POSITION
         self._status_roles = roles.SENSOR_STATUS

@@ -61,6 +61,19 @@ class MachineAdapter:
     def shutdown(self, bus, send) -> None:
         pass
 
+    def frame_step(self):
+        """`on_frame` as the inputs call it for each frame off their fast paths; None where this adapter
+        leaves it as the plain adapter's (it takes no frame: the inputs skip the call)."""
+        return None if type(self).on_frame is MachineAdapter.on_frame else self.on_frame
+
+    def tick_steps(self) -> tuple:
+        """(before_verdict, after_commands) as the node calls them each tick, None for one this adapter
+        leaves as the plain adapter's (it does nothing: the tick skips the call)."""
+        base, cls = MachineAdapter, type(self)
+        return (None if cls.before_verdict is base.before_verdict else self.before_verdict,
+                None if cls.after_commands is base.after_commands and not self.frames_after_commands
+                else self.after_commands)
+
 
 def adapter_class(name: str):
     """The adapter registered as `name` in the entry-point group (its module loaded now); an unknown

@@ -66,6 +66,9 @@ class GatewayNode(NodeRuntime, RunAliases):
         self.status_record = GatewayStatus()                                    # what its status frame says
         self._dry_run_started = mode != "dry-run"
         self._ecu_auto = parts.inputs.ecu_auto       # the ECU's mode value that is AUTO
+        self._normal, self._update = mode == "normal", parts.update
+        # the adapter's per-tick steps, decided now: None where it does nothing (a plain CAN machine)
+        self._before_verdict, self._after_commands = self.adapter.tick_steps()
         self._tick = 0
         self.overrun_log: list[tuple[int, int]] = []
         cap = max_ticks if max_ticks is not None else table.n + int(5.0 / self.period)
@@ -140,9 +143,10 @@ class GatewayNode(NodeRuntime, RunAliases):
         if not self.read_before_tick:     # read (in real time the wait for this deadline has read it all)
             self.inbox.drain(t)
         parts, meas, cmd, outputs = self.parts, self.measurements, self.command, self.outputs
-        parts.adapter.before_verdict(t, parts.supervisor)     # ... and the machine's devices' faults latch
-        if self.mode == "normal":                                          # supervise, update
-            driving = parts.update(t, t - meas.ecu_time, meas.ecu_mode == self._ecu_auto and meas.ecu_enable,
+        if self._before_verdict is not None:         # ... and the machine's devices' faults latch
+            self._before_verdict(t, parts.supervisor)
+        if self._normal:                                                   # supervise, update
+            driving = self._update(t, t - meas.ecu_time, meas.ecu_mode == self._ecu_auto and meas.ecu_enable,
                                    meas.ecu_estop, self.overruns)
         else:
             if not self._dry_run_started:        # a dry run starts its cycle by itself at its first tick
@@ -168,7 +172,7 @@ class GatewayNode(NodeRuntime, RunAliases):
 
         # observe
         if cmd.phase == "cycle":
-            self.record.record(cmd.index, cmd.reference, meas.position, cmd.command)
+            self.record.record(cmd.index, cmd.reference, meas.tick_position, cmd.command)
         if self.telemetry is not None:
             self.telemetry.offer(self, t, t_begin, cmd.cycle_time, cmd.reference, cmd.ref_velocity,
                                  cmd.command, driving)
@@ -183,7 +187,8 @@ class GatewayNode(NodeRuntime, RunAliases):
             send = self.send
             for msg in self.outputs.valves(command):
                 send(msg)
-            self.adapter.after_commands(self._t, send)       # the machine's frames after them (a SYNC)
+            if self._after_commands is not None:               # the machine's frames after them (a SYNC)
+                self._after_commands(self._t, send)
 
     def _send_status(self, cycle_time: float) -> None:
         """The node's status frame as it stands: state, latched fault, the cycle time (0 outside a cycle),

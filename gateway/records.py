@@ -18,12 +18,16 @@ import numpy as np
 
 
 class Measurements:
-    __slots__ = ("position", "position_time", "sensor_status", "ecu_mode", "ecu_enable", "ecu_estop",
-                 "ecu_time", "ecu_cycle_seq", "ecu_reset_seq")
+    __slots__ = ("position", "position_time", "tick_position", "sensor_status", "ecu_mode", "ecu_enable",
+                 "ecu_estop", "ecu_time", "ecu_cycle_seq", "ecu_reset_seq")
 
     def __init__(self):
-        self.position = np.full(3, np.nan)          # measured positions, m
-        self.position_time = np.full(3, -np.inf)    # when each arrived, on the node's clock
+        # plain lists where the frames write them (a list's item is cheaper to write and to read than a
+        # numpy array's); the tick's control math takes them as an array, `tick_position`, filled in place
+        # at the start of each tick (GatewayParts.update): the positions that tick worked on
+        self.position = [math.nan] * 3              # measured positions, m, as the frames write them
+        self.position_time = [-math.inf] * 3        # when each arrived, on the node's clock
+        self.tick_position = np.full(3, np.nan)     # the positions of this tick, m
         self.sensor_status = [0, 0, 0]              # each sensor's status signal (0 where it has none)
         self.ecu_mode: int | None = None            # the ECU's last status: its mode value (None: unheard)
         self.ecu_enable = False

@@ -1,13 +1,12 @@
 """A CANopen machine (issue 13), the parts that stand on their own, on a real python-can bus:
 
-- the EDS files, the emulated devices built from them (durand) and the DBC generated from the profile;
+- (the EDS files, the emulated devices built from them and the generated DBC: test_canopen_contract.py);
 - a listener that no one here wrote, the `canopen` library, sees the bus as CiA 301 specifies it: its
   RemoteNode, built from the shipped EDS, reads each device's identity and state over SDO, and decodes
   the heartbeats, the NMT commands, the PDOs and EMCY with the EDS;
 - the master's bring-up configures and starts the devices, and each refusal is one clear line;
-- the device supervision detects each fault with its own code, and a loop made of the real parts puts
-  the set points on the bus to neutral in the tick of the frame that shows the fault;
-- the bus load of the profile, and the devices in a separate process over udp_multicast.
+- (the device supervision and a loop made of the real parts: test_canopen_loop.py);
+- the devices in a separate process over udp_multicast, and the closed loop over them.
 """
 
 from __future__ import annotations
@@ -22,22 +21,14 @@ import can
 import canopen
 import pytest
 
-from dbc.canopen_dbc import INTERLOCK_MESSAGES, bus_ids, standard_roles
-from dbc.canopen_map import DSM_ACTIVE, canopen_config, measuring_step, sync_frame
-from dbc.codec import BusContract, choice_table
-from exhil.cli import main as exhil_main
+from dbc.canopen_map import DSM_ACTIVE, canopen_config, sync_frame
+from dbc.codec import BusContract
 from exhil_lib.errors import RunFailed, UserError
 from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import load_profile
-from gateway.assembly import counter_checks
-from gateway.canopen_loop import CanopenAdapter
 from gateway.canopen_master import BringUpRefused, CanopenMaster, scan
-from exhil_lib.busio import Inbox
-from gateway.device_supervision import DeviceSupervision
-from gateway.inputs import GatewayInputs
-from gateway.records import Measurements
-from gateway.supervisor import Fault, Limits, Supervisor
+from gateway.supervisor import Fault
 from plant_server.canopen_devices import CanopenDevices
 
 POSITIONS = [0.31, 0.42, 0.23]
@@ -90,126 +81,6 @@ def gateway_bus(served):
     bus = can.Bus(interface="virtual", channel=served.channel)
     yield bus
     bus.shutdown()
-
-
-# ------------------------------------------------------------------------------------------- EDS and DBC
-def test_each_eds_parses_and_states_its_profile_and_identity(cfg):
-    for spec in cfg.nodes:
-        od = spec.od
-        dtype = int(od[0x1000].default)
-        assert dtype & 0xFFFF == {"sensor": 406, "valve": 408}[spec.device]       # CiA 301: profile number, low word
-        ident = od[0x1018]
-        assert (int(ident[1].default), int(ident[2].default), int(ident[3].default)) == spec.identity
-        for index in (0x1000, 0x1001, 0x1003, 0x1017, 0x1018, 0x1200, 0x1800, 0x1A00):
-            assert index in od, f"{spec.eds.name} lacks {index:04X}h"
-        for index in (0x1400, 0x1600, 0x1800, 0x1A00):               # CiA 301 defines them as RECORDs
-            assert index not in od or type(od[index]).__name__ == "ODRecord", (spec.eds.name, hex(index))
-    valve, sensor = cfg.node("boom_valve").od, cfg.node("boom_sensor").od
-    for index in (0x6040, 0x6041, 0x6042, 0x6300, 0x6301, 0x6311, 0x1400, 0x1600):
-        assert index in valve
-    assert int(sensor[0x6005][1].default) == 5000 and measuring_step(cfg.node("boom_sensor")) == 5e-6
-
-
-def test_the_emulated_devices_are_their_eds(cfg):
-    """Every object of each EDS is in the emulated device with its data type and access, and the device has
-    no object its EDS does not describe: the EDS is the one description of the device."""
-    devices = CanopenDevices(cfg)
-    access = {"rwr": "rw", "rww": "rw"}
-    for d in devices.devices.values():
-        eds_objects = set()
-        for obj in d.eds.values():
-            subs = [obj] if hasattr(obj, "data_type") else [s for s in obj.values()]
-            for s in subs:
-                sub = 0 if hasattr(obj, "data_type") else s.subindex
-                eds_objects.add((obj.index, sub))
-                var = d.od.lookup(obj.index, sub)
-                assert int(var.datatype) == s.data_type, (d.name, hex(obj.index), sub)
-                if sub or hasattr(obj, "data_type"):
-                    assert var.access == access.get(s.access_type, s.access_type), (d.name, hex(obj.index), sub)
-        device_objects = set()
-        for index, obj in d.od:
-            if hasattr(obj, "datatype"):
-                device_objects.add((index, 0))
-            else:
-                device_objects.update((index, sub) for sub, _ in obj)
-        assert device_objects == eds_objects, (d.name, sorted(device_objects ^ eds_objects))
-
-
-def test_the_shipped_dbcs_are_what_the_profiles_and_eds_give(capsys):
-    for name in ("canopen", "canopen-cyclic"):
-        assert exhil_main(["canopen", "dbc", "--profile", name, "--check"]) == 0, capsys.readouterr().out
-
-
-def test_exhil_canopen_dbc_finds_a_stale_dbc_and_writes_it_anew(tmp_path, capsys):
-    """`exhil canopen dbc`, the one way to make a CANopen machine's DBC: --check exits 1 on a DBC file that
-    is not what the profile gives and names the command that writes it; -o writes it; a profile without
-    [canopen] is a user error (exit 2)."""
-    shipped = load_profile("canopen").dbc_path.read_text()
-    (tmp_path / "stale.dbc").write_text(shipped.replace("SetPoint", "Setpoint"))
-    p = tmp_path / "machine.toml"
-    p.write_text('extends = "canopen"\n[dbc]\nfile = "stale.dbc"\n')
-    assert exhil_main(["canopen", "dbc", "--profile", str(p), "--check"]) == 1
-    out = capsys.readouterr().out
-    assert "differs from its profile and EDS files: exhil canopen dbc --profile" in out and "stale.dbc" in out
-    assert exhil_main(["canopen", "dbc", "--profile", str(p), "-o", str(tmp_path / "stale.dbc")]) == 0
-    written = (tmp_path / "stale.dbc").read_text()          # the shipped one, but for the profile it names
-    assert written.splitlines()[1:] == shipped.splitlines()[1:] and "generated from machine.toml" in written
-    assert exhil_main(["canopen", "dbc", "--profile", str(p), "--check"]) == 0
-    assert exhil_main(["canopen", "dbc", "--profile", "bench"]) == 2
-    assert "profile bench has no [canopen] table" in capsys.readouterr().err
-
-
-def test_the_profile_maps_every_canopen_role(profile, cfg, contract):
-    for role, target in standard_roles(cfg).items():
-        assert profile.signals.get(role) == target, role
-    for j in JOINTS:
-        for role in (f"{j}.position", f"{j}.valve_command", f"{j}.spool_feedback", f"{j}.valve_status_word"):
-            assert contract.has_role(role)
-    # the loop's frames all take the fast integer layout (dbc/codec.py IntelLayout), not cantools' generic path
-    assert all(c._layout is not None for c in contract.codecs.values())
-
-
-def test_no_id_collision_on_the_canopen_bus(cfg, contract):
-    ids = bus_ids(cfg)                                   # raises on a CANopen ID used twice
-    db = contract.db
-    for name in INTERLOCK_MESSAGES:
-        fid = db.get_message_by_name(name).frame_id
-        assert fid not in ids, f"{name} 0x{fid:03X} collides with {ids.get(fid)}"
-    assert "VALVE_CMD" not in {m.name for m in db.messages}        # 080h is SYNC here
-    frame_ids = [m.frame_id for m in db.messages]
-    assert len(frame_ids) == len(set(frame_ids))
-    assert {m.frame_id for m in db.messages} - {0x7F0} <= set(ids) | {
-        db.get_message_by_name(n).frame_id for n in INTERLOCK_MESSAGES}
-
-
-@pytest.mark.parametrize("name", ["bench", "foreign-j1939", "canopen", "canopen-cyclic"])
-def test_every_contract_carries_the_gateway_fault_codes(name):
-    """The gateway's fault codes (gateway/supervisor.py Fault, the CANopen ones 19-25 after LOCKSTEP_CLOCK)
-    are the value table of its status frame in every shipped DBC, the generated CANopen ones too."""
-    contract = BusContract.from_profile(load_profile(name))
-    assert choice_table(contract, "gateway.fault") == {f.name: int(f) for f in Fault}
-    assert [int(Fault[n]) for n in ("LOCKSTEP_CLOCK", "CANOPEN_HEARTBEAT_LOST", "CANOPEN_NODE_MISSING")] == [18, 19, 25]
-
-
-def _busload(profile_name: str) -> tuple[str, float]:
-    out = subprocess.run([sys.executable, "-m", "exhil.cli", "busload", "--profile", profile_name],
-                         capture_output=True, text=True, timeout=60, check=True).stdout
-    last = out.strip().splitlines()[-1]
-    assert last.startswith("bus load: ")
-    return out, float(last.split()[2])
-
-
-def test_busload_prints_the_canopen_figures():
-    # worst-case bits (55 + 10 n for n data bytes) per ms at 1 Mbit/s: the interlock frames (ECU 8 bytes and
-    # gateway status 8 bytes every 10 ms, the bench request 5 bytes every 100 ms), 6 one-byte heartbeats
-    # every 10 ms, the valves' 4-byte status every 20 ms, and every ms the 3 sensors' 4-byte TPDOs ...
-    common = 135 / 10 + 135 / 10 + 105 / 100 + 6 * 65 / 10 + 3 * 95 / 20 + 3 * 95
-    out, percent = _busload("canopen")
-    assert "SYNC" in out and "VALVES_RPDO1" in out and "BOOM_SENSOR_TPDO1" in out and "BUCKET_VALVE_HEARTBEAT" in out
-    assert percent == pytest.approx((common + 55 + 115) / 10, abs=0.05)      # ... a SYNC and one 6-byte RPDO
-    out, percent = _busload("canopen-cyclic")
-    assert "SYNC" not in out and "BOOM_VALVE_RPDO1" in out
-    assert percent == pytest.approx((common + 3 * 75) / 10, abs=0.05)        # ... three 2-byte RPDOs, no SYNC
 
 
 # ------------------------------------------------------------------------------------------- the listener
@@ -417,199 +288,6 @@ def test_preflight_scan_listens_only_and_names_what_is_wrong(served, gateway_bus
         assert checks["bucket_valve"].status == "FAIL" and "not seen" in checks["bucket_valve"].detail
     finally:
         tap.shutdown()
-
-
-# ------------------------------------------------------------------------------------------- lockstep loop
-class MiniLoop:
-    """The devices in lockstep (no threads) and a gateway tick made of the real parts the node loop will
-    use: the node's inbox and inputs (positions on their fast paths, every other frame decoded by the
-    contract and handed to the inputs, which give each device frame to the CANopen device supervision),
-    the Supervisor, the device supervision polled before the verdict, and the SYNC, over a virtual bus.
-    The controller is a constant command."""
-
-    def __init__(self, profile, cfg, command=(0.4, -0.3, 0.2)):
-        self.channel = channel = _channel()
-        self.plant_bus = can.Bus(interface="virtual", channel=channel)
-        self.gw_bus = can.Bus(interface="virtual", channel=channel)
-        self.contract = BusContract.from_profile(profile)
-        self.devices = CanopenDevices(cfg)
-        self.cfg = cfg
-        self.canopen = CanopenAdapter(cfg, self.contract)
-        self.supervisor = Supervisor(profile.timing, [1.0, 1.0, 1.0], Limits.from_profile(profile))
-        self.meas = Measurements()
-        self.inputs = GatewayInputs(self.contract, profile, self.supervisor, self.meas,
-                                    counter_checks(self.contract, profile.timing), adapter=self.canopen)
-        self.inbox = Inbox(self.gw_bus, self.contract, self.inputs.on_frame)
-        self.inputs.route(self.inbox)
-        self.command = command
-        self.period = profile.timing.period
-        self.k = 0
-        self.sent: list[tuple[int, dict]] = []          # (tick, set points on the bus)
-
-    def bring_up(self):
-        self.devices.start_thread(self.plant_bus, lambda: (POSITIONS, self.devices.spool_commands))
-        try:
-            self.canopen.bring_up(self.gw_bus)
-        finally:
-            self.devices.stop_thread()
-        self.inbox.discard_pending()                     # what the bring-up left queued
-        self.devices.set_clock(0.0)
-        self.canopen.start(0.0)
-
-    def tick(self):
-        t = self.k * self.period
-        # plant: the frames of the last tick, then this tick's device frames
-        while (m := self.plant_bus.recv(0)) is not None:
-            self.devices.receive(m)
-        for f in self.devices.tick(t, POSITIONS, self.devices.spool_commands):
-            self.plant_bus.send(f)
-        # gateway: read, supervise, write
-        self.inbox.drain(t)
-        meas = self.meas
-        positions = {j: float(meas.position[i]) for i, j in enumerate(JOINTS) if meas.position_time[i] == t}   # read this tick
-        self.canopen.check(t, self.supervisor)
-        verdict = self.supervisor.evaluate(t, meas.position, meas.position_time, ecu_age=0.0,
-                                           ecu_enabled=True, estop=False)
-        values = {f"{j}.valve_command": (self.command[i] if verdict.drive else 0.0) for i, j in enumerate(JOINTS)}
-        for msg in self.contract.encode_roles(values, CanFrame.build):
-            self.gw_bus.send(msg)
-        self.canopen.after_commands(t, self.gw_bus.send)
-        self.sent.append((self.k, values))
-        self.k += 1
-        return positions, verdict
-
-    def run(self, n):
-        for _ in range(n):
-            out = self.tick()
-        return out
-
-    def close(self):
-        self.plant_bus.shutdown()
-        self.gw_bus.shutdown()
-
-
-@pytest.fixture
-def loop(profile, cfg):
-    lp = MiniLoop(profile, cfg)
-    lp.bring_up()
-    yield lp
-    lp.close()
-
-
-def test_lockstep_loop_runs_the_pdos_through_the_contract(loop):
-    positions, verdict = loop.run(50)
-    assert verdict.drive and verdict.fault is Fault.NONE
-    assert positions == {j: round(p / 5e-6) * 5e-6 for j, p in zip(JOINTS, POSITIONS)}
-    assert loop.devices.spool_commands == pytest.approx([0.4, -0.3, 0.2], abs=1 / 16384)
-    assert loop.supervisor.fault is Fault.NONE
-
-
-@pytest.mark.parametrize("node, action, kw, fault", [
-    ("arm_valve", "emcy", {"code": 0x2310}, Fault.CANOPEN_EMCY),
-    ("boom_valve", "enter_pre_operational", {}, Fault.CANOPEN_NMT_STATE),
-    ("bucket_valve", "leave_active", {"to": "DISABLED"}, Fault.CANOPEN_VALVE_NOT_ACTIVE),
-    ("arm_sensor", "stop_heartbeat", {}, Fault.CANOPEN_HEARTBEAT_LOST),
-])
-def test_each_device_fault_puts_the_set_points_to_neutral_in_its_tick(loop, node, action, kw, fault):
-    loop.run(20)
-    assert loop.supervisor.fault is Fault.NONE
-    injected_at = loop.k
-    loop.devices.inject(node, action, **kw)
-    for _ in range(60):
-        _, verdict = loop.tick()
-        if verdict.fault is not Fault.NONE:
-            break
-    assert verdict.fault is fault, loop.supervisor.history_summary()
-    detected_at = loop.k - 1
-    reason = loop.supervisor.fault_reason
-    spec = loop.cfg.node(node)
-    assert f"{node} (node 0x{spec.node_id:02X})" in reason
-    assert loop.supervisor.fault_joint == JOINTS.index(spec.joint) + 1
-    if fault is Fault.CANOPEN_EMCY:
-        assert "2310h" in reason and "current" in reason
-    # the set points of the tick that saw the fault are neutral on the bus
-    assert all(v == 0.0 for v in loop.sent[detected_at][1].values())
-    if fault is Fault.CANOPEN_HEARTBEAT_LOST:
-        # no frame shows a lost heartbeat: it is found the tick after the consumer time has run out
-        assert (detected_at - injected_at) * loop.period <= loop.cfg.heartbeat_consumer_time + loop.cfg.heartbeat_time + 0.002
-    else:
-        # the frame that shows it is read by the gateway the tick after the plant sent it (one period)
-        assert detected_at - injected_at <= 2
-    loop.run(3)
-    assert loop.devices.spool_commands == [0.0, 0.0, 0.0]
-
-
-def test_a_malformed_emcy_is_counted_and_latches_a_fault_in_its_tick(loop, cfg):
-    """A 3-byte EMCY (CiA 301: 8), as a device that is not ours might send it: the gateway does not skip it."""
-    loop.run(20)
-    other = can.Bus(interface="virtual", channel=loop.channel)
-    try:
-        other.send(can.Message(arbitration_id=0x80 + 0x22, data=b"\x10\x23\x02", is_extended_id=False))
-        sent_at = loop.k
-        for _ in range(5):
-            _, verdict = loop.tick()
-            if verdict.fault is not Fault.NONE:
-                break
-    finally:
-        other.shutdown()
-    assert verdict.fault is Fault.CANOPEN_EMCY, loop.supervisor.history_summary()
-    reason = loop.supervisor.fault_reason
-    assert "arm_valve (node 0x22)" in reason and "malformed EMCY (3 bytes, error code 2310h" in reason
-    assert loop.canopen.supervision.summary()["arm_valve"]["malformed_emcy"] == 1
-    assert loop.k - 1 == sent_at and all(v == 0.0 for v in loop.sent[-1][1].values())   # neutral in that tick
-
-
-def test_a_valve_without_set_points_goes_to_its_fault_state_on_its_deadline(loop):
-    loop.run(10)
-    valve = loop.devices["boom_valve"]
-    assert valve.state == "ACTIVE"
-    deadline = valve.od.read(0x1400, 5) / 1000.0
-    # the gateway stops sending; the plant runs on alone (as after a killed gateway)
-    t = loop.k * loop.period
-    emcys = []
-    for k in range(10):
-        frames = loop.devices.tick(t + (k + 1) * loop.period, POSITIONS, [0, 0, 0])
-        emcys += [f for f in frames if f.arbitration_id == 0x80 + valve.node_id]
-        if valve.state != "ACTIVE":
-            break
-    assert valve.state == "FAULT_DISABLED" and (k + 1) * loop.period <= deadline + loop.period + 1e-9
-    assert loop.devices.spool_commands == [0.0, 0.0, 0.0]
-    assert emcys and int.from_bytes(emcys[0].data[:2], "little") == 0x8250       # CiA 301: RPDO timeout
-
-
-def test_device_supervision_is_pure_and_latches_nothing_itself(cfg, contract):
-    sup = DeviceSupervision.from_contract(cfg, contract)
-    hb = contract.encode_roles({"boom_valve.nmt_state": 0x7F})[0]
-    assert sup.on_frame(contract.decode(hb), 0.0) and sup.poll(0.0) == []      # before start: bring-up states
-    sup.start(1.0)
-    assert sup.poll(1.02) == []
-    faults = sup.poll(1.2)
-    assert {f.fault for f in faults} == {Fault.CANOPEN_HEARTBEAT_LOST} and len(faults) == 6
-    assert sup.poll(1.3) == []                                      # each loss reported once
-    ok = contract.encode_roles({"boom_valve.nmt_state": 0x05})[0]
-    sup.on_frame(contract.decode(ok), 1.31)
-    reset = contract.encode_roles({"boom_valve.emcy_code": 0, "boom_valve.emcy_register": 0})[0]
-    sup.on_frame(contract.decode(reset), 1.31)
-    assert sup.poll(1.31) == []                                     # code 0000h: errors gone, no fault
-
-
-# ------------------------------------------------------------------------------------------- cyclic profile
-def test_cyclic_profile_sends_positions_on_the_event_timer_without_sync():
-    profile = load_profile("canopen-cyclic")
-    cfg = canopen_config(profile)
-    assert not cfg.sync
-    lp = MiniLoop(profile, cfg)
-    try:
-        lp.bring_up()
-        assert lp.canopen.frames_after_commands == ()
-        seen = 0
-        for _ in range(20):
-            positions, verdict = lp.tick()
-            seen += len(positions) == 3
-        assert seen >= 18 and verdict.drive
-        assert lp.devices.spool_commands == pytest.approx([0.4, -0.3, 0.2], abs=1 / 16384)
-    finally:
-        lp.close()
 
 
 # ------------------------------------------------------------------------------------------- processes

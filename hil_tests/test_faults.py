@@ -254,8 +254,8 @@ def test_random_frames_never_raise_and_never_move_the_machine(batch):
             sent = gw.command.command
             if np.any(sent != 0.0):
                 assert gw.command.driving
-                assert np.all(np.isfinite(gw.measurements.position))
-                assert np.all(t - gw.measurements.position_time <= profile.timing.sensor_timeout + 1e-9)
+                assert np.all(np.isfinite(gw.measurements.tick_position))
+                assert np.all(t - np.asarray(gw.measurements.position_time) <= profile.timing.sensor_timeout + 1e-9)
                 assert gw.supervisor.fault is Fault.NONE
     finally:
         bus.shutdown()
@@ -296,8 +296,8 @@ def test_100k_random_frames_through_decoders_and_supervisor():
             gw.step(t)
             if np.any(gw.command.command != 0.0):
                 driven += 1
-                assert np.all(np.isfinite(gw.measurements.position))
-                assert np.all(t - gw.measurements.position_time <= profile.timing.sensor_timeout + 1e-9)
+                assert np.all(np.isfinite(gw.measurements.tick_position))
+                assert np.all(t - np.asarray(gw.measurements.position_time) <= profile.timing.sensor_timeout + 1e-9)
                 assert gw.supervisor.fault is Fault.NONE
         assert gw.stats.ticks == 100_000
         assert decoded > 50_000 and valid > 20_000          # the random frames did reach the checks

@@ -312,7 +312,7 @@ class GatewaySink(_Sink):
                 feedback = self._checked_feedback(feedback)
             self._pack(self._buf, (h & self._mask) * self._size,
                        tick, t, clock.last_wake[1] if self._realtime else t_begin, cycle_time, gw.overruns,
-                       ref.tobytes(), *ref_velocity, meas.position.tobytes(), d.error_rate.tobytes(),
+                       ref.tobytes(), *ref_velocity, meas.tick_position.tobytes(), d.error_rate.tobytes(),
                        d.error_accel.tobytes(), d.sliding.tobytes(), d.gain.tobytes(), feedback.tobytes(),
                        *(core.feedforward_command if drive else core.feedforward.command(ref_velocity)),
                        command.tobytes(), gw.stats.last)
@@ -333,7 +333,7 @@ class GatewaySink(_Sink):
         # the arrays whose bytes go in the row are float64 (3,) by construction: checked once
         gw = self.node
         d = gw.controller.diagnostics
-        for name, a in (("positions", gw.measurements.position), ("diagnostics.error_rate", d.error_rate),
+        for name, a in (("positions", gw.measurements.tick_position), ("diagnostics.error_rate", d.error_rate),
                         ("diagnostics.error_accel", d.error_accel), ("diagnostics.sliding", d.sliding),
                         ("diagnostics.gain", d.gain), ("command", gw.command.command)):
             if not is_raw_ok(a):
