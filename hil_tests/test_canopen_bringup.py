@@ -207,7 +207,7 @@ def test_a_listen_only_gateway_brings_up_nothing_and_configures_nothing(profile,
     try:
         for mode in ("listen-only", "dry-run"):
             gateway = build_gateway(gw_bus, prof, RunConfig(profile="canopen", gateway_mode=mode))
-            assert gateway.canopen is not None
+            assert gateway.adapter.name == "canopen"
             gateway.bring_up()
             gateway.finish()
         time.sleep(0.05)

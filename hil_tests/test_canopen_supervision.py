@@ -20,10 +20,12 @@ from dbc.codec import BusContract
 from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from exhil_lib.profile import load_profile
-from gateway.canopen_loop import CanopenGateway
+from gateway.assembly import counter_checks
+from gateway.canopen_loop import CanopenAdapter
 from exhil_lib.busio import Inbox
 from gateway.device_supervision import DeviceSupervision
 from gateway.inputs import GatewayInputs
+from gateway.records import Measurements
 from gateway.supervisor import Fault, Limits, Supervisor
 from plant_server.canopen_devices import CanopenDevices
 # the fixtures are imported so pytest finds them in this module
@@ -45,9 +47,11 @@ class MiniLoop:
         self.contract = BusContract.from_profile(profile)
         self.devices = CanopenDevices(cfg)
         self.cfg = cfg
-        self.canopen = CanopenGateway(cfg, self.contract)
+        self.canopen = CanopenAdapter(cfg, self.contract)
         self.supervisor = Supervisor(profile.timing, [1.0, 1.0, 1.0], Limits.from_profile(profile))
-        self.inputs = GatewayInputs(self.contract, profile, self.supervisor, interlock=None, canopen=self.canopen)
+        self.meas = Measurements()
+        self.inputs = GatewayInputs(self.contract, profile, self.supervisor, self.meas,
+                                    counter_checks(self.contract, profile.timing), adapter=self.canopen)
         self.inbox = Inbox(self.gw_bus, self.contract, self.inputs.on_frame)
         self.inputs.route(self.inbox)
         self.command = command
@@ -73,15 +77,16 @@ class MiniLoop:
         for f in self.devices.tick(t, POSITIONS, self.devices.spool_commands):
             self.plant_bus.send(f)
         # gateway: read, supervise, write
-        inputs = self.inputs
         self.inbox.drain(t)
-        positions = {j: inputs.pos[i] for i, j in enumerate(JOINTS) if inputs.pos_time[i] == t}   # read this tick
+        meas = self.meas
+        positions = {j: float(meas.position[i]) for i, j in enumerate(JOINTS) if meas.position_time[i] == t}   # read this tick
         self.canopen.check(t, self.supervisor)
-        verdict = self.supervisor.evaluate(t, inputs.pos, inputs.pos_time, ecu_age=0.0,
+        verdict = self.supervisor.evaluate(t, meas.position, meas.position_time, ecu_age=0.0,
                                            ecu_enabled=True, estop=False)
         values = {f"{j}.valve_command": (self.command[i] if verdict.drive else 0.0) for i, j in enumerate(JOINTS)}
-        for msg in self.contract.encode_roles(values, CanFrame.build) + self.canopen.after_commands():
+        for msg in self.contract.encode_roles(values, CanFrame.build):
             self.gw_bus.send(msg)
+        self.canopen.after_commands(t, self.gw_bus.send)
         self.sent.append((self.k, values))
         self.k += 1
         return positions, verdict
@@ -209,7 +214,7 @@ def test_cyclic_profile_sends_positions_on_the_event_timer_without_sync():
     lp = MiniLoop(profile, cfg)
     try:
         lp.bring_up()
-        assert lp.canopen.after_commands() == []
+        assert lp.canopen.frames_after_commands == ()
         seen = 0
         for _ in range(20):
             positions, verdict = lp.tick()

@@ -104,6 +104,10 @@ version = "0.1.0"
 [project.entry-points."exhil.plant_adapters"]
 {name} = "{module}:CountingCan"
 
+# a machine protocol has two sides: its gateway side here is the plain CAN one, as the bench's
+[project.entry-points."exhil.gateway_adapters"]
+{name} = "gateway.machine_adapter:MachineAdapter"
+
 [tool.setuptools]
 packages = ["{module}"]
 '''
@@ -136,6 +140,7 @@ def test_an_adapter_from_an_installed_package_is_the_one_its_profile_names(tmp_p
         plant = nodes["plant"]
         try:
             assert type(plant.adapter).__module__ == module and plant.report()["adapter"] == name
+            assert type(gateway.adapter).__name__ == "MachineAdapter"
             assert plant.report()["devices"] == {"sensor_ticks": plant.ticks} and plant.ticks > 20000
             assert gateway.metrics()["average"]["rmse_mm"] == 0.09743841204643182     # the bench's S1
         finally:

@@ -92,7 +92,7 @@ def _gateway(args, stop) -> int:
         return _stalled("gateway", profile, stalled)
     if not result["completed"]:
         print(f"gateway stopped{' by Ctrl-C' if interrupted else ''}: no result: {result['why']}")
-        return 130 if interrupted else (1 if gw.cycle_aborted or gw.supervisor.fault_code else 0)
+        return 130 if interrupted else (1 if gw.sequencer.cycle_aborted or gw.supervisor.fault_code else 0)
     print_result(result)
     if args.strict and not result["valid"]:
         print("gateway: --strict: the result is not valid: " + "; ".join(result["invalid_because"]))

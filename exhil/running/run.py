@@ -335,7 +335,7 @@ def result_dict(cfg: RunConfig, profile: Profile, gateway: GatewayNode, clock, w
     else:
         out.update(why=why, fault={"code": sup.fault.name, "joint": sup.fault_joint, "reason": sup.fault_reason,
                                    "t": sup.fault_time if sup.fault_code else None},
-                   phase=gateway.phase)
+                   phase=gateway.sequencer.phase)
         if sup.fault_code and gateway.record.samples:
             # the cycle up to the fault: not a result, but what a campaign's row of this sample holds
             metrics = gateway.metrics()
@@ -405,7 +405,7 @@ def _run_embedded(cfg: RunConfig, profile: Profile, make, *, telemetry, plant_fa
                         on_tick(t, plant, ecu, gateway)
                     # a run of one cycle ends with it, or with a fault that no one here will reset; a run
                     # of max_time lasts that long whatever happens (the tests that drive a sequence)
-                    if t >= limit or (max_time is None and (gateway.cycle_done or gateway.cycle_aborted
+                    if t >= limit or (max_time is None and (gateway.sequencer.cycle_done or gateway.sequencer.cycle_aborted
                                                             or gateway.supervisor.fault_code)):
                         break
         finally:
