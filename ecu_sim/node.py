@@ -344,13 +344,13 @@ class EcuNode(NodeRuntime):
     def _announce(self) -> None:
         self.inbox.drain(self._now)
         self._autostart_if_due()
-        self._drive_enable_output()
+        self._write_enable_output()
         self._send_status()
 
-    def _drive_enable_output(self) -> None:
+    def _write_enable_output(self) -> None:
         """The enable chain's output, every tick: on in the modes that may move the machine (AUTO)."""
         if self.enable_output is not None:
-            self.enable_output.drive(self.mode in self._enabled_in)
+            self.enable_output.write(self.mode in self._enabled_in)
 
     def finish(self) -> None:
         """On the way out: the enable output off (the valves' supply is cut now, not once it is stale)."""
@@ -386,7 +386,7 @@ class EcuNode(NodeRuntime):
                 self._set_mode("MANUAL", "gateway heartbeat lost")
             self._gateway_ready = False
         self._autostart_if_due()
-        self._drive_enable_output()
+        self._write_enable_output()
         # the heartbeat is due by the clock's tick number, not by steps taken: a lockstep ECU that fell
         # behind skips ticks to catch up, and must not stretch its heartbeat period while it does
         slot = int(round(t / self.timing.period)) // self._status_every

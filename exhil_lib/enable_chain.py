@@ -10,7 +10,7 @@ the supply is on only while the output says so and is alive.
 
 The bench emulates the wire out of band, never as a CAN frame:
 
-- the ECU writes its enable output every tick with a counter (`EnableOutput.drive`): on only in the
+- the ECU writes its enable output every tick with a counter (`EnableOutput.write`): on only in the
   modes the profile's `[safety] enabled_in` names (AUTO);
 - the plant reads it every tick (`ValveSupply.on`): no supply when the output is off, when its counter
   has not moved for `stale_after` (a dead or hung ECU), or when there is no wire at all (no ECU ever
@@ -113,7 +113,7 @@ def _map(path: Path, create: bool) -> tuple[mmap.mmap, memoryview] | None:
 
 
 class EnableOutput:
-    """The ECU's end of the wire: `drive(enabled)` every tick; `close()` turns it off for good."""
+    """The ECU's end of the wire: `write(enabled)` every tick; `close()` turns it off for good."""
 
     def __init__(self, spec: SafetySpec, bus):
         self.spec = spec
@@ -130,7 +130,7 @@ class EnableOutput:
                 raise BadValue(f"enable chain: cannot create {self._path} (the ECU's enable output)")
             self._mm, self._word = mapped
 
-    def drive(self, enabled: bool) -> None:
+    def write(self, enabled: bool) -> None:
         """Each tick: the output's state, and a new count that says the ECU is alive."""
         self.counter = (self.counter + 1) & 0x3FFFFFFFFFFFFFFF
         self._word[0] = (self.counter << 1) | (1 if enabled else 0)

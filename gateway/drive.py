@@ -40,7 +40,7 @@ class Drive:
         interlock.begin_if_due(t, verdict, positions)
         ref, ref_velocity, out.index, cycle_time = sequencer.reference(t)
         driving = out.driving
-        if verdict.drive and (interlock.armed or self.jog is not None):
+        if verdict.may_move and (interlock.armed or self.jog is not None):
             if not driving:
                 held = sequencer.hold_here(positions)      # start (or resume) where it stands
                 if held is not None:

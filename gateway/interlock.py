@@ -64,7 +64,7 @@ class StartInterlock:
 
     def begin_if_due(self, t: float, verdict, positions) -> None:
         """The START that armed the gateway begins its cycle (after the start delay, not during one)."""
-        if self.armed and self.start_request is not None and verdict.drive and self.sequencer.may_start(t):
+        if self.armed and self.start_request is not None and verdict.may_move and self.sequencer.may_start(t):
             self.cycle_seq, self.start_request = self.start_request, None
             self.sequencer.start(t, positions)
 

@@ -68,7 +68,7 @@ class Fault(enum.IntEnum):
 
 @dataclass
 class Verdict:
-    drive: bool       # the valves may move: the ECU enables them, the data is good, no fault
+    may_move: bool    # the valves may move: the ECU enables them, the data is good, no fault
     fault: Fault
     joint: int        # 0 none, 1 boom, 2 arm, 3 bucket
     reason: str
@@ -356,6 +356,6 @@ class Supervisor:
         self._was_enabled = ecu_ok
         # one verdict object, filled in each tick (no allocation in the loop): read it before the next
         v = self._verdict
-        v.drive = ecu_ok and data_ok and self.fault is Fault.NONE
+        v.may_move = ecu_ok and data_ok and self.fault is Fault.NONE
         v.fault, v.joint, v.reason, v.enabled = self.fault, self.fault_joint, self.fault_reason, ecu_ok
         return v

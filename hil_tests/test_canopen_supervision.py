@@ -83,7 +83,7 @@ class MiniLoop:
         self.canopen.check(t, self.supervisor)
         verdict = self.supervisor.evaluate(t, meas.position, meas.position_time, ecu_age=0.0,
                                            ecu_enabled=True, estop=False)
-        values = {f"{j}.valve_command": (self.command[i] if verdict.drive else 0.0) for i, j in enumerate(JOINTS)}
+        values = {f"{j}.valve_command": (self.command[i] if verdict.may_move else 0.0) for i, j in enumerate(JOINTS)}
         for msg in self.contract.encode_roles(values, CanFrame.build):
             self.gw_bus.send(msg)
         self.canopen.after_commands(t, self.gw_bus.send)
@@ -111,7 +111,7 @@ def loop(profile, cfg):
 
 def test_lockstep_loop_runs_the_pdos_through_the_contract(loop):
     positions, verdict = loop.run(50)
-    assert verdict.drive and verdict.fault is Fault.NONE
+    assert verdict.may_move and verdict.fault is Fault.NONE
     assert positions == {j: round(p / 5e-6) * 5e-6 for j, p in zip(JOINTS, POSITIONS)}
     assert loop.devices.spool_commands == pytest.approx([0.4, -0.3, 0.2], abs=1 / 16384)
     assert loop.supervisor.fault is Fault.NONE
@@ -219,7 +219,7 @@ def test_cyclic_profile_sends_positions_on_the_event_timer_without_sync():
         for _ in range(20):
             positions, verdict = lp.tick()
             seen += len(positions) == 3
-        assert seen >= 18 and verdict.drive
+        assert seen >= 18 and verdict.may_move
         assert lp.devices.spool_commands == pytest.approx([0.4, -0.3, 0.2], abs=1 / 16384)
     finally:
         lp.close()

@@ -171,7 +171,7 @@ def test_overrun_streak_is_a_fault():
         v = sup.evaluate(k * PERIOD, pos, times, ecu_age=0.0, ecu_enabled=True, estop=False, overruns=overruns)
         assert v.fault is Fault.NONE
     v = sup.evaluate(3 * PERIOD, pos, times, ecu_age=0.0, ecu_enabled=True, estop=False, overruns=3)
-    assert v.fault is Fault.OVERRUN_STREAK and not v.drive
+    assert v.fault is Fault.OVERRUN_STREAK and not v.may_move
 
 
 def test_error_frames_report_bus_error_and_bus_off():

@@ -139,7 +139,7 @@ def test_the_scene_puts_the_links_and_cylinders_where_the_linkage_does():
 def test_a_recording_has_the_bridges_channels_and_schemas(tmp_path):
     """`exhil record` writes what the bridge serves: the same topics, schemas and messages."""
     from mcap.reader import make_reader
-    from exhil.running.run import RunConfig, resolve_profile, run_embedded_lockstep
+    from exhil.running.run import RunConfig, resolve_profile, run_embedded_realtime
     from exhil.telemetry.publish.publisher import Telemetry
     rv = f"tcp/127.0.0.1:{free_tcp_port()}"
     f, ready = tmp_path / "r.mcap", tmp_path / "r.ready"
@@ -151,9 +151,15 @@ def test_a_recording_has_the_bridges_channels_and_schemas(tmp_path):
         while not ready.exists():
             assert rec.poll() is None and time.monotonic() < end, rec.stdout.read()
             time.sleep(0.05)
-        with Telemetry("bench", ZenohSettings(rendezvous=rv)) as tel:
+        # the bus view is made from two loop summaries in a row: at the default 0.1 s of wall time a 1.5 s
+        # lockstep run (0.2 s of wall time when the host is quiet) gave one, now and then, and no view/bus
+        # in real time, as a recording is made: a lockstep run publishes its 1.5 s in 0.2 s, faster than a
+        # machine ever does, and Zenoh's congestion control (drop) lost half of it now and then (680-800 of
+        # 1501 ticks in 2 of 10 runs)
+        with Telemetry("bench", ZenohSettings(rendezvous=rv), loop_period=0.02) as tel:
             time.sleep(0.3)
-            gw, *_ = run_embedded_lockstep(RunConfig(), resolve_profile(RunConfig()), telemetry=tel, max_time=1.5)
+            gw, *_ = run_embedded_realtime(RunConfig(mode="realtime"), resolve_profile(RunConfig()), telemetry=tel,
+                                           max_time=1.5)
         out, _ = rec.communicate(timeout=60)
     finally:
         rec.kill()

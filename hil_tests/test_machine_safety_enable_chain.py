@@ -112,7 +112,7 @@ def test_the_wire_between_processes_fails_safe(tmp_path):
     code = ("import sys, time\nfrom exhil_lib.enable_chain import enable_output\nfrom exhil_lib.profile import load_profile, BusSpec\n"
             f"out = enable_output(load_profile('bench').with_bus(BusSpec.parse({str(profile.bus)!r})))\n"
             "print('up', flush=True)\nend = time.monotonic() + float(sys.argv[1])\n"
-            "while time.monotonic() < end:\n    out.drive(True)\n    time.sleep(0.001)\nout.close()\n")
+            "while time.monotonic() < end:\n    out.write(True)\n    time.sleep(0.001)\nout.close()\n")
 
     def watch(seconds):
         states, t0 = [], time.monotonic()
@@ -164,7 +164,7 @@ def test_over_vcan_the_wire_works_and_the_gateway_hears_only_others_on_its_ident
     code = ("import time\nfrom exhil_lib.enable_chain import enable_output\nfrom exhil_lib.profile import load_profile, BusSpec\n"
             "out = enable_output(load_profile('bench').with_bus(BusSpec.parse('socketcan:vcan0')))\n"
             "print('up', flush=True)\nend = time.monotonic() + 1.0\n"
-            "while time.monotonic() < end:\n    out.drive(True)\n    time.sleep(0.001)\nout.close()\n")
+            "while time.monotonic() < end:\n    out.write(True)\n    time.sleep(0.001)\nout.close()\n")
     ecu = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
     try:
         assert ecu.stdout.readline().strip() == "up"
