@@ -410,12 +410,12 @@ def test_the_engine_keeps_order_when_asked_and_reports_a_job_that_raised(engine)
     assert isinstance(done["b"].error, ValueError) and not done["b"].lost      # the job's error, not a loss
 
 
-def test_the_bench_prints_and_writes_speedup_and_overhead(tmp_path, capsys):
+def test_the_campaign_benchmark_prints_and_writes_speedup_and_overhead(tmp_path, capsys):
     # the command works and says what it measured; the figures themselves are for a quiet machine
     from exhil.cli import main
     out = tmp_path / "bench.json"
-    assert main(["campaign", str(write_campaign(tmp_path)), "--bench", "--bench-samples", "4",
-                 "--bench-repeats", "1", "--json", str(out)]) == 0
+    assert main(["campaign", str(write_campaign(tmp_path)), "--benchmark", "--benchmark-samples", "4",
+                 "--benchmark-repeats", "1", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["samples"] == 4 and r["speedup"] > 0 and r["speedup"] == r["speedup_each"][0]
     assert r["overhead_fraction"] == r["overhead_each"][0] and math.isfinite(r["overhead_fraction"])

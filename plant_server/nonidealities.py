@@ -1,6 +1,6 @@
 """The plant's non-idealities one by one, as machine-parameter overrides (dotted paths, for
 exhil_lib.machine.with_plant_overrides or a scenario's [plant] table), with the realistic machine's
-values (machines/realistic.toml). Pure data: the benchmark (plant_server/bench_plant.py) and the
+values (machines/realistic.toml). Pure data: the benchmark (exhil/benchmarks/plant.py) and the
 one-at-a-time study (exhil/studies/plant_study.py) take them from here.
 
     for name, what in one_at_a_time(load_machine("realistic")):

@@ -19,7 +19,7 @@ nodes in one process. docs/performance.md has the figures.
 prints what one bus-free S1 run (FO-ASTSMC) costs in CPU, measured in several ways, on the bench and the
 realistic machine: warm (the thread's CPU, median of 3), the same run under cProfile, a fresh process
 (imports, numba's cache, the run: its children's CPU), and the plant kernel alone over the run's own
-plant inputs (exhil.campaign.bench's replay), each also as a multiple of the kernel's.
+plant inputs (exhil.campaign.benchmark's replay), each also as a multiple of the kernel's.
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def _costs() -> None:
     import subprocess
     import time
 
-    from exhil.campaign.bench import _sample_and_kernel
+    from exhil.campaign.benchmark import _sample_and_kernel
     from exhil.campaign.runner import base_scenarios, gain_dicts, make_job
     from exhil.campaign.spec import load_campaign
     from exhil.running.run import RunConfig

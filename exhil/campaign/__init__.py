@@ -10,7 +10,7 @@ the worst samples, each rerun alone with `exhil run --sample CAMPAIGN:K`.
 - table.py   the results table (CSV, streamed, resumable)
 - driver.py  running the missing samples through the engine, with progress
 - report.py  Markdown and PNG
-- bench.py   `exhil campaign --bench`: samples/s on 1 and 2 workers, the engine's overhead
+- benchmark.py `exhil campaign --benchmark`: samples/s on 1 and 2 workers, the engine's overhead
 - cli.py     the command
 """
 

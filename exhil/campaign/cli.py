@@ -32,11 +32,11 @@ def add_parser(sub) -> None:
     c.add_argument("--yes", "-y", action="store_true",
                    help=f"do not ask before a campaign estimated to take over {LONG_S // 60} min here")
     c.add_argument("--report-only", action="store_true", help="only write the report from the table")
-    c.add_argument("--bench", action="store_true",
+    c.add_argument("--benchmark", action="store_true",
                    help="measure samples/s on 1 and 2 workers and the engine's overhead (writes nothing else)")
-    c.add_argument("--json", help="--bench: write the figures as JSON to this file")
-    c.add_argument("--bench-samples", type=positive(int), default=16, help="--bench: samples per measurement (default 16)")
-    c.add_argument("--bench-repeats", type=positive(int), default=3, help="--bench: repetitions, medians reported (default 3)")
+    c.add_argument("--json", help="--benchmark: write the figures as JSON to this file")
+    c.add_argument("--benchmark-samples", type=positive(int), default=16, help="--benchmark: samples per measurement (default 16)")
+    c.add_argument("--benchmark-repeats", type=positive(int), default=3, help="--benchmark: repetitions, medians reported (default 3)")
     c.set_defaults(func=main)
 
 
@@ -71,11 +71,11 @@ def _confirm(e, args) -> bool:
 
 def main(args) -> int:
     campaign = _campaign(args)
-    if args.json and not args.bench:
-        raise BadValue("--json is for --bench (a campaign writes its table and report in --out)")
-    if args.bench:
-        from exhil.campaign.bench import main as bench_main
-        return bench_main(campaign, args)
+    if args.json and not args.benchmark:
+        raise BadValue("--json is for --benchmark (a campaign writes its table and report in --out)")
+    if args.benchmark:
+        from exhil.campaign.benchmark import main as benchmark_main
+        return benchmark_main(campaign, args)
     out = Path(args.out or f"campaign-{campaign.name}"
                + (f"-{args.horizon:g}s" if args.horizon is not None else ""))
     lost, summary = 0, {}

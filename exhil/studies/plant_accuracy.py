@@ -13,7 +13,7 @@ For the paper's machine (profile bench) and the realistic machine (profile reali
   replay: a small phase error of a lightly damped oscillation grows to its amplitude) and over windows of
   10 ms and 100 ms that each start from the reference's state (what the integration adds within the time
   the closed loop takes to correct it);
-- the kernel's own cost per period over the replay (`plant_server.bench_plant.kernel_replay`: process
+- the kernel's own cost per period over the replay (`exhil.benchmarks.plant.kernel_replay`: process
   CPU time of the compiled calls, medians of interleaved repetitions);
 - the choice, per machine: the cheapest integration whose worst position error over the 100 ms windows
   (S1 and S2) is within one step of the position signal's resolution (the DBC's 5 um);
@@ -225,7 +225,7 @@ def accuracy(h: History, progress=print) -> dict:
 def kernel_costs(histories: list[History], integrations) -> dict:
     """{label: {(scheme, n): median kernel CPU us per period}} over each machine's S1 history, the
     integrations interleaved in each repetition."""
-    from plant_server.bench_plant import kernel_replay
+    from exhil.benchmarks.plant import kernel_replay
     from plant_server.model import ExcavatorPlant
 
     samples = {}

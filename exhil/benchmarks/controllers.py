@@ -1,6 +1,6 @@
 """Cost of one controller update() for three joints: median and p99 in microseconds.
 
-    python -m gateway.bench_controllers [--controller NAME ...] [--n 20000] [--period 0.001]
+    python -m exhil.benchmarks.controllers [--controller NAME ...] [--n 20000] [--period 0.001]
 
 Each installed controller (or the named ones) is built from its default gain file, reset, and fed a
 precomputed, realistic error signal (a few mm, slowly varying, with 10 um quantisation); the time of

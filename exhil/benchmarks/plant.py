@@ -1,8 +1,8 @@
 """Benchmark of ExcavatorPlant.step: median and p99 wall time per control period, in microseconds.
 
-    python -m plant_server.bench_plant [--steps 20000] [--dt 0.001] [--machine realistic]
+    python -m exhil.benchmarks.plant [--steps 20000] [--dt 0.001] [--machine realistic]
                                        [--scheme trapezoidal] [--max-substep 1e-4]
-    python -m plant_server.bench_plant --nonidealities [--rounds 12]
+    python -m exhil.benchmarks.plant --nonidealities [--rounds 12]
 
 Runs the plant with changing random commands (a busy hydraulic state, not a resting one) after a
 warm-up that triggers compilation (or loads it from numba's cache); --scheme and --max-substep set the
@@ -11,7 +11,7 @@ each non-ideality costs: the paper's machine with that one on (plant_server/noni
 realistic machine, interleaved in short blocks (this machine's load drifts), medians per step.
 
 `kernel_replay` times the compiled kernel alone over a recorded command history (the plant accuracy
-study and `exhil campaign --bench` use it).
+study and `exhil campaign --benchmark` use it).
 """
 
 from __future__ import annotations

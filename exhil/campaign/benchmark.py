@@ -1,4 +1,4 @@
-"""`exhil campaign --bench [--json F]`: what the engine gives and what it costs, on this machine.
+"""`exhil campaign --benchmark [--json F]`: what the engine gives and what it costs, on this machine.
 
 - samples/s with 1 and with 2 workers of the embedded LocalCluster: the same N samples of the campaign
   (the first N), through the whole campaign path (submission, scheduling, results streamed into a table
@@ -20,14 +20,14 @@
   S1 sample (FO-ASTSMC; the first such sample of `tolerances` on the bench, of `realistic-tolerances` on
   the realistic machine), from its job to its row (`run_sample`), and the plant kernel's own CPU time for
   the same periods: the sample's plant inputs (each period's valve commands and rod loads, recorded in one
-  more run of it) replayed through the compiled kernel alone (`plant_server.bench_plant.kernel_replay`),
+  more run of it) replayed through the compiled kernel alone (`exhil.benchmarks.plant.kernel_replay`),
   which must end in the sample's own final plant state, bit for bit (`kernel_replay_equals_sample`): the
   kernel did exactly the sample's work. The kernel alone runs with its data in cache, so this is the
   least the kernel could cost inside the sample and `sample_over_kernel` the most the rest costs
   against it. Both are the worker thread's CPU time (`time.thread_time`: the worker's other threads and
-  the machine's other processes do not count), alternated `--bench-repeats` times, medians.
+  the machine's other processes do not count), alternated `--benchmark-repeats` times, medians.
 
-The machine is shared and noisy: medians of `--bench-repeats` repetitions; for every run, how many
+The machine is shared and noisy: medians of `--benchmark-repeats` repetitions; for every run, how many
 cores the rest of the machine used meanwhile (the machine's busy CPU time, steal included, less this
 process's and its workers', over the run's time), and the load average before and after.
 """
@@ -84,7 +84,7 @@ def _sample_and_kernel(job: dict, repeats: int) -> dict:
 
     from exhil.campaign.runner import run_sample
     from exhil.studies.plant_accuracy import recorded_plants
-    from plant_server.bench_plant import kernel_replay
+    from exhil.benchmarks.plant import kernel_replay
     from plant_server.model import ExcavatorPlant
 
     with recorded_plants() as plants:              # one more run of the sample: its plant's inputs
@@ -227,12 +227,12 @@ def measure(campaign, *, samples: int = 16, repeats: int = 3, over_bus: bool = F
 
 
 def main(campaign, args) -> int:
-    n = args.bench_samples
-    print(f"campaign bench: the first {min(n, campaign.size)} samples of {campaign.name} "
-          f"({'over the bus' if args.over_bus else 'bus-free'}), {args.bench_repeats} repetitions, "
+    n = args.benchmark_samples
+    print(f"campaign benchmark: the first {min(n, campaign.size)} samples of {campaign.name} "
+          f"({'over the bus' if args.over_bus else 'bus-free'}), {args.benchmark_repeats} repetitions, "
           f"embedded clusters of 1 and 2 workers; load average {os.getloadavg()[0]:.2f}", flush=True)
-    r = measure(campaign, samples=n, repeats=args.bench_repeats, over_bus=args.over_bus,
-                sample_repeats=args.bench_repeats, progress=lambda line: print(line, flush=True))
+    r = measure(campaign, samples=n, repeats=args.benchmark_repeats, over_bus=args.over_bus,
+                sample_repeats=args.benchmark_repeats, progress=lambda line: print(line, flush=True))
     print(f"1 worker:  {r['samples_per_s_1_worker']:.3f} samples/s (a sample takes {r['sample_s']:.2f} s)")
     print(f"2 workers: {r['samples_per_s_2_workers']:.3f} samples/s")
     print(f"speedup {r['speedup']:.2f} (median of {', '.join(f'{x:.2f}' for x in r['speedup_each'])}; "
