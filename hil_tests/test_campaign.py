@@ -585,3 +585,19 @@ def test_the_committed_campaign_rows_reproduce(name, folder, tmp_path):
     if faulted:
         f = r["fault"]
         assert by[k]["reason"] == f"fault latched at t = {f['t']:.3f} s: {f['code']}: {f['reason']}"
+
+
+@pytest.mark.parametrize("name, folder", [("realistic-tolerances", "campaign-realistic"),
+                                          ("tolerances", "campaign-tolerances")])
+def test_the_committed_campaign_tables_were_computed_by_today_s_code_and_data(name, folder):
+    """A committed table whose code or data version is not today's is one the docs' own command refuses to
+    resume: its rows are another code's. A change to the code that decides a row's figures (the CODE list
+    of exhil/campaign/version.py) regenerates docs/campaign-*/ in the same change (docs/results-*.md
+    give the command)."""
+    from pathlib import Path
+    from exhil.campaign.version import code_version, data_version
+    meta = json.loads((Path(__file__).resolve().parents[1] / "docs" / folder / "campaign.json").read_text())
+    c = load_campaign(name)
+    assert meta["definition"]["code"] == code_version(), \
+        f"docs/{folder} was computed by other code: regenerate it with the command docs/results-*.md give"
+    assert meta["definition"]["data"] == data_version(c), f"docs/{folder} was computed from other data"
