@@ -105,6 +105,17 @@ def receive_own_group_only(bus: can.BusABC) -> bool:
         sock.close()
 
 
+def drop_what_came_before(bus: can.BusABC, most: int = 100_000) -> int:
+    """Empty a freshly opened bus's socket: python-can binds and joins before IP_MULTICAST_ALL can be
+    turned off, and any group's datagram on the port that came in between is queued already (a listener
+    opened beside a running bench on another group heard 2 of its frames). Nothing a node relies on is
+    lost: it has read nothing yet. Returns how many frames were dropped."""
+    n = 0
+    while n < most and bus.recv(0.0) is not None:
+        n += 1
+    return n
+
+
 _SO_MEMINFO = 55            # Linux: the socket's memory counters (struct sk_meminfo), its drops last
 _SK_MEMINFO_DROPS = 8
 
@@ -171,8 +182,8 @@ def open_bus(spec: BusSpec, *, can_filters: list[dict] | None = None, receive_ow
     try:
         bus = can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
         _traits[bus] = BusTraits(accept, spec.interface in KERNEL_STAMPED, spec.interface in ECHOES_OWN)
-        if spec.interface == "udp_multicast":
-            receive_own_group_only(bus)
+        if spec.interface == "udp_multicast" and receive_own_group_only(bus):
+            drop_what_came_before(bus)
         grow_receive_buffer(bus)           # every backend with a socket (socketcan, udp_multicast)
         return bus
     except OSError as exc:

@@ -112,3 +112,34 @@ def test_two_benches_on_two_groups_of_one_port_run_S1_in_real_time_at_once(tmp_p
         ratio = result["average"]["rmse_mm"] / alone["average"]["rmse_mm"]
         assert 0.5 < ratio < 2.0, (f"RMSE {result['average']['rmse_mm']:.3f} mm beside another bench, "
                                    f"{alone['average']['rmse_mm']:.3f} mm alone")
+
+
+def test_a_bus_opened_while_another_group_floods_its_port_hears_none_of_it():
+    """python-can binds and joins before IP_MULTICAST_ALL can be turned off: another group's datagrams that
+    came in between were queued in the new socket (a listener opened beside a running bench heard 2 of its
+    frames in a test command). open_bus empties the socket once isolated; 40 buses opened during a flood
+    on another group of the port hear none of it."""
+    import threading
+    port = PORT + 9
+    tx = open_bus(BusSpec.parse(f"udp_multicast:239.74.163.90:{port}"))
+    stop = threading.Event()
+
+    def flood():
+        m = can.Message(arbitration_id=0x101, data=b"\1" * 8, is_extended_id=False)
+        while not stop.is_set():
+            tx.send(m)
+    sender = threading.Thread(target=flood, daemon=True)
+    sender.start()
+    heard = 0
+    try:
+        for _ in range(100):
+            rx = open_bus(BusSpec.parse(f"udp_multicast:239.74.163.91:{port}"))
+            try:
+                heard += len(_heard(rx, 0.01))
+            finally:
+                rx.shutdown()
+    finally:
+        stop.set()
+        sender.join(2.0)
+        tx.shutdown()
+    assert heard == 0, f"{heard} frames of another group heard by buses opened during its flood"

@@ -49,7 +49,7 @@ def test_a_late_tick_reads_everything_that_arrived_before_it():
         inbox.use_receive_times(True)
         for m in _positions(BusContract.from_profile(PROFILE), 50):
             tx.send(m)
-        time.sleep(0.05)
+        time.sleep(0.5)          # all 50 in rx's socket (0.05 s was short of it once in a loaded test command)
         clock = time.monotonic
         t0 = clock()
         n = inbox.read_until(t0 - 0.001, clock, lambda: clock() - t0)      # the deadline already passed
