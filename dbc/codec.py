@@ -39,9 +39,11 @@ from pathlib import Path
 import math
 
 import cantools
+import numpy as np
 
 from dbc.e2e import Scheme, j1939_checksum, profile2_crc
 from dbc.frame import Frame
+from dbc.quantise import KIND_FLOAT, KIND_LINEAR, quantise, quantiser_params
 
 DBC_DIR = Path(__file__).resolve().parent
 
@@ -335,30 +337,22 @@ class BusContract:
         to the signal's raw resolution, exactly as cantools encodes and decodes it."""
         return self.quantiser(role)(value)
 
-    def quantiser(self, role: str):
-        """`quantise` for one role as a fast function (the same float operations as cantools'
-        LinearConversion: raw = round((v - offset) / scale); v' = raw * scale + offset)."""
+    def quantiser_params(self, role: str) -> np.ndarray:
+        """What `quantise` (dbc/quantise.py) needs for one role: its kind, range, scale, offset and the
+        profile's [scaling] factor."""
         codec = self.codec_for_role(role)
         lo, hi = codec._limits[role]
         conv = self.signal(role).conversion
-        scale, offset = float(conv.scale), float(conv.offset)
-        f = codec.scales.get(role)
-        if getattr(conv, "is_float", False):
-            if f is None:
-                return lambda v: float(lo if v < lo else (hi if v > hi else v))
-            return lambda v: float(lo if v * f < lo else (hi if v * f > hi else v * f)) / f
+        kind = KIND_FLOAT if getattr(conv, "is_float", False) else KIND_LINEAR
+        return quantiser_params(kind, float(lo), float(hi), float(conv.scale), float(conv.offset),
+                                codec.scales.get(role))
 
-        if f is None:
-            def q(v: float) -> float:
-                v = lo if v < lo else (hi if v > hi else v)
-                return round((v - offset) / scale) * scale + offset
-            return q
-
-        def q_scaled(v: float) -> float:      # the same operations as encode + decode with [scaling]
-            v = v * f
-            v = lo if v < lo else (hi if v > hi else v)
-            return (round((v - offset) / scale) * scale + offset) / f
-        return q_scaled
+    def quantiser(self, role: str):
+        """`quantise` for one role, as a function of the value (dbc/quantise.py: the same float
+        operations as cantools' LinearConversion, raw = round((v - offset) / scale); v' = raw * scale +
+        offset)."""
+        q = self.quantiser_params(role)
+        return lambda v: float(quantise(q, float(v)))
 
     def can_filters(self, roles) -> list[dict]:
         """Kernel-side receive filters (python-can format) for the frames carrying these roles."""

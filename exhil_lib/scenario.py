@@ -21,6 +21,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from exhil_lib.errors import BadValue
 from exhil_lib.layers import read_layers
@@ -116,11 +117,14 @@ def _check_load(entry: dict, path) -> None:
 
 
 class LoadSchedule:
-    """The loads of a scenario, evaluated fast: `schedule(t)` -> (3,) N (a new array each call)."""
+    """The loads of a scenario, evaluated fast: `schedule(t)` -> (3,) N (a new array each call). Its
+    `table` (one row per load: joint index, start, end, force, rise time) is what `loads_at` reads: the
+    plant node and the bus-free simulation's compiled loop evaluate it with that one function."""
 
     def __init__(self, loads: list[dict]):
         self.entries = [(JOINTS.index(e["joint"]), float(e["start"]), float(e["end"]), float(e["force"]),
                          float(e.get("rise_time", DEFAULT_RISE_TIME))) for e in loads]
+        self.table = np.array(self.entries, dtype=np.float64).reshape(-1, 5)
 
     @classmethod
     def from_scenario(cls, scenario: dict) -> "LoadSchedule":
@@ -128,18 +132,9 @@ class LoadSchedule:
 
     def __call__(self, t: float, out: np.ndarray | None = None) -> np.ndarray:
         """The loads at t: a new array, or written into `out` (3,) (the plant's tick: no allocation)."""
-        f = [0.0, 0.0, 0.0]
-        for i, start, end, force, rise in self.entries:
-            if t <= start or t >= end:
-                continue
-            edge = min(t - start, end - t)
-            if edge >= rise:
-                f[i] += force
-            else:
-                f[i] += force * 0.5 * (1.0 - math.cos(math.pi * edge / rise))
         if out is None:
-            return np.array(f)
-        out[0], out[1], out[2] = f
+            out = np.empty(3)
+        loads_at(self.table, t, out)
         return out
 
     def tabulate(self, times) -> np.ndarray:
@@ -164,3 +159,27 @@ def external_forces(scenario: dict, t: float) -> np.ndarray:
         hit = (loads, LoadSchedule(loads))
         _SCHEDULES[id(loads)] = hit
     return hit[1](t)
+
+
+@njit(cache=True, nogil=True)
+def loads_at(table, t, out):
+    """The external force on each cylinder at time t (N, + opposes extension), into out (3,): each load of
+    `LoadSchedule.table` between its start and end, raised and lowered over its rise time by a cosine."""
+    f0 = f1 = f2 = 0.0
+    for r in range(table.shape[0]):
+        start, end, force, rise = table[r, 1], table[r, 2], table[r, 3], table[r, 4]
+        if t <= start or t >= end:
+            continue
+        edge = min(t - start, end - t)
+        if edge >= rise:
+            value = force
+        else:
+            value = force * 0.5 * (1.0 - math.cos(math.pi * edge / rise))
+        i = int(table[r, 0])
+        if i == 0:
+            f0 += value
+        elif i == 1:
+            f1 += value
+        else:
+            f2 += value
+    out[0], out[1], out[2] = f0, f1, f2

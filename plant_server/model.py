@@ -14,6 +14,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from exhil_lib.errors import BadValue
 from exhil_lib.linkage import Linkage
@@ -315,7 +316,8 @@ class ExcavatorPlant(PlantModel):
         self._steps = 0
         self._delay_periods = 0
         self._delay_substeps = 0
-        self._history: list | None = None
+        self._history = np.zeros((1, 3))   # the valve drivers' command history (a ring), set with dt
+        self.kernel_state = None           # plant_kernel_step's arrays, made by prepare(dt)
         #: drift velocities (m/s) that the leakage explains at the reset pose, valves centred
         self.drift_velocities = np.zeros(3)
         self.state: PlantState | None = None
@@ -346,10 +348,21 @@ class ExcavatorPlant(PlantModel):
         periods = int(math.floor(delay / dt + 1e-9))
         self._delay_periods = periods
         self._delay_substeps = min(self._nsub, int(math.ceil((delay - periods * dt) / self._h - 1e-9)))
-        self._history = [np.zeros(3) for _ in range(periods + 2)] if delay > 0.0 else None
+        self._history = np.zeros((periods + 2 if delay > 0.0 else 1, 3))
+        self._ints = np.array([self._nsub, periods, self._delay_substeps, 0, 1 if delay > 0.0 else 0],
+                              dtype=np.int64)
+        self.kernel_state = (self._z, self._cyl, self._par, self._g, self._out, self._history, self._ints,
+                             np.array([self._h]))
         self._dt = dt
         self._t_base = self._time  # time = t_base + steps * dt, no drift from summing dt
         self._steps = 0
+
+    def prepare(self, dt: float) -> tuple:
+        """Set the control period (as the first `step` of that dt does) and return the arrays that
+        `plant_kernel_step` advances: a compiled loop steps the plant with them, no Python per period."""
+        if dt != self._dt:
+            self._set_dt(dt)
+        return self.kernel_state
 
     @property
     def sensors(self):
@@ -427,9 +440,7 @@ class ExcavatorPlant(PlantModel):
         self._time = 0.0
         self._t_base = 0.0
         self._steps = 0
-        if self._history is not None:
-            for c in self._history:
-                c[:] = 0.0
+        self._history[:] = 0.0
         hy.outputs(z, self._cyl, self._par, self._g, self._out)
         self.state = self._make_state()
         return self.state
@@ -448,17 +459,7 @@ class ExcavatorPlant(PlantModel):
         elif type(f) is not np.ndarray or f.dtype != np.float64 or f.shape != _SHAPE3 \
                 or not f.flags.c_contiguous:
             f = _vector3(f, "external_forces")
-        if self._history is None:
-            hy.advance(self._z, self._cyl, self._par, self._g, u, u, 0, f, self._nsub, self._h, self._out)
-        else:
-            # the drivers apply a command `delay` after it arrived: oldest first in the history
-            hist = self._history
-            oldest = hist.pop(0)
-            oldest[:] = u
-            hist.append(oldest)
-            m = self._delay_periods
-            hy.advance(self._z, self._cyl, self._par, self._g, hist[-1 - m], hist[-2 - m], self._delay_substeps,
-                       f, self._nsub, self._h, self._out)
+        plant_kernel_step(self.kernel_state, u, f)
         self._steps += 1
         self._time = self._t_base + self._steps * dt
         st = self._make_state()
@@ -497,3 +498,29 @@ class ExcavatorPlant(PlantModel):
     def null_leakage_opening(self) -> float:
         """Opening of each metering edge of a centred valve, fraction of full travel."""
         return 0.5 * float(self._par[hy.P_EPS])
+
+
+# plant_kernel_step's integers (ExcavatorPlant.kernel_state[6])
+K_NSUB, K_DELAY_PERIODS, K_DELAY_SUBSTEPS, K_HEAD, K_HAS_DELAY = range(5)
+
+
+@njit(cache=True, nogil=True)
+def plant_kernel_step(state, u, f):
+    """One control period of the built-in model, in place: `ExcavatorPlant.step`'s integration (the
+    node's) and the bus-free simulation's compiled loop both call it. state: `ExcavatorPlant.prepare(dt)`;
+    u: (3,) valve commands held over the period, f: (3,) external forces (N). With a valve-driver delay the
+    drivers apply a command `delay` after it arrived: the ring `history` holds the last periods + 2
+    commands, the oldest at `ints[K_HEAD]`."""
+    z, cyl, par, g, out, history, ints, h = state
+    if ints[K_HAS_DELAY] == 0:
+        hy.advance(z, cyl, par, g, u, u, 0, f, ints[K_NSUB], h[0], out)
+        return
+    n = history.shape[0]
+    newest = ints[K_HEAD]
+    history[newest, 0], history[newest, 1], history[newest, 2] = u[0], u[1], u[2]
+    ints[K_HEAD] = newest + 1 if newest + 1 < n else 0
+    m = ints[K_DELAY_PERIODS]
+    applied = (newest - m) % n
+    before = (newest - m - 1) % n
+    hy.advance(z, cyl, par, g, history[applied], history[before], ints[K_DELAY_SUBSTEPS], f, ints[K_NSUB], h[0],
+               out)
