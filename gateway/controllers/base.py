@@ -10,6 +10,19 @@ cylinder; the gateway adds the shared feedforward and saturates the sum to -1 ..
     u = ctrl.update(error)        # (3,) -> (3,) feedback command
     ctrl.diagnostics              # ControllerDiagnostics: error_rate, error_accel, sliding, gain
 
+A law may also give its rule as compiled functions, which the gateway's drive and the compiled simulation
+call directly, with no Python per tick (every shipped law does):
+
+    ctrl.kernel_state             # ONE tuple of numpy arrays, made once in __init__, written in place:
+                                  #   all the law's state, its per-joint constants, its output array, the
+                                  #   arrays its diagnostics are views of
+    type(ctrl).kernel_update      # @njit(cache=True, nogil=True) (state, error f8[3], out f8[3]) -> None
+    type(ctrl).kernel_reset       # @njit(cache=True, nogil=True) (state, error0 f8[3]) -> None
+
+`update` and `reset` are then thin wrappers that call them (update writes the law's own output array and
+returns it). `kernel_update = None` (the default, a plain Python law such as one from another package)
+means "no kernels": the drive calls the Python `update` / `reset`, as before.
+
 The laws are found by name through the `exhil.controllers` entry point group, as python-can finds its
 interfaces: the shipped ones are registered there in pyproject.toml, and a law from another installed
 package is registered in its own (docs/controllers.md, "A law from your own package"). An entry point is
@@ -71,6 +84,16 @@ class ControllerDiagnostics:
             self.gain[:] = gain
 
 
+_FLOAT64 = np.dtype(np.float64)
+
+
+def error_array(error) -> np.ndarray:
+    """The error as the float64 C-contiguous array the kernels are compiled for (itself if it is one)."""
+    if error.__class__ is not np.ndarray or error.dtype is not _FLOAT64 or not error.flags.c_contiguous:
+        error = np.ascontiguousarray(error, dtype=np.float64)
+    return error
+
+
 def error_list(error) -> list[float]:
     """The error (3,) as Python floats: a law's scalar loop runs faster on a list than on numpy."""
     return error.tolist() if isinstance(error, np.ndarray) else [float(x) for x in error]
@@ -87,6 +110,10 @@ class Controller(ABC):
     name: str = "?"
     # a law from another package: its own default gain file (a path), used where gains/ has none
     gain_file: str | Path | None = None
+    # the compiled rule (module docstring): None for a law without kernels, whose update/reset the drive calls
+    kernel_update = None
+    kernel_reset = None
+    kernel_state: tuple = ()
 
     def __init__(self, gains: dict, period: float):
         if not period > 0.0:
@@ -106,7 +133,15 @@ class Controller(ABC):
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r} T={self.period}>"
 
-    # the parts the laws with a HOSM differentiator (`self._diff`), an integral and an output array share
+    def _warm_kernels(self) -> None:
+        """numba loads a compiled rule from its cache (or compiles it) at its first call: make those calls
+        here, on copies of the state, so that they are not the first tick's (a deadline missed)."""
+        state = tuple(a.copy() for a in self.kernel_state)
+        type(self).kernel_reset(state, np.zeros(3))
+        type(self).kernel_update(state, np.zeros(3), np.zeros(3))
+
+    # a Python law's helpers, for one with a HOSM differentiator (`self._diff`), an integral and an output
+    # array (the example of docs/controllers.md, "Adding a law")
     def _restart(self, error0) -> np.ndarray:
         """reset's common part: the differentiator from the error, the integral and the output zeroed."""
         e0 = joint_array(error0)

@@ -1,6 +1,12 @@
 """FO-ASTSMC: fractional-order adaptive super-twisting sliding mode control (Zhou et al. 2025, Sec. 3.2),
-one numba-compiled update for the three joints, equal bit for bit to the Python loop. Equations (15-19),
-the sign convention, the boundary-layer option and the gains: docs/controllers.md, "FO-ASTSMC"."""
+one numba-compiled update for the three joints (the differentiator, the fractional derivative and the
+law: `fo_astsmc_update`), equal bit for bit to the Python loop. Equations (15-19), the sign convention,
+the boundary-layer option and the gains: docs/controllers.md, "FO-ASTSMC".
+
+kernel_state = (z, hosm gains, steps) of the differentiator (hosm.py), (buf, weights, index, value) of
+the fractional derivative (fractional.py), then p (N_PARAMS, 3) the per-joint constants (P_* rows), k
+(3,) the adaptive gain, integral (3,) u_int, out (3,) the command, diag (4, 3) the diagnostics' rows
+(e', e'', s, k)."""
 
 from __future__ import annotations
 
@@ -11,9 +17,10 @@ import numpy as np
 from numba import njit
 
 from exhil_lib.jit_cache import forget_unloadable_caches
-from gateway.controllers.base import Controller, ControllerDiagnostics, per_joint, register
-from gateway.controllers.fractional import FractionalDerivative
+from gateway.controllers.base import Controller, ControllerDiagnostics, error_array, joint_array, per_joint, register
+from gateway.controllers.fractional import FractionalDerivative, fractional_push, fractional_restart
 from gateway.controllers import hosm
+from gateway.controllers.hosm import hosm_restart, hosm_step
 
 forget_unloadable_caches(__file__)     # a cache written before a class it names moved
 
@@ -94,7 +101,6 @@ class FoAstsmc(Controller):
         # per-joint constants, one row each (P_* below), for the compiled step
         T = self.period
         f = lambda key: np.asarray(g[key], dtype=float)  # noqa: E731
-        d = self._diff
         h = f("h")
         p = np.empty((N_PARAMS, 3))
         p[P_LAMBDA0], p[P_LAMBDA1], p[P_K_MIN], p[P_K_MAX] = f("lambda0"), f("lambda1"), f("k_min"), f("k_max")
@@ -103,25 +109,24 @@ class FoAstsmc(Controller):
         p[P_KINT_T], p[P_ILIM] = [T * v for v in g["k_int"]], f("integral_limit")
         p[P_LINEAR] = [1.0 if v else 0.0 for v in g["linear_boundary_layer"]]
         p[P_INV_SQRT_H], p[P_INV_H] = [1.0 / math.sqrt(v) for v in h], [1.0 / v for v in h]
-        p[P_K2], p[P_K1], p[P_K0T] = d._k2, d._k1, d._k0T
         self._p = p
-        self._T = np.array([T, 0.5 * T * T])
-        # state: the differentiator's z0, z1, z2 (rows), the adaptive gain k, the integral u_int
-        self._z = np.zeros((3, 3))
+        # state: the adaptive gain k, the integral u_int, the output; the diagnostics' four arrays are
+        # the rows of one, which the compiled step writes
         self._k = p[P_K_MIN].copy()
         self._integral = np.zeros(3)
         self._out = np.zeros(3)
-        # the diagnostics' four arrays are the rows of one, which the compiled step writes
         self._diag = np.full((4, 3), np.nan)
         self.diagnostics = ControllerDiagnostics(*self._diag)
-        self.diagnostics.clear(gain=self._k)
+        self.kernel_state = (*self._diff.kernel_state, *self._frac.kernel_state, p, self._k, self._integral,
+                             self._out, self._diag)
+        fo_astsmc_reset(self.kernel_state, np.zeros(3))     # the state at rest (k = k_min, e = 0)
         self._warm_up()
 
     def _warm_up(self) -> None:
         """numba loads the compiled step from its cache (or compiles it) at its first call: make that
         call here, on copies, so that it is not the first tick's (a deadline missed in real time)."""
-        _step(np.zeros(3), np.zeros(3), self._z.copy(), self._p, self._T, self._k.copy(),
-              self._integral.copy(), np.zeros(3), self._diag.copy())
+        state = tuple(a.copy() for a in self.kernel_state)
+        fo_astsmc_update(state, np.zeros(3), state[-2])
 
     # the state as the law's users (and tests) see it: plain lists
     k = property(lambda self: self._k.tolist(), lambda self, v: self._k.__setitem__(slice(None), v))
@@ -129,50 +134,30 @@ class FoAstsmc(Controller):
                         lambda self, v: self._integral.__setitem__(slice(None), v))
 
     def reset(self, error0) -> None:
-        e0 = self._restart(error0)          # the differentiator, the integral and the output (base.py)
-        self._z[0], self._z[1], self._z[2] = self._diff.z0, self._diff.z1, self._diff.z2
-        self._frac.reset(e0, prefill=True)
-        self._k[:] = self._p[P_K_MIN]
-        self.diagnostics.clear(gain=self._k)
+        fo_astsmc_reset(self.kernel_state, error_array(joint_array(error0)))
 
     def update(self, error) -> np.ndarray:
-        e = error
-        if e.__class__ is not np.ndarray or e.dtype is not _FLOAT64 or not e.flags.c_contiguous:
-            e = np.ascontiguousarray(error, dtype=float)       # what the step was compiled for
-        frac = self._frac.update(e)
-        _step(e, frac, self._z, self._p, self._T, self._k, self._integral, self._out, self._diag)
+        fo_astsmc_update(self.kernel_state, error_array(error), self._out)
         return self._out
 
 
-_FLOAT64 = np.dtype(np.float64)
 
 # rows of the per-joint constants
 (P_LAMBDA0, P_LAMBDA1, P_K_MIN, P_K_MAX, P_GAMMA_T, P_SIGMA_T, P_H, P_GAMMA_H_T, P_KINT_T, P_ILIM, P_LINEAR,
- P_INV_SQRT_H, P_INV_H, P_K2, P_K1, P_K0T) = range(16)
-N_PARAMS = 16
+ P_INV_SQRT_H, P_INV_H) = range(13)
+N_PARAMS = 13
 
 
 @njit(cache=True, nogil=True)
-def _step(e, frac, z, p, tt, k, integral, out, diag):
-    """One period for the three joints, in place: the HOSM differentiator advanced on e (as
-    HosmDifferentiator.update), then the law (Eqs. 15-19, docs/controllers.md) with D^alpha e = frac;
-    diag's rows the diagnostics (e', e'', s, k)."""
-    T, hT2 = tt[0], tt[1]
+def fo_astsmc_update(state, e, out):
+    """One period for the three joints, in place: the HOSM differentiator and the fractional derivative
+    advanced on e, then the law (Eqs. 15-19, docs/controllers.md) with e' = z1, e'' = z2; the command
+    into out, diag's rows the diagnostics (e', e'', s, k)."""
+    z, hosm_gains, steps, buf, weights, index, frac, p, k, integral, _, diag = state
+    hosm_step(z, hosm_gains, steps, e)
+    fractional_push(buf, weights, index, frac, e)
     for i in range(3):
-        # the differentiator (gateway/controllers/hosm.py)
-        a, b, c = z[0, i], z[1, i], z[2, i]
-        d0 = a - e[i]
-        v0 = b - p[P_K2, i] * math.copysign(abs(d0) ** (2.0 / 3.0), d0)
-        d1 = b - v0
-        v1 = c - p[P_K1, i] * math.copysign(math.sqrt(abs(d1)), d1)
-        d2 = c - v1
-        z[0, i] = a + T * v0 + hT2 * c
-        z1 = b + T * v1
-        z[1, i] = z1
-        if d2 > 0.0:
-            z[2, i] = c - p[P_K0T, i]
-        elif d2 < 0.0:
-            z[2, i] = c + p[P_K0T, i]
+        z1 = z[1, i]
         z2 = z[2, i]
         # the sliding variable, Eq. 15
         s = z2 + p[P_LAMBDA1, i] * z1 + p[P_LAMBDA0, i] * frac[i]
@@ -198,3 +183,22 @@ def _step(e, frac, z, p, tt, k, integral, out, diag):
         lim = p[P_ILIM, i]
         integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
         diag[0, i], diag[1, i], diag[2, i], diag[3, i] = z1, z2, s, ki
+
+
+@njit(cache=True, nogil=True)
+def fo_astsmc_reset(state, e0):
+    """Start from the error e0 (3,): the differentiator at e0, the fractional history pre-filled with e0,
+    k = k_min, u_int and the output zero; diagnostics: no rate, no acceleration, s = 0, k."""
+    z, _, _, buf, _, index, frac, p, k, integral, out, diag = state
+    hosm_restart(z, e0)
+    fractional_restart(buf, index, frac, e0, True)
+    for i in range(3):
+        k[i] = p[P_K_MIN, i]
+        integral[i] = 0.0
+        out[i] = 0.0
+        diag[0, i], diag[1, i], diag[2, i], diag[3, i] = 0.0, 0.0, 0.0, k[i]
+
+
+# the contract of base.py: the compiled rules, which the drive may call on kernel_state itself
+FoAstsmc.kernel_update = staticmethod(fo_astsmc_update)
+FoAstsmc.kernel_reset = staticmethod(fo_astsmc_reset)

@@ -1,12 +1,21 @@
 """PID baseline: a discrete PID on the tracking error, its derivative from the HOSM differentiator, its
-integral clamped to the command range. Equations and gains: docs/controllers.md, "PID"."""
+integral clamped to the command range. Equations and gains: docs/controllers.md, "PID".
+
+kernel_state = (z, hosm gains, steps) of the differentiator (hosm.py), then p (N_PARAMS, 3) the per-joint
+constants (P_* rows), integral (3,), out (3,), diag (4, 3) the diagnostics' rows (e', e'', s, gain: the
+last two NaN, PID has neither)."""
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
-from gateway.controllers.base import Controller, per_joint, register
+from exhil_lib.jit_cache import forget_unloadable_caches
+from gateway.controllers.base import Controller, ControllerDiagnostics, error_array, joint_array, per_joint, register
 from gateway.controllers import hosm
+from gateway.controllers.hosm import hosm_restart, hosm_step
+
+forget_unloadable_caches(__file__)     # a cache written before a class it names moved
 
 DEFAULTS = {
     "kp": None,
@@ -48,31 +57,62 @@ class Pid(Controller):
         if np.any(g["integral_limit"] <= 0) or np.any(g["integral_limit"] > 1.0):
             raise ValueError("integral_limit must be in (0, 1]")
         self._diff = hosm.HosmDifferentiator.from_gains(g, period)
-        f = lambda key: [float(v) for v in g[key]]  # noqa: E731
-        self._kp = f("kp")
-        self._kd = f("kd")
-        self._ki_T = [self.period * v for v in f("ki")]
-        self._ilim = f("integral_limit")
-        self.integral = [0.0, 0.0, 0.0]
+        p = np.empty((N_PARAMS, 3))
+        p[P_KP], p[P_KD], p[P_ILIM] = g["kp"], g["kd"], g["integral_limit"]
+        p[P_KI_T] = [self.period * float(v) for v in g["ki"]]
+        self._p = p
+        self._integral = np.zeros(3)
         self._out = np.zeros(3)
-        self.diagnostics.clear(sliding=np.nan)
+        self._diag = np.full((4, 3), np.nan)
+        self.diagnostics = ControllerDiagnostics(*self._diag)
+        self.kernel_state = (*self._diff.kernel_state, p, self._integral, self._out, self._diag)
+        pid_reset(self.kernel_state, np.zeros(3))
+        self._warm_kernels()
+
+    integral = property(lambda self: self._integral.tolist(),
+                        lambda self, v: self._integral.__setitem__(slice(None), v))
 
     def reset(self, error0) -> None:
-        self._restart(error0)
-        self.diagnostics.clear(sliding=np.nan)
+        pid_reset(self.kernel_state, error_array(joint_array(error0)))
 
     def update(self, error) -> np.ndarray:
-        e = self._differentiate(error)
-        diff = self._diff
-        z1 = diff.z1
-        integral, out = self.integral, self._out
-        kp, kd, ki_T, ilim = self._kp, self._kd, self._ki_T, self._ilim
-        for i in range(3):
-            ei = e[i]
-            ui = integral[i]
-            out[i] = kp[i] * ei + kd[i] * z1[i] + ui
-            ui += ki_T[i] * ei
-            lim = ilim[i]
-            integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
-        self.diagnostics.show(z1, diff.z2)
-        return out
+        pid_update(self.kernel_state, error_array(error), self._out)
+        return self._out
+
+
+# rows of the per-joint constants
+P_KP, P_KD, P_KI_T, P_ILIM = range(4)
+N_PARAMS = 4
+
+
+@njit(cache=True, nogil=True)
+def pid_update(state, e, out):
+    """One period: the differentiator advanced on e, u = kp e + kd e' + u_int (the integral before this
+    period's increment), u_int <- clip(u_int + T ki e, -integral_limit, integral_limit)."""
+    z, hosm_gains, steps, p, integral, _, diag = state
+    hosm_step(z, hosm_gains, steps, e)
+    for i in range(3):
+        ei = e[i]
+        ui = integral[i]
+        out[i] = p[P_KP, i] * ei + p[P_KD, i] * z[1, i] + ui
+        ui += p[P_KI_T, i] * ei
+        lim = p[P_ILIM, i]
+        integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
+        diag[0, i], diag[1, i] = z[1, i], z[2, i]
+
+
+@njit(cache=True, nogil=True)
+def pid_reset(state, e0):
+    """Start from the error e0: the differentiator at e0, the integral and the output zero; diagnostics:
+    no rate, no acceleration (no sliding variable, no adaptive gain: NaN)."""
+    z, _, _, _, integral, out, diag = state
+    hosm_restart(z, e0)
+    for i in range(3):
+        integral[i] = 0.0
+        out[i] = 0.0
+        diag[0, i], diag[1, i], diag[2, i], diag[3, i] = 0.0, 0.0, np.nan, np.nan
+
+
+# the contract of base.py: the compiled rules, which the drive may call on kernel_state itself
+Pid.kernel_update = staticmethod(pid_update)
+Pid.kernel_reset = staticmethod(pid_reset)

@@ -1,15 +1,24 @@
 """TSMC baseline: nonsingular terminal sliding mode control (Feng, Yu, Man, Automatica 2002), standard
 form, on sigma = e' + c e with a boundary layer and an integral term. Equations, why this surface, the
-reaching law and the gains: docs/controllers.md, "TSMC"."""
+reaching law and the gains: docs/controllers.md, "TSMC".
+
+kernel_state = (z, hosm gains, steps) of the differentiator (hosm.py), then p (N_PARAMS, 3) the per-joint
+constants (P_* rows), integral (3,), out (3,), diag (4, 3) the diagnostics' rows (e', e'', s, gain: NaN,
+TSMC has a fixed gain)."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+from numba import njit
 
-from gateway.controllers.base import Controller, per_joint, register
+from exhil_lib.jit_cache import forget_unloadable_caches
+from gateway.controllers.base import Controller, ControllerDiagnostics, error_array, joint_array, per_joint, register
 from gateway.controllers import hosm
+from gateway.controllers.hosm import hosm_restart, hosm_step
+
+forget_unloadable_caches(__file__)     # a cache written before a class it names moved
 
 DEFAULTS = {
     "c": None,
@@ -88,38 +97,75 @@ class Tsmc(Controller):
         self._inv_phi = [1.0 / v for v in f("phi")]
         self._kint_T = [T * v for v in f("k_int")]
         self._ilim = f("integral_limit")
-        # per-joint constants of the update loop, one tuple per joint (fewer attribute look-ups)
-        self._consts = list(zip(self._c, self._inv_beta, self._r, self._r_eq, self._a_eq, self._b_eq,
-                                self._k, self._inv_phi, self._kint_T, self._ilim))
-        self.integral = [0.0, 0.0, 0.0]
-        self._s = [0.0, 0.0, 0.0]
+        # per-joint constants of the compiled update, one row each (P_* below)
+        p = np.empty((N_PARAMS, 3))
+        for row, values in ((P_C, self._c), (P_INV_BETA, self._inv_beta), (P_R, self._r), (P_R_EQ, self._r_eq),
+                            (P_A_EQ, self._a_eq), (P_B_EQ, self._b_eq), (P_K, self._k),
+                            (P_INV_PHI, self._inv_phi), (P_KINT_T, self._kint_T), (P_ILIM, self._ilim)):
+            p[row] = values
+        self._p = p
+        self._integral = np.zeros(3)
         self._out = np.zeros(3)
-        self.diagnostics.clear()
+        self._diag = np.full((4, 3), np.nan)
+        self.diagnostics = ControllerDiagnostics(*self._diag)
+        self.kernel_state = (*self._diff.kernel_state, p, self._integral, self._out, self._diag)
+        tsmc_reset(self.kernel_state, np.zeros(3))
+        self._warm_kernels()
+
+    integral = property(lambda self: self._integral.tolist(),
+                        lambda self, v: self._integral.__setitem__(slice(None), v))
 
     def reset(self, error0) -> None:
-        self._restart(error0)
-        self.diagnostics.clear()
+        tsmc_reset(self.kernel_state, error_array(joint_array(error0)))
 
     def update(self, error) -> np.ndarray:
-        e = self._differentiate(error)
-        diff = self._diff
-        z1, z2 = diff.z1, diff.z2
-        integral, s_out, out = self.integral, self._s, self._out
-        copysign = math.copysign
-        for i, (c, inv_beta, r, r_eq, a_eq, b_eq, k, inv_phi, kint_T, lim) in enumerate(self._consts):
-            d1 = z1[i]
-            d2 = z2[i]
-            sigma = d1 + c * e[i]
-            sd = d2 + c * d1
-            a = abs(sd)
-            s = sigma + inv_beta * copysign(a ** r, sd)
-            u_eq = a_eq * copysign(a ** r_eq, sd) + b_eq * d2
-            x = s * inv_phi
-            sat = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
-            ui = integral[i]
-            out[i] = u_eq + k * sat + ui
-            ui += kint_T * sat
-            integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
-            s_out[i] = s
-        self.diagnostics.show(z1, z2, s_out)
-        return out
+        tsmc_update(self.kernel_state, error_array(error), self._out)
+        return self._out
+
+
+# rows of the per-joint constants
+P_C, P_INV_BETA, P_R, P_R_EQ, P_A_EQ, P_B_EQ, P_K, P_INV_PHI, P_KINT_T, P_ILIM = range(10)
+N_PARAMS = 10
+
+
+@njit(cache=True, nogil=True)
+def tsmc_update(state, e, out):
+    """One period: the differentiator advanced on e (e' = z1, e'' = z2), then sigma = e' + c e,
+    s = sigma + |sigma'|^(p/q) sgn(sigma') / beta, u = u_eq + k sat(s / phi) + u_int with
+    u_eq = A |sigma'|^(2-p/q) sgn(sigma') + B e'' (docs/controllers.md), u_int advanced after."""
+    z, hosm_gains, steps, p, integral, _, diag = state
+    hosm_step(z, hosm_gains, steps, e)
+    for i in range(3):
+        d1 = z[1, i]
+        d2 = z[2, i]
+        c = p[P_C, i]
+        sigma = d1 + c * e[i]
+        sd = d2 + c * d1
+        a = abs(sd)
+        s = sigma + p[P_INV_BETA, i] * math.copysign(a ** p[P_R, i], sd)
+        u_eq = p[P_A_EQ, i] * math.copysign(a ** p[P_R_EQ, i], sd) + p[P_B_EQ, i] * d2
+        x = s * p[P_INV_PHI, i]
+        sat = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+        ui = integral[i]
+        out[i] = u_eq + p[P_K, i] * sat + ui
+        ui += p[P_KINT_T, i] * sat
+        lim = p[P_ILIM, i]
+        integral[i] = lim if ui > lim else (-lim if ui < -lim else ui)
+        diag[0, i], diag[1, i], diag[2, i] = d1, d2, s
+
+
+@njit(cache=True, nogil=True)
+def tsmc_reset(state, e0):
+    """Start from the error e0: the differentiator at e0, the integral and the output zero; diagnostics:
+    no rate, no acceleration, s = 0 (gain NaN)."""
+    z, _, _, _, integral, out, diag = state
+    hosm_restart(z, e0)
+    for i in range(3):
+        integral[i] = 0.0
+        out[i] = 0.0
+        diag[0, i], diag[1, i], diag[2, i], diag[3, i] = 0.0, 0.0, 0.0, np.nan
+
+
+# the contract of base.py: the compiled rules, which the drive may call on kernel_state itself
+Tsmc.kernel_update = staticmethod(tsmc_update)
+Tsmc.kernel_reset = staticmethod(tsmc_reset)
