@@ -310,3 +310,42 @@ def test_the_compiled_fo_astsmc_step_equals_the_law_in_python_to_the_bit(extra):
     reference, diagnostics = _fo_astsmc_in_python(g, errors, errors[0])
     assert np.array_equal(np.array(compiled), reference)
     assert np.array_equal(np.array(shown), diagnostics)
+
+
+# ---------------------------------------------------------------- the kernels' contract (base.py)
+def test_each_shipped_law_s_kernels_called_from_compiled_code_are_its_update_and_reset():
+    """The compiled simulation calls type(law).kernel_update / kernel_reset on law.kernel_state from an
+    njit loop (the kernel passed as an argument): the very floats update() / reset() give, and the
+    diagnostics (views of the state) follow. A law without kernels says so with kernel_update = None.
+    About 3 s (the test's loop compiled once per law)."""
+    from numba import njit
+
+    @njit
+    def run(update, reset, state, errors, out, record):
+        reset(state, errors[0])
+        for k in range(errors.shape[0]):
+            update(state, errors[k], out)
+            record[k] = out
+
+    rng = np.random.default_rng(11)
+    errors = np.cumsum(rng.normal(0.0, 2e-4, (1500, 3)), axis=0)
+    errors[700:800] += 0.05                                           # clamps and saturations too
+    for name in ("fo-astsmc", "pid", "tsmc", "afsmc"):
+        by_python = make_controller(name, load_gains(name), T)
+        by_kernel = make_controller(name, load_gains(name), T)
+        cls = type(by_kernel)
+        assert cls.kernel_update is not None and cls.kernel_reset is not None
+        state = by_kernel.kernel_state
+        assert isinstance(state, tuple) and all(
+            isinstance(a, np.ndarray) and a.flags.c_contiguous and a.dtype in (np.float64, np.int64, np.bool_)
+            for a in state)
+        by_python.reset(errors[0])
+        expected = np.array([by_python.update(e).copy() for e in errors])
+        record = np.empty_like(errors)
+        run(cls.kernel_update, cls.kernel_reset, state, errors, np.zeros(3), record)
+        assert np.array_equal(record, expected), name
+        for field in ("error_rate", "error_accel", "sliding", "gain"):
+            a, b = getattr(by_python.diagnostics, field), getattr(by_kernel.diagnostics, field)
+            assert np.array_equal(a, b, equal_nan=True), (name, field)
+    from gateway.controllers.base import Controller
+    assert Controller.kernel_update is None and Controller.kernel_reset is None
