@@ -136,3 +136,63 @@ def test_the_realistic_machines_sensors_are_valid_and_seeded():
 def test_a_bad_phase_is_one_clear_error():
     with pytest.raises(BadValue, match="phase"):
         SensorModel(dataclasses.replace(Sensors(), phase=(0.2, 1.5, 0.0)), T)
+
+
+def test_the_kernel_called_with_the_generator_gives_the_wrappers_frames():
+    """The compiled simulation calls sensor_readings with the Generator itself; the node's readings()
+    passes its bit generator's addresses. Same frames, same counters, same draws left."""
+    from numba import njit
+
+    from plant_server.sensor_model import sensor_readings
+
+    @njit
+    def loop(state, rng, truth, out_sensor, out_value, out_lost, frames):
+        n_all = 0
+        for k in range(truth.shape[0]):
+            n = sensor_readings(state, rng, truth[k], out_sensor, out_value, out_lost)
+            for i in range(n):
+                frames[n_all + i, 0] = k
+                frames[n_all + i, 1] = out_sensor[i]
+                frames[n_all + i, 2] = out_value[i]
+                frames[n_all + i, 3] = out_lost[i]
+            n_all += n
+        return n_all
+
+    s = dataclasses.replace(load_machine("realistic").sensors, frame_loss=0.02, latency_jitter=1.5e-3)
+    truth = 0.3 + np.cumsum(np.random.default_rng(3).normal(0.0, 1e-5, (3000, 3)), axis=0)
+    a, b = SensorModel(s, T), SensorModel(s, T)
+    expected = [(k, j, v, lost) for k, r in enumerate(_run(a, truth)) for j, v, lost in r]
+    cap = b.frames_capacity
+    frames = np.zeros((4 * len(truth), 4))
+    n = loop(b.kernel_state, b.rng, truth, np.zeros(cap, np.int64), np.zeros(cap), np.zeros(cap, np.bool_), frames)
+    got = [(int(k), int(j), v, bool(lost)) for k, j, v, lost in frames[:n].tolist()]
+    assert got == expected and a.summary() == b.summary() and a.frames_lost > 0
+    assert a.rng.random() == b.rng.random()
+
+
+def test_frames_long_in_flight_on_a_fast_clock_all_arrive_in_order():
+    """Latency + jitter of many periods and a sensor sampling faster than the ticks: the per-sensor
+    queues hold them all (their capacity is sized from the configuration) and deliver each, in order."""
+    s = Sensors(clock_drift=(-4e5, 0.0, 3e5), phase=(0.1, 0.5, 0.9), latency=7.3e-3, latency_jitter=6e-3, seed=8)
+    model = SensorModel(s, T)
+    n = 4000
+    truth = np.array([[0.1 + 1e-5 * k] * 3 for k in range(n)])
+    out = _run(model, truth)
+    last = [-1.0] * 3
+    delivered = [0, 0, 0]
+    for r in out:
+        for j, v, _ in r:
+            assert v > last[j]
+            last[j] = v
+            delivered[j] += 1
+    # every sample taken up to the last tick, less those still in flight (at most latency + jitter)
+    taken = [math.floor(((n - 1) * T + p * T) / (T * (1 + d * 1e-6))) + 1
+             for p, d in zip((0.1, 0.5, 0.9), (-4e5, 0.0, 3e5))]
+    for j in range(3):
+        in_flight_max = math.ceil(13.3e-3 / (T * (1 + s.clock_drift[j] * 1e-6))) + 1
+        assert taken[j] - in_flight_max <= delivered[j] <= taken[j]
+
+
+def test_a_clock_drift_that_stops_the_clock_is_one_clear_error():
+    with pytest.raises(BadValue, match="clock_drift"):
+        SensorModel(Sensors(clock_drift=(0.0, -1e6, 0.0)), T)

@@ -39,10 +39,13 @@ interval in flight, with margin), so it cannot overflow; the kernel still counts
 
 from __future__ import annotations
 
+import ctypes
 import math
 
 import numpy as np
 from numba import njit
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 from exhil_lib.errors import BadValue
 from exhil_lib.jit_cache import forget_unloadable_caches
@@ -169,6 +172,9 @@ class SensorModel:
         self._out_sensor = np.zeros(self.frames_capacity, np.int64)
         self._out_value = np.zeros(self.frames_capacity)
         self._out_lost = np.zeros(self.frames_capacity, np.bool_)
+        # numba unboxes a Generator argument in about 5 us (three ctypes.cast calls): readings() passes
+        # its bit generator's addresses instead, read once here, and the kernel draws from the same state
+        self._addressed_rng, self._rng_addresses = self.rng, generator_addresses(self.rng)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -176,6 +182,8 @@ class SensorModel:
         state = tuple(a.copy() for a in self.kernel_state)
         rng = np.random.default_rng(0)
         sensor_readings(state, rng, np.zeros(N_SENSORS), self._out_sensor, self._out_value, self._out_lost)
+        _sensor_readings_at(state, generator_addresses(rng), np.zeros(N_SENSORS),
+                            self._out_sensor, self._out_value, self._out_lost)
 
     @property
     def frames_late(self) -> int:
@@ -195,7 +203,10 @@ class SensorModel:
         """The frames that reach the gateway in this tick: (sensor index, position m, lost), oldest
         first. `true_positions`: the plant's positions at this tick (3,), m."""
         x = np.asarray(true_positions, dtype=np.float64)
-        n = sensor_readings(self.kernel_state, self.rng, x, self._out_sensor, self._out_value, self._out_lost)
+        if self.rng is not self._addressed_rng:                     # (rebound: address the new one)
+            self._addressed_rng, self._rng_addresses = self.rng, generator_addresses(self.rng)
+        n = _sensor_readings_at(self.kernel_state, self._rng_addresses, x,
+                                self._out_sensor, self._out_value, self._out_lost)
         if self._counts[C_OVERFLOW]:
             raise RuntimeError("sensor model: a frame queue overflowed (its capacity is a bug)")
         return list(zip(self._out_sensor[:n].tolist(), self._out_value[:n].tolist(), self._out_lost[:n].tolist()))
@@ -342,6 +353,50 @@ def sensor_readings(state, rng, true_positions, out_sensor, out_value, out_lost)
         y_prev[j] = y[j]
     counts[C_TICK] = k + 1
     return out
+
+
+@njit(cache=True, nogil=True)
+def _sensor_readings_at(state, rng_addresses, true_positions, out_sensor, out_value, out_lost):
+    """sensor_readings with the Generator given by its bit generator's addresses (generator_addresses)."""
+    rng = _generator_at(rng_addresses[0], rng_addresses[1], rng_addresses[2], rng_addresses[3],
+                        rng_addresses[4], rng_addresses[5])
+    return sensor_readings(state, rng, true_positions, out_sensor, out_value, out_lost)
+
+
+def generator_addresses(rng: np.random.Generator) -> np.ndarray:
+    """What numba's unboxing of a Generator reads from its bit generator, once: the addresses of its
+    state, of its next_uint64 / next_uint32 / next_double functions and of the bitgen_t. Valid while
+    `rng` lives (the SensorModel holds it)."""
+    c = rng.bit_generator.ctypes
+
+    def address(fn) -> int:
+        return ctypes.cast(fn, ctypes.c_void_p).value
+    return np.array([c.state_address, c.state.value, address(c.next_uint64), address(c.next_uint32),
+                     address(c.next_double), c.bit_generator.value], dtype=np.int64)
+
+
+_GENERATOR = types.NumPyRandomGeneratorType("generator")
+_BIT_GENERATOR = types.NumPyRandomBitGeneratorType("bit_generator")
+
+
+@intrinsic
+def _generator_at(typingctx, state_address, state, next_uint64, next_uint32, next_double, bit_generator):
+    """A Generator value built from those addresses, as numba's unboxing builds it (numba/core/boxing.py,
+    unbox_numpy_random_generator) but with no Python object behind it (parent and meminfo NULL)."""
+    sig = _GENERATOR(types.int64, types.int64, types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        bitgen = cgutils.create_struct_proxy(_BIT_GENERATOR)(context, builder)
+        bitgen.parent = cgutils.get_null_value(bitgen.parent.type)
+        for name, value in zip(("state_address", "state", "fnptr_next_uint64", "fnptr_next_uint32",
+                                "fnptr_next_double", "bit_generator"), args):
+            setattr(bitgen, name, value)
+        gen = cgutils.create_struct_proxy(_GENERATOR)(context, builder)
+        gen.bit_generator = bitgen._getvalue()
+        gen.meminfo = cgutils.get_null_value(gen.meminfo.type)
+        gen.parent = cgutils.get_null_value(gen.parent.type)
+        return gen._getvalue()
+    return sig, codegen
 
 
 def _three(values, name: str) -> list[float]:

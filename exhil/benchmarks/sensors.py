@@ -90,20 +90,27 @@ def _loop():
     return _LOOP
 
 
-def compile_s() -> float | None:
-    """The kernel's first call in a fresh process whose numba cache directory is empty."""
+def compile_s() -> tuple[float, float] | None:
+    """The kernels' first call (SensorModel's warm-up) in a fresh process whose numba cache directory
+    is empty, then in another fresh process that loads them from that cache."""
     code = ("import time, numpy as np\n"
             "from exhil_lib.machine import load_machine\n"
             "import plant_server.sensor_model as sm\n"
             "if not hasattr(sm, 'sensor_readings'): print('none'); raise SystemExit\n"
+            "sensors = load_machine('realistic').sensors\n"
             "t0 = time.perf_counter()\n"
-            "sm.SensorModel(load_machine('realistic').sensors, 0.001)\n"     # warms (compiles) in __init__
+            "sm.SensorModel(sensors, 0.001)\n"                                # warms (compiles) in __init__
             "print(time.perf_counter() - t0)\n")
+    times = []
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    text = out.stdout.strip()
-    return None if text == "none" else float(text)
+        for _ in range(2):
+            out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+            text = out.stdout.strip()
+            if text == "none":
+                return None
+            times.append(float(text))
+    return times[0], times[1]
 
 
 def main(argv=None) -> None:
@@ -122,7 +129,8 @@ def main(argv=None) -> None:
     if not a.no_compile:
         c = compile_s()
         if c is not None:
-            print(f"compile of the kernels with an empty cache, fresh process (SensorModel's warm-up): {c:.2f} s")
+            print(f"SensorModel's construction (its warm-up compiles the kernels), fresh process: "
+                  f"{c[0]:.2f} s with an empty numba cache, {c[1]:.2f} s loading them from it")
 
 
 if __name__ == "__main__":
