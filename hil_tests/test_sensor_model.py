@@ -196,3 +196,19 @@ def test_frames_long_in_flight_on_a_fast_clock_all_arrive_in_order():
 def test_a_clock_drift_that_stops_the_clock_is_one_clear_error():
     with pytest.raises(BadValue, match="clock_drift"):
         SensorModel(Sensors(clock_drift=(0.0, -1e6, 0.0)), T)
+
+
+def test_a_copied_model_draws_from_its_own_generator():
+    """readings() hands the kernel its Generator's addresses: a deep copy (or an unpickled model) must
+    draw from its own copy, the same numbers as the original, without advancing the original."""
+    import copy
+    import pickle
+
+    s = load_machine("realistic").sensors
+    truth = np.full((300, 3), 0.3)
+    a = SensorModel(s, T)
+    _run(a, truth[:100])
+    b, c = copy.deepcopy(a), pickle.loads(pickle.dumps(a))
+    rest = _run(a, truth[100:])
+    assert _run(b, truth[100:]) == rest and _run(c, truth[100:]) == rest
+    assert a.summary() == b.summary() == c.summary()

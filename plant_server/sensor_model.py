@@ -177,6 +177,15 @@ class SensorModel:
         self._addressed_rng, self._rng_addresses = self.rng, generator_addresses(self.rng)
         self._warm_up()
 
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()            # the addresses are this process's and this Generator's
+        del state["_addressed_rng"], state["_rng_addresses"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._addressed_rng, self._rng_addresses = self.rng, generator_addresses(self.rng)
+
     def _warm_up(self) -> None:
         """Compile (or load from numba's cache) the kernel on copies, so the first tick does not."""
         state = tuple(a.copy() for a in self.kernel_state)
