@@ -211,7 +211,9 @@ class SensorModel:
     def readings(self, true_positions) -> list[tuple[int, float, bool]]:
         """The frames that reach the gateway in this tick: (sensor index, position m, lost), oldest
         first. `true_positions`: the plant's positions at this tick (3,), m."""
-        x = np.asarray(true_positions, dtype=np.float64)
+        x = np.ascontiguousarray(true_positions, dtype=np.float64)
+        if x.shape != (N_SENSORS,):                                 # the kernel reads three, unchecked
+            raise ValueError(f"true_positions: one per sensor (3,), got shape {x.shape}")
         if self.rng is not self._addressed_rng:                     # (rebound: address the new one)
             self._addressed_rng, self._rng_addresses = self.rng, generator_addresses(self.rng)
         n = _sensor_readings_at(self.kernel_state, self._rng_addresses, x,
