@@ -41,6 +41,11 @@ from plant_server.cycle_clock import CycleClock
 from plant_server.plant_factory import make_plant_model
 from plant_server.plant_model import PlantModelFailed
 from plant_server.sensor_model import SensorModel
+from dbc.e2e import SequenceChecker
+from exhil.running import sim_loop
+from exhil_lib.scenario import LoadSchedule
+from gateway.drive_state import SI_PHASE
+from gateway.sequencer import PH_DONE
 
 
 @dataclass
@@ -70,6 +75,85 @@ def simulate(cfg: RunConfig, *, profile=None) -> SimResult:
 
 
 def _simulate(profile, contract, machine, scenario, controller, table, ff, plant) -> SimResult:
+    if type(controller).kernel_update is None:       # a plug-in law without kernels: the Python loop
+        return _simulate_python(profile, contract, machine, scenario, controller, table, ff, plant)
+    T = profile.timing.period
+    sensors = SensorModel(plant.sensors, T)                  # the plant node's sensor model
+    plant.reset(table.position[0])
+    parts = build_parts(profile, contract, machine, controller, table, ff, start_delay=START_DELAY, frames=False)
+    parts.on_ecu_cycle(0, False, True)     # the lockstep handshake: the ECU heard, then START
+    parts.on_ecu_cycle(1, True, False)
+    supervisor, law = parts.supervisor, parts.core.controller
+    checks = [parts.position_counter_check(contract, i) for i in range(3)]
+    calibration = np.array([[float(c.sign), float(c.scale), float(c.offset)]
+                            for c in (profile.calibration[j] for j in JOINTS)])
+    sim = sim_loop.make_sim(
+        table.n, T, parts.adapter.no_positions_before_tick, parts.status_every or 0,
+        math.ceil(START_DELAY / T) + table.n + int(round(10.0 / T)),
+        np.stack([contract.quantiser_params(r) for r in roles.POSITION]),
+        np.stack([contract.quantiser_params(r) for r in roles.VALVE_COMMAND]),
+        contract.quantiser_params(roles.GATEWAY_CYCLE_TIME), calibration,
+        np.array([c is not None for c in checks]), LoadSchedule.from_scenario(scenario).table,
+        sensors.frames_capacity)
+    counter_states = tuple((c or SequenceChecker()).kernel_state for c in checks)
+    clock = CycleClock().kernel_state
+    feedback = np.zeros(3)
+    kernels = (sim, sensors.kernel_state, sensors.rng, counter_states, supervisor.kernel_state,
+               parts.drive.kernel_state, law.kernel_update, law.kernel_reset, law.kernel_state, feedback, clock)
+    failure = None
+    if hasattr(plant, "prepare"):                # the built-in model: the whole loop in one compiled call
+        ticks = sim_loop.run(*kernels, plant.prepare(T))
+    else:                                        # an FMU: its own step once a period, the rest compiled
+        ticks = _fmu_loop(sim, kernels, plant, T)
+        failure = ticks[1]
+        ticks = ticks[0]
+    if ticks < 0:
+        raise RuntimeError("no whole dig cycle: a sensor's first frame came too late (or never)")
+    rec = sim[sim_loop.S_REC]
+    rows = int(sim[sim_loop.S_INTS][sim_loop.I_ROWS])
+    fault = None
+    if supervisor.fault_code:
+        fault = {"fault": supervisor.fault.name, "joint": supervisor.fault_joint,
+                 "reason": supervisor.fault_reason, "t": supervisor.fault_time}
+        rec = rec[:, :rows]
+    ref, pos, cmd, true, load = (np.ascontiguousarray(rec[r]) for r in range(5))
+    metrics = tracking_metrics(ref, pos) if len(ref) else None
+    limit = np.array([profile.valves[j].limit for j in JOINTS])
+    return SimResult(metrics, np.arange(len(ref)) * T, ref, pos, cmd, true, load, np.abs(cmd) >= limit - 1e-9,
+                     sensors.summary(), fault, failure)
+
+
+def _fmu_loop(sim, kernels, plant, T):
+    """The loop around a plant model without compiled kernels (an FMU): the tick's work compiled
+    (sim_loop.sense, plant_inputs, gateway_tick), the model's own step called once a period."""
+    (sim, sensors, rng, counter_states, sup, drive, update, reset, law_state, feedback, clock) = kernels
+    ints = sim[sim_loop.S_INTS]
+    di = drive[0]
+    applied, load = sim[sim_loop.S_APPLIED], sim[sim_loop.S_LOAD]
+    state = plant.state
+    failure = None
+    k = -1
+    while di[SI_PHASE] != PH_DONE:
+        k += 1
+        if k > ints[sim_loop.I_LAST_TICK]:
+            return -1, failure
+        positions = state.positions
+        if failure is None:
+            sim_loop.sense(sim, sensors, rng, counter_states, sup, positions, k)
+        sim_loop.plant_inputs(sim, clock, positions, k)
+        if failure is None:
+            try:
+                state = plant.step(T, applied, load)
+            except PlantModelFailed as exc:     # as the plant node: the sensors stop, the gateway times them out
+                failure = str(exc)
+        if sim_loop.gateway_tick(sim, sup, drive, update, reset, law_state, feedback, clock, k) == sim_loop.TICK_FAULT:
+            break
+    return k + 1, failure
+
+
+def _simulate_python(profile, contract, machine, scenario, controller, table, ff, plant) -> SimResult:
+    """The tick in Python, each part through its Python methods (which call the same kernels): for a
+    law without compiled kernels (a plug-in's), and the reference the compiled loop is tested against."""
     cal = [profile.calibration[j] for j in JOINTS]
     limit = np.array([profile.valves[j].limit for j in JOINTS])
     q_pos = [contract.quantiser(r) for r in roles.POSITION]

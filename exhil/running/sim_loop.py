@@ -25,12 +25,18 @@ from dbc.e2e import sequence_check
 from dbc.quantise import quantise
 from exhil_lib.scenario import loads_at
 from gateway.drive import drive_begin, drive_finish
+from gateway.drive_state import (DF_REPORTED_CYCLE_TIME, DI_INDEX, DI_NONFINITE, DI_PHASE, DV_COMMAND, DV_ERROR,
+                                 DV_REFERENCE, SI_PHASE)
+from gateway.sequencer import PH_CYCLE, PH_DONE
 from gateway.supervisor import (supervisor_enabled, supervisor_evaluate, supervisor_fault_code,
                                 supervisor_may_move, supervisor_nonfinite_output, supervisor_on_position_value,
                                 supervisor_position_counter_ok)
+from plant_server.cycle_clock import CLOCK_OFFSET, cycle_clock_on_status
 from plant_server.model import plant_kernel_step
 from plant_server.sensor_model import sensor_readings
 
+DS_INTS, DS_FLOATS, DS_VECTORS = 0, 1, 2      # the drive chain's state (gateway/drive_state.py)
+PLANT_OUT = 4                                 # the plant's outputs in ExcavatorPlant.kernel_state
 # what gateway_tick returns
 TICK_NEUTRAL, TICK_DRIVING, TICK_FAULT, TICK_DONE = 0, 1, 2, 3
 # sim.ints
@@ -39,7 +45,7 @@ I_NO_FRAMES_BEFORE, I_STATUS_EVERY, I_ROWS, I_LAST_TICK, I_TICKS, I_FAILED = ran
 F_PERIOD, F_CLOCK_OFFSET, F_CLOCK_LAST = range(3)
 # sim's arrays
 (S_INTS, S_FLOATS, S_Q_POS, S_Q_CMD, S_Q_CYCLE_TIME, S_CAL, S_HAS_COUNTER, S_LOADS, S_COUNTERS, S_MEASURED,
- S_MEASURED_TIME, S_APPLIED, S_LOAD, S_TRUE, S_OUT_SENSOR, S_OUT_VALUE, S_OUT_LOST, S_REC) = range(18)
+ S_MEASURED_TIME, S_APPLIED, S_LOAD, S_TRUE, S_OUT_SENSOR, S_OUT_VALUE, S_OUT_LOST, S_REC, S_TICK_POSITION) = range(19)
 R_REF, R_POS, R_CMD, R_TRUE, R_LOAD = range(5)
 # calibration's columns (exhil_lib/profile.py Calibration: position = sign scale (raw - offset))
 C_SIGN, C_SCALE, C_OFFSET = range(3)
@@ -59,7 +65,7 @@ def make_sim(n_rows: int, period: float, no_frames_before: int, status_every: in
             np.zeros(3), np.zeros(3), np.zeros(3),    # the command applied, the loads, the true positions
             np.zeros(frames_capacity, dtype=np.int64), np.zeros(frames_capacity),
             np.zeros(frames_capacity, dtype=np.bool_),
-            rec)
+            rec, np.full(3, np.nan))                  # the positions this gateway tick worked on
 
 
 @njit(cache=True, nogil=True)
@@ -82,14 +88,99 @@ def sense(sim, sensors, rng, counter_checks, sup, plant_positions, k):
         if has_counter[i] and not supervisor_position_counter_ok(
                 sup, i, sequence_check(counter_checks[i], counter, t), counter, t):
             continue
-        gain = cal[i, C_SIGN] * cal[i, C_SCALE]
-        raw = quantise(q_pos[i], plant_positions_signal(out_value[r], gain, cal[i, C_OFFSET]))
-        measured[i] = gain * (raw - cal[i, C_OFFSET])
+        # the signal the sensor sends (Calibration.to_signal), as the DBC carries it, read back (to_position)
+        gain, offset = cal[i, C_SIGN] * cal[i, C_SCALE], cal[i, C_OFFSET]
+        measured[i] = gain * (quantise(q_pos[i], out_value[r] / gain + offset) - offset)
         measured_time[i] = t
         supervisor_on_position_value(sup, i, measured[i], 0, t)
 
 
 @njit(cache=True, nogil=True)
-def plant_positions_signal(position, gain, offset):
-    """The sensor's signal for a position (Calibration.to_signal)."""
-    return position / gain + offset
+def plant_inputs(sim, clock, plant_positions, k):
+    """What plant tick k integrates with besides the command: the loads of the gateway's cycle as the plant
+    learnt its clock from the status frames (zero before the first), and the true positions it started at."""
+    t = k * sim[S_FLOATS][F_PERIOD]
+    load, true = sim[S_LOAD], sim[S_TRUE]
+    for i in range(3):
+        true[i] = plant_positions[i]
+    offset = clock[CLOCK_OFFSET]
+    if offset == offset:
+        loads_at(sim[S_LOADS], t - offset, load)
+    else:
+        load[0] = load[1] = load[2] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def gateway_tick(sim, sup, drive, ctrl_update, ctrl_reset, ctrl_state, feedback, clock, k):
+    """Gateway tick k (the ECU enables the valves throughout): supervise, drive, and what the plant takes
+    from it: the command as the DBC carries it (neutral when not driving), the status frame's cycle time
+    heard at the plant's next tick. Returns TICK_FAULT (a fault latched: the run ends), TICK_NEUTRAL or
+    TICK_DRIVING; a driving tick of the cycle is recorded at its row."""
+    ints, floats = sim[S_INTS], sim[S_FLOATS]
+    T = floats[F_PERIOD]
+    t = k * T
+    measured, applied = sim[S_MEASURED], sim[S_APPLIED]
+    di, dv = drive[DS_INTS], drive[DS_VECTORS]
+    command = dv[DV_COMMAND]
+    supervisor_evaluate(sup, t, measured, sim[S_MEASURED_TIME], 0.0, True, False, command, 0)
+    positions = sim[S_TICK_POSITION]
+    for i in range(3):
+        positions[i] = measured[i]
+    driving = False
+    action = drive_begin(drive, t, supervisor_may_move(sup), supervisor_fault_code(sup), supervisor_enabled(sup),
+                         positions)
+    if action != 0:
+        error = dv[DV_ERROR]
+        if action == 1:
+            ctrl_reset(ctrl_state, error)
+        ctrl_update(ctrl_state, error, feedback)
+        driving = drive_finish(drive, feedback)
+        if not driving:
+            di[DI_NONFINITE] = 0
+            supervisor_nonfinite_output(sup, t)
+    if supervisor_fault_code(sup) != 0:
+        return TICK_FAULT
+    if not driving:
+        applied[0] = applied[1] = applied[2] = 0.0
+        return TICK_NEUTRAL
+    q_cmd = sim[S_Q_CMD]
+    for j in range(3):
+        applied[j] = quantise(q_cmd[j], command[j])
+    if di[DI_PHASE] == PH_CYCLE:
+        row = di[DI_INDEX]
+        rec = sim[S_REC]
+        reference, true, load = dv[DV_REFERENCE], sim[S_TRUE], sim[S_LOAD]
+        for j in range(3):
+            rec[R_REF, row, j] = reference[j]
+            rec[R_POS, row, j] = positions[j]
+            rec[R_CMD, row, j] = command[j]
+            rec[R_TRUE, row, j] = true[j]
+            rec[R_LOAD, row, j] = load[j]
+        ints[I_ROWS] = row + 1
+    every = ints[I_STATUS_EVERY]
+    if every and k % every == 0:      # the status frame, heard at the plant's next tick
+        cycle_clock_on_status(clock, quantise(sim[S_Q_CYCLE_TIME], drive[DS_FLOATS][DF_REPORTED_CYCLE_TIME]),
+                              (k + 1) * T)
+    return TICK_DRIVING
+
+
+@njit(cache=True, nogil=True)
+def run(sim, sensors, rng, counter_checks, sup, drive, ctrl_update, ctrl_reset, ctrl_state, feedback, clock,
+        plant):
+    """The whole loop with the built-in plant (plant_kernel_step over `plant`, ExcavatorPlant.prepare(T)):
+    until the cycle is done or a fault ends it. Returns the ticks run; -1: no whole cycle by the last tick
+    (a sensor's first frame came too late, or never)."""
+    ints = sim[S_INTS]
+    plant_positions = plant[PLANT_OUT][0:3]
+    di = drive[DS_INTS]
+    k = -1
+    while di[SI_PHASE] != PH_DONE:
+        k += 1
+        if k > ints[I_LAST_TICK]:
+            return -1
+        sense(sim, sensors, rng, counter_checks, sup, plant_positions, k)
+        plant_inputs(sim, clock, plant_positions, k)
+        plant_kernel_step(plant, sim[S_APPLIED], sim[S_LOAD])
+        if gateway_tick(sim, sup, drive, ctrl_update, ctrl_reset, ctrl_state, feedback, clock, k) == TICK_FAULT:
+            break
+    return k + 1
