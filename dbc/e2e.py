@@ -29,6 +29,13 @@ from __future__ import annotations
 import enum
 import math
 
+import numpy as np
+from numba import njit
+
+from exhil_lib.jit_cache import forget_unloadable_caches
+
+forget_unloadable_caches(__file__)     # a cache this interpreter cannot read is compiled afresh
+
 CRC8H2F_POLY = 0x2F
 
 
@@ -91,8 +98,47 @@ class SequenceStatus(enum.IntEnum):
     WRONG_SEQUENCE = 4   # jumped further than max_delta (or went backwards)
 
 
+# SequenceChecker.kernel_state = (ints, floats), written in place by sequence_check:
+#   ints   int64 [Q_LAST, Q_HAS_LAST, Q_MODULO, Q_MAX_DELTA]: the last counter (if Q_HAS_LAST), the constants
+#   floats float64 [Q_LAST_TIME, Q_RESYNC_AFTER]: when the last frame came; the silence that starts a new
+#          sequence (+inf: never, resync_after None)
+Q_LAST, Q_HAS_LAST, Q_MODULO, Q_MAX_DELTA = range(4)
+Q_LAST_TIME, Q_RESYNC_AFTER = range(2)
+
+
+@njit(cache=True, nogil=True)
+def sequence_check(state, counter: int, now: float) -> int:
+    """The SequenceStatus (as an int) of a frame's counter after the last one; `now` NaN: without time (no
+    resync after a silence)."""
+    q, t = state
+    had, last = q[Q_HAS_LAST], q[Q_LAST]
+    q[Q_LAST] = counter
+    q[Q_HAS_LAST] = 1
+    if not math.isnan(now):
+        gap = now - t[Q_LAST_TIME]
+        t[Q_LAST_TIME] = now
+        if gap > t[Q_RESYNC_AFTER]:
+            return INITIAL
+    if had == 0:
+        return INITIAL
+    m = q[Q_MODULO]
+    delta = (counter - last) % m
+    if delta == 0:
+        return REPEATED
+    if delta == 1:
+        return OK
+    if delta <= q[Q_MAX_DELTA]:
+        return OK_SOME_LOST
+    return WRONG_SEQUENCE
+
+
+INITIAL, OK, OK_SOME_LOST = int(SequenceStatus.INITIAL), int(SequenceStatus.OK), int(SequenceStatus.OK_SOME_LOST)
+REPEATED, WRONG_SEQUENCE = int(SequenceStatus.REPEATED), int(SequenceStatus.WRONG_SEQUENCE)
+_STATUS = tuple(SequenceStatus)
+
+
 class SequenceChecker:
-    """Tracks the last counter of one message on the receiving side.
+    """Tracks the last counter of one message on the receiving side (sequence_check on `kernel_state`).
 
     `resync_after` (s): a frame that comes after a silence longer than this starts a new sequence
     (INITIAL), as E2E's receiver state machine starts again after NODATA: a sender that restarted (a
@@ -100,33 +146,48 @@ class SequenceChecker:
     that has already timed out on it has nothing to compare with. Frames closer together are checked.
     Without `now` (or with resync_after None) every frame is compared with the last one."""
 
-    __slots__ = ("modulo", "max_delta", "last", "resync_after", "last_time")
+    __slots__ = ("kernel_state", "_q", "_t")
 
     def __init__(self, modulo: int = 16, max_delta: int = 1, resync_after: float | None = None):
-        self.modulo = modulo
-        self.max_delta = max_delta
-        self.last: int | None = None
+        self._q = np.zeros(4, dtype=np.int64)
+        self._t = np.array([-math.inf, math.inf])
+        self._q[Q_MODULO], self._q[Q_MAX_DELTA] = modulo, max_delta
         self.resync_after = resync_after
-        self.last_time = -math.inf
+        self.kernel_state = (self._q, self._t)
+        # the first call loads (or compiles) the kernel: here, on a copy, not at the first frame
+        sequence_check((self._q.copy(), self._t.copy()), 0, 0.0)
+
+    modulo = property(lambda self: int(self._q[Q_MODULO]))
+    max_delta = property(lambda self: int(self._q[Q_MAX_DELTA]))
+
+    @property
+    def last(self) -> int | None:
+        return int(self._q[Q_LAST]) if self._q[Q_HAS_LAST] else None
+
+    @last.setter
+    def last(self, value: int | None) -> None:
+        self._q[Q_HAS_LAST], self._q[Q_LAST] = (0, 0) if value is None else (1, value)
+
+    @property
+    def last_time(self) -> float:
+        return float(self._t[Q_LAST_TIME])
+
+    @last_time.setter
+    def last_time(self, value: float) -> None:
+        self._t[Q_LAST_TIME] = value
+
+    @property
+    def resync_after(self) -> float | None:
+        r = float(self._t[Q_RESYNC_AFTER])
+        return None if r == math.inf else r
+
+    @resync_after.setter
+    def resync_after(self, value: float | None) -> None:
+        self._t[Q_RESYNC_AFTER] = math.inf if value is None else value
 
     def check(self, counter: int, now: float | None = None) -> SequenceStatus:
-        last, self.last = self.last, counter
-        if now is not None:
-            gap = now - self.last_time
-            self.last_time = now
-            if self.resync_after is not None and gap > self.resync_after:
-                return SequenceStatus.INITIAL
-        if last is None:
-            return SequenceStatus.INITIAL
-        delta = (counter - last) % self.modulo
-        if delta == 0:
-            return SequenceStatus.REPEATED
-        if delta == 1:
-            return SequenceStatus.OK
-        if delta <= self.max_delta:
-            return SequenceStatus.OK_SOME_LOST
-        return SequenceStatus.WRONG_SEQUENCE
+        return _STATUS[sequence_check(self.kernel_state, counter, math.nan if now is None else now)]
 
     def reset(self) -> None:
-        self.last = None
-        self.last_time = -math.inf
+        self._q[Q_HAS_LAST] = 0
+        self._t[Q_LAST_TIME] = -math.inf

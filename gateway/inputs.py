@@ -23,6 +23,7 @@ from dbc.fastpath import BAD_LENGTH
 from exhil_lib.clock import TickFollower
 from exhil_lib.machine import JOINTS
 from exhil_lib import roles
+from gateway.supervisor import supervisor_position_frame
 
 
 ECHO_WINDOW = 256     # frames sent and not yet had back that an echoing bus is allowed (a few are usual)
@@ -104,8 +105,11 @@ class GatewayInputs:
         status_role = self._status_roles[idx]
         has_status = self.contract.has_role(status_role) and status_role in codec.roles
         decode = codec.decoder([self._position_roles[idx]] + ([status_role] if has_status else []))
-        check = self._seq[codec.name].check
+        # one compiled call per frame: the counter check, the supervisor's counter and value checks
+        # (gateway/supervisor.py supervisor_position_frame), on the E2E check's and the supervisor's state
+        frame_checks, seq_state = supervisor_position_frame, self._seq[codec.name].kernel_state
         sup, cal, frame_id = self.supervisor, self.calibration[idx], codec.frame_id
+        sup_state = sup.kernel_state
         meas = self.measurements
         positions, times, statuses = meas.position, meas.position_time, meas.sensor_status
         sign, scale, offset = cal.sign, cal.scale, cal.offset      # Calibration.to_position, inlined
@@ -116,12 +120,16 @@ class GatewayInputs:
                 sup.bad_position_frame(idx, r, frame_id, now)
                 return
             counter = r[0]
-            if counter is not None and not sup.position_counter_ok(idx, check(counter, now), counter, now):
-                return
-            positions[idx] = p = sign * scale * (r[1] - offset)
-            times[idx] = now
-            statuses[idx] = status = r[2] if has_status else 0
-            sup.on_position_value(idx, p, status, now)
+            p = sign * scale * (r[1] - offset)
+            status = int(r[2]) if has_status else 0
+            k = frame_checks(sup_state, seq_state, idx, counter is not None, 0 if counter is None else counter,
+                             p, status, now)
+            if k >> 1 != sup.latches_seen:              # a fault latched: its reason, log line, history
+                sup.collect()
+            if k & 1:                                     # taken: its counter is good (or it has none)
+                positions[idx] = p
+                times[idx] = now
+                statuses[idx] = status
         return read
 
     def on_frame(self, frame, msg, now: float) -> None:

@@ -25,10 +25,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dbc.e2e import SequenceStatus
+from numba import njit
+
+from dbc.e2e import SequenceStatus, sequence_check
 from dbc.fastpath import BAD_LENGTH
 from exhil_lib.errors import BadValue
+from exhil_lib.jit_cache import forget_unloadable_caches
 from exhil_lib.machine import JOINTS
+
+forget_unloadable_caches(__file__)     # a cache this interpreter cannot read is compiled afresh
 
 log = logging.getLogger("exhil.gateway.supervisor")
 
@@ -111,84 +116,401 @@ class Limits:
         return cls(**values)
 
 
+# ---------------------------------------------------------------------------- the compiled state
+# Supervisor.kernel_state = (scalars, per_joint, ints, noise): made once, written in place, read by the
+# kernels below (and by the compiled simulation loop, exhil/running/sim.py, through them).
+#   scalars    float64 [F_*]: the latched fault's time and its reason's parameters, the limits and timing
+#   per_joint  float64 [J_*, joint]: the plausible range, the last value and when, since when unchanged /
+#              driven, the last step, the sum of the noise ring
+#   ints       int64 [I_*]: the latched fault, its joint, the latch counter, flags, the overrun streak, the
+#              constants that are counts, the verdict; from I_SEEN, I_D2_I, I_D2_N three per joint; from
+#              I_COUNTS the raises per fault code, from I_ORDER the order in which each code was first raised
+#   noise      float64 (3, noise_window): the squared second differences, a ring per joint
+(F_FAULT_TIME, F_P0, F_P1, F_P2, F_PERIOD, F_SENSOR_TIMEOUT, F_HEARTBEAT_TIMEOUT, F_MAX_SPEED, F_RATE_ALLOWANCE,
+ F_FROZEN_TIME, F_FROZEN_COMMAND, F_NOISE_RMS, F_FLOOD_WINDOW, F_FLOOD_START) = range(14)
+N_SCALARS = 14
+(J_LO, J_HI, J_LAST_VALUE, J_LAST_TIME, J_UNCHANGED_SINCE, J_DRIVEN_SINCE, J_PREV_STEP, J_D2_SUM) = range(8)
+N_PER_JOINT = 8
+(I_FAULT, I_FAULT_JOINT, I_LATCHES, I_ALL_SEEN, I_ECU_SEEN, I_WAS_ENABLED, I_OVERRUN_STREAK, I_LAST_OVERRUNS,
+ I_OVERRUN_LIMIT, I_FLOOD_FRAMES, I_FLOOD_COUNT, I_MAY_MOVE, I_VERDICT_FAULT, I_VERDICT_JOINT, I_ENABLED,
+ I_CODES_RAISED) = range(16)
+N_CODES = 32                               # room for every Fault code
+I_SEEN, I_D2_I, I_D2_N = 16, 19, 22        # three each
+I_COUNTS = 25
+I_ORDER = I_COUNTS + N_CODES
+N_INTS = I_ORDER + N_CODES
+
+
+@njit(cache=True, nogil=True)
+def supervisor_raise(state, code: int, joint: int, now: float, p0: float, p1: float, p2: float) -> bool:
+    """Count a raise of fault `code`; latch it (with its time and reason's parameters p0..p2) if no fault
+    is latched yet: True then (the latch counter moved on). The first fault stays latched and reported."""
+    f, i = state[0], state[2]
+    if i[I_COUNTS + code] == 0:
+        i[I_ORDER + code] = i[I_CODES_RAISED]
+        i[I_CODES_RAISED] += 1
+    i[I_COUNTS + code] += 1
+    if i[I_FAULT] != 0:
+        return False
+    i[I_FAULT] = code
+    i[I_FAULT_JOINT] = joint
+    f[F_FAULT_TIME] = now
+    f[F_P0] = p0
+    f[F_P1] = p1
+    f[F_P2] = p2
+    i[I_LATCHES] += 1
+    return True
+
+
+@njit(cache=True, nogil=True)
+def supervisor_reset(state) -> None:
+    """An ECU reset: the latch cleared, the noise rings, the last steps, the driven times, the overrun
+    streak forgotten (a cause that persists raises its fault again at once)."""
+    f, jr, i, noise = state
+    i[I_FAULT] = 0
+    i[I_FAULT_JOINT] = 0
+    noise[:, :] = 0.0
+    for k in range(3):
+        jr[J_D2_SUM, k] = 0.0
+        i[I_D2_N + k] = 0
+        jr[J_PREV_STEP, k] = math.nan
+        jr[J_DRIVEN_SINCE, k] = math.inf
+    i[I_OVERRUN_STREAK] = 0
+
+
+@njit(cache=True, nogil=True)
+def supervisor_position_counter_ok(state, idx: int, status: int, counter: int, now: float) -> bool:
+    """False (and the fault) for a repeated or jumped counter of sensor idx's position frame."""
+    if status == REPEATED:
+        supervisor_raise(state, E2E_REPEATED, idx + 1, now, float(counter), math.nan, math.nan)
+        return False
+    if status == WRONG_SEQUENCE:
+        supervisor_raise(state, E2E_SEQUENCE, idx + 1, now, float(counter), math.nan, math.nan)
+        return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def supervisor_on_position_value(state, idx: int, position: float, sensor_status: int, now: float) -> None:
+    """Sensor idx's new position (m) at `now`: its sensor's status (2 and above is a fault), the position
+    within the stroke (NaN is not), a step no cylinder can make in the time since the last value, the RMS
+    of the second difference over the last noise_window values (noise, not motion); when it last changed."""
+    f, jr, i, noise = state
+    if i[I_ALL_SEEN] == 0:
+        i[I_SEEN + idx] = 1
+        i[I_ALL_SEEN] = 1 if i[I_SEEN] != 0 and i[I_SEEN + 1] != 0 and i[I_SEEN + 2] != 0 else 0
+    joint = idx + 1
+    if sensor_status >= 2:
+        supervisor_raise(state, SENSOR_STATUS, joint, now, float(sensor_status), math.nan, math.nan)
+    if not jr[J_LO, idx] <= position <= jr[J_HI, idx]:          # NaN too
+        supervisor_raise(state, OUT_OF_RANGE, joint, now, position, math.nan, math.nan)
+    last = jr[J_LAST_VALUE, idx]
+    if math.isfinite(last):
+        dt = now - jr[J_LAST_TIME, idx]
+        if dt < f[F_PERIOD]:
+            dt = f[F_PERIOD]
+        d = position - last
+        step = abs(d)
+        if step > f[F_MAX_SPEED] * dt + f[F_RATE_ALLOWANCE]:
+            supervisor_raise(state, IMPLAUSIBLE_RATE, joint, now, step, dt, math.nan)
+        if position != last:
+            jr[J_UNCHANGED_SINCE, idx] = now
+        prev = jr[J_PREV_STEP, idx]
+        if math.isfinite(prev):
+            # the RMS of the second difference over the last noise_window samples (a ring per joint)
+            d2 = (d - prev) ** 2
+            k = i[I_D2_I + idx]
+            jr[J_D2_SUM, idx] += d2 - noise[idx, k]
+            noise[idx, k] = d2
+            n = noise.shape[1]
+            i[I_D2_I + idx] = k + 1 if k + 1 < n else 0
+            if i[I_D2_N + idx] < n:
+                i[I_D2_N + idx] += 1
+            else:
+                rms = math.sqrt(max(jr[J_D2_SUM, idx], 0.0) / n)
+                if rms > f[F_NOISE_RMS]:
+                    supervisor_raise(state, SENSOR_NOISE, joint, now, rms, math.nan, math.nan)
+        jr[J_PREV_STEP, idx] = d
+    else:
+        jr[J_UNCHANGED_SINCE, idx] = now
+    jr[J_LAST_VALUE, idx] = position
+    jr[J_LAST_TIME, idx] = now
+
+
+@njit(cache=True, nogil=True)
+def supervisor_position_frame(state, seq_state, idx: int, has_counter: bool, counter: int, position: float,
+                              sensor_status: int, now: float) -> int:
+    """One position frame that passed its CRC, as gateway/inputs.py reads it, in one call: its counter
+    checked (dbc/e2e.py sequence_check, then supervisor_position_counter_ok), then the value. Returns
+    2 * the latch counter + 1 if the value is taken (its counter is good or absent), + 0 if not."""
+    if has_counter:
+        status = sequence_check(seq_state, counter, now)
+        if not supervisor_position_counter_ok(state, idx, status, counter, now):
+            return 2 * state[2][I_LATCHES]
+    supervisor_on_position_value(state, idx, position, sensor_status, now)
+    return 2 * state[2][I_LATCHES] + 1
+
+
+@njit(cache=True, nogil=True)
+def _evaluate(state, now: float, positions, position_time, ecu_age: float, ecu_enabled: bool, estop: bool,
+              last_command, has_command: bool, overruns: int) -> int:
+    f, jr, i, noise = state
+    if i[I_ALL_SEEN] != 0:
+        limit = f[F_SENSOR_TIMEOUT] + 1e-9
+        for k in range(3):
+            age = now - position_time[k]
+            if age > limit:
+                supervisor_raise(state, SENSOR_TIMEOUT, k + 1, now, age, math.nan, math.nan)
+    if has_command:
+        frozen_time = f[F_FROZEN_TIME]
+        for k in range(3):
+            c = last_command[k]
+            if abs(c) >= f[F_FROZEN_COMMAND]:
+                if jr[J_DRIVEN_SINCE, k] > now:
+                    jr[J_DRIVEN_SINCE, k] = now
+                if now - jr[J_DRIVEN_SINCE, k] >= frozen_time and now - jr[J_UNCHANGED_SINCE, k] >= frozen_time:
+                    supervisor_raise(state, FROZEN_SENSOR, k + 1, now, now - jr[J_UNCHANGED_SINCE, k], c, math.nan)
+            else:
+                jr[J_DRIVEN_SINCE, k] = math.inf
+    if overruns > i[I_LAST_OVERRUNS]:
+        i[I_OVERRUN_STREAK] += overruns - i[I_LAST_OVERRUNS]
+        if i[I_OVERRUN_STREAK] >= i[I_OVERRUN_LIMIT]:
+            supervisor_raise(state, OVERRUN_STREAK, 0, now, float(i[I_OVERRUN_STREAK]), math.nan, math.nan)
+    else:
+        i[I_OVERRUN_STREAK] = 0
+    i[I_LAST_OVERRUNS] = overruns
+    ecu_fresh = ecu_age <= f[F_HEARTBEAT_TIMEOUT]
+    if estop:
+        supervisor_raise(state, ESTOP, 0, now, math.nan, math.nan, math.nan)
+    elif i[I_WAS_ENABLED] != 0 and not ecu_fresh:
+        supervisor_raise(state, ECU_HEARTBEAT_LOST, 0, now, ecu_age, math.nan, math.nan)
+    ecu_ok = ecu_enabled and ecu_fresh and not estop
+    data_ok = i[I_ALL_SEEN] != 0 and math.isfinite(positions[0] + positions[1] + positions[2])
+    i[I_WAS_ENABLED] = ecu_ok
+    may_move = ecu_ok and data_ok and i[I_FAULT] == 0
+    i[I_MAY_MOVE] = may_move
+    i[I_VERDICT_FAULT] = i[I_FAULT]
+    i[I_VERDICT_JOINT] = i[I_FAULT_JOINT]
+    i[I_ENABLED] = ecu_ok
+    return 4 * i[I_LATCHES] + (2 if ecu_ok else 0) + (1 if may_move else 0)
+
+
+@njit(cache=True, nogil=True)
+def supervisor_evaluate(state, now: float, positions, position_time, ecu_age: float, ecu_enabled: bool,
+                        estop: bool, last_command, overruns: int) -> None:
+    """The tick's checks at `now`: each position no older than sensor_timeout (once all were seen); a
+    position unchanged for frozen_time while its valve is driven at |command| >= frozen_command; a
+    streak of overrun_streak loop overruns (`overruns`: the node's count so far); an E-stop; the ECU's
+    heartbeat older than heartbeat_timeout after it enabled. The verdict (may_move, fault, joint,
+    enabled) is written into the state: read it with supervisor_may_move / _fault_code / _enabled."""
+    _evaluate(state, now, positions, position_time, ecu_age, ecu_enabled, estop, last_command, True, overruns)
+
+
+@njit(cache=True, nogil=True)
+def supervisor_nonfinite_output(state, now: float) -> None:
+    """The controller's output is not finite (NaN, inf): a fault."""
+    supervisor_raise(state, NONFINITE_OUTPUT, 0, now, math.nan, math.nan, math.nan)
+
+
+@njit(cache=True, nogil=True)
+def supervisor_may_move(state) -> bool:
+    return state[2][I_MAY_MOVE] != 0
+
+
+@njit(cache=True, nogil=True)
+def supervisor_fault_code(state) -> int:
+    """The latched fault's code (0: none) as the last evaluation saw it."""
+    return state[2][I_VERDICT_FAULT]
+
+
+@njit(cache=True, nogil=True)
+def supervisor_enabled(state) -> bool:
+    return state[2][I_ENABLED] != 0
+
+
+@njit(cache=True, nogil=True)
+def supervisor_all_seen(state) -> bool:
+    return state[2][I_ALL_SEEN] != 0
+
+
+# the codes as plain ints, for the kernels (numba reads module globals as constants)
+E2E_REPEATED, E2E_SEQUENCE = int(Fault.E2E_REPEATED), int(Fault.E2E_SEQUENCE)
+SENSOR_STATUS, OUT_OF_RANGE, IMPLAUSIBLE_RATE = int(Fault.SENSOR_STATUS), int(Fault.OUT_OF_RANGE), int(Fault.IMPLAUSIBLE_RATE)
+SENSOR_NOISE, SENSOR_TIMEOUT, FROZEN_SENSOR = int(Fault.SENSOR_NOISE), int(Fault.SENSOR_TIMEOUT), int(Fault.FROZEN_SENSOR)
+OVERRUN_STREAK, ESTOP, ECU_HEARTBEAT_LOST = int(Fault.OVERRUN_STREAK), int(Fault.ESTOP), int(Fault.ECU_HEARTBEAT_LOST)
+NONFINITE_OUTPUT = int(Fault.NONFINITE_OUTPUT)
+REPEATED, WRONG_SEQUENCE = int(SequenceStatus.REPEATED), int(SequenceStatus.WRONG_SEQUENCE)
+_FAULTS = tuple(Fault(c) if c in Fault._value2member_map_ else None for c in range(N_CODES))
+assert max(Fault) < N_CODES
+
+
 class Supervisor:
+    """The checks' state lives in `kernel_state` (above); the methods below are what the nodes call: the
+    compiled rules, and around them what numba cannot do (the reason's text, the log line, the history).
+    The faults found in Python (a frame's length or CRC, the ECU's frame, bus errors, a foreign sender,
+    the CANopen devices, the lockstep clock) latch through the same state (supervisor_raise)."""
+
     def __init__(self, timing, strokes: np.ndarray, limits: Limits | None = None, *, latch: bool = True):
         self.timing = timing
         self.strokes = np.asarray(strokes, dtype=float)
-        self.limits = limits or Limits()
+        self.limits = lim = limits or Limits()
         self.latch = latch
-        self.fault = Fault.NONE
-        self.fault_joint = 0
-        self.fault_reason = ""
-        self.fault_time = math.nan
         self.history: list[tuple[float, str, int, str]] = []
-        self.counts: dict[str, int] = {}
-        # plain lists: a few scalars per joint are cheaper than numpy in a 1 kHz loop
-        self._seen_positions = [False, False, False]
-        self._all_seen = False
-        self._last_value = [math.nan] * 3
-        self._last_value_time = [-math.inf] * 3
-        self._unchanged_since = [-math.inf] * 3    # since when each position has not changed
-        self._driven_since = [math.inf] * 3        # since when each valve is driven hard
-        self._ecu_seen = False
-        self._was_enabled = False
-        self._overrun_streak = 0
-        self._last_overruns = 0
+        f = np.zeros(N_SCALARS)
+        f[F_FAULT_TIME] = f[F_P0] = f[F_P1] = f[F_P2] = math.nan
+        f[F_PERIOD], f[F_SENSOR_TIMEOUT], f[F_HEARTBEAT_TIMEOUT] = timing.period, timing.sensor_timeout, timing.heartbeat_timeout
+        f[F_MAX_SPEED], f[F_RATE_ALLOWANCE], f[F_NOISE_RMS] = lim.max_speed, lim.rate_allowance, lim.noise_rms
+        f[F_FROZEN_TIME], f[F_FROZEN_COMMAND] = lim.frozen_time, lim.frozen_command
+        f[F_FLOOD_WINDOW], f[F_FLOOD_START] = lim.flood_window, -math.inf
+        jr = np.zeros((N_PER_JOINT, 3))
+        # the plausible range of each position, decided once
+        jr[J_LO] = [-lim.range_margin for _ in self.strokes]
+        jr[J_HI] = [float(stroke) + lim.range_margin for stroke in self.strokes]
+        jr[J_LAST_VALUE], jr[J_PREV_STEP] = math.nan, math.nan
+        jr[J_LAST_TIME], jr[J_UNCHANGED_SINCE], jr[J_DRIVEN_SINCE] = -math.inf, -math.inf, math.inf
+        i = np.zeros(N_INTS, dtype=np.int64)
+        i[I_OVERRUN_LIMIT], i[I_FLOOD_FRAMES] = timing.overrun_streak, lim.flood_frames
+        self.kernel_state = (f, jr, i, np.zeros((3, lim.noise_window)))
+        self._f, self._i = f, i
+        self.latches_seen = 0            # the latch counter when the reason of the latched fault was made
+        self._reason = ""
+        self._verdict_stale = False       # a reset since the last evaluation
+        self._verdict_latches = 0         # the latch counter when the verdict's fault was last filled in
         self._pending: list[tuple[Fault, int, str]] = []
-        n = self.limits.noise_window
-        self._d2 = [[0.0] * n for _ in range(3)]        # squared second differences, ring per joint
-        self._d2_sum = [0.0, 0.0, 0.0]
-        self._d2_i = [0, 0, 0]
-        self._d2_n = [0, 0, 0]
-        self._prev_step = [math.nan] * 3
-        self._flood_start = -math.inf
-        self._flood_count = 0
-        # decided once: the plausible range of each position, the noise window, the verdict returned
-        lim = self.limits
-        self._range = [(-lim.range_margin, float(stroke) + lim.range_margin) for stroke in self.strokes]
+        self._positions, self._position_time = np.full(3, math.nan), np.full(3, -math.inf)
+        self._no_command = np.zeros(3)
         self._verdict = Verdict(False, Fault.NONE, 0, "", False)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """numba loads the kernels from its cache (or compiles them) at their first call: make that call
+        here, on copies of the state, with the argument types the node passes, so that it is not the first
+        tick's (a deadline missed in real time)."""
+        from dbc.e2e import SequenceChecker
+        s = tuple(a.copy() for a in self.kernel_state)
+        seq = SequenceChecker(resync_after=1.0)
+        supervisor_position_frame(s, seq.kernel_state, 0, True, 1, 0.0, 0, 0.0)
+        supervisor_on_position_value(s, 0, 0.0, 0, 0.0)
+        supervisor_position_counter_ok(s, 0, 1, 1, 0.0)
+        a = np.zeros(3)
+        _evaluate(s, 0.0, a, a, 0.0, False, False, a, True, 0)
+        supervisor_evaluate(s, 0.0, a, a, 0.0, False, False, a, 0)
+        supervisor_raise(s, 1, 0, 0.0, 0.0, 0.0, 0.0)
+        supervisor_reset(s)
+        supervisor_nonfinite_output(s, 0.0)
 
     # ---------------------------------------------------------------- reporting
     @property
-    def fault_code(self) -> int:
-        return int(self.fault)
+    def fault(self) -> Fault:
+        self.collect()
+        return _FAULTS[self._i[I_FAULT]]
 
-    def _raise(self, fault: Fault, joint: int, reason: str, now: float) -> None:
-        self.counts[fault.name] = self.counts.get(fault.name, 0) + 1
-        if self.fault is not Fault.NONE:
-            return                      # the first fault stays latched and reported
-        self.fault, self.fault_joint, self.fault_reason, self.fault_time = fault, joint, reason, now
+    @property
+    def fault_code(self) -> int:
+        return int(self._i[I_FAULT])
+
+    @property
+    def fault_joint(self) -> int:
+        return int(self._i[I_FAULT_JOINT])
+
+    @property
+    def fault_reason(self) -> str:
+        self.collect()
+        return self._reason if self._i[I_FAULT] else ""
+
+    @property
+    def fault_time(self) -> float:
+        return float(self._f[F_FAULT_TIME])
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """How often each fault was raised (latched or not), in the order they were first raised."""
+        i = self._i
+        codes = sorted((c for c in range(N_CODES) if i[I_COUNTS + c]), key=lambda c: i[I_ORDER + c])
+        return {_FAULTS[c].name: int(i[I_COUNTS + c]) for c in codes}
+
+    def collect(self) -> None:
+        """A fault latched by a kernel since the last look: its reason's text from its code and parameters,
+        the log line and the history entry (what _raise does for a fault found in Python)."""
+        i = self._i
+        if i[I_LATCHES] == self.latches_seen:
+            return
+        self.latches_seen = int(i[I_LATCHES])
+        code = int(i[I_FAULT])
+        if code:
+            f = self._f
+            self._report(_FAULTS[code], int(i[I_FAULT_JOINT]), self._reason_of(code, int(i[I_FAULT_JOINT]), f[F_P0],
+                                                                          f[F_P1]), float(f[F_FAULT_TIME]))
+
+    def _reason_of(self, code: int, joint: int, p0: float, p1: float) -> str:
+        """The text of a fault a kernel raised, from its parameters."""
+        name = JOINTS[joint - 1] if joint else "machine"
+        if code == SENSOR_STATUS:
+            return f"{name} sensor reports status {int(p0)}"
+        if code == OUT_OF_RANGE:
+            return f"{name} position {p0 * 1000:.2f} mm outside 0..{self.strokes[joint - 1] * 1000:.0f} mm"
+        if code == IMPLAUSIBLE_RATE:
+            return f"{name} position jumped {p0 * 1000:.2f} mm in {p1 * 1000:.1f} ms"
+        if code == SENSOR_NOISE:
+            lim = self.limits
+            return (f"{name} position noise: second difference {p0 * 1000:.3f} mm RMS over "
+                    f"{lim.noise_window} samples (limit {lim.noise_rms * 1000:.3f} mm)")
+        if code == E2E_REPEATED:
+            return f"{name} position: counter {int(p0)} repeated"
+        if code == E2E_SEQUENCE:
+            return f"{name} position: counter jumped to {int(p0)}"
+        if code == SENSOR_TIMEOUT:
+            return (f"{name} position is {p0 * 1000:.1f} ms old (limit {self.timing.sensor_timeout * 1000:.1f} ms)"
+                    if math.isfinite(p0) else f"{name} position never received")
+        if code == FROZEN_SENSOR:
+            return f"{name} position unchanged for {p0 * 1000:.0f} ms while its valve is driven at {p1:+.2f}"
+        if code == OVERRUN_STREAK:
+            return f"{int(p0)} loop overruns in a row"
+        if code == ESTOP:
+            return "E-stop from the ECU"
+        if code == ECU_HEARTBEAT_LOST:
+            return f"ECU heartbeat is {p0 * 1000:.0f} ms old (limit {self.timing.heartbeat_timeout * 1000:.0f} ms)"
+        if code == NONFINITE_OUTPUT:
+            return "controller output is not finite"
+        return _FAULTS[code].name
+
+    def _report(self, fault: Fault, joint: int, reason: str, now: float) -> None:
+        self._reason = reason
         self.history.append((now, fault.name, joint, reason))
         where = JOINTS[joint - 1] if joint else "machine"
         log.warning("FAULT %s (%s) at t=%.3f s: %s -> valves to neutral, latched until ECU reset",
                     fault.name, where, now, reason)
 
+    def _raise(self, fault: Fault, joint: int, reason: str, now: float) -> None:
+        """A fault found in Python: counted and latched as the kernels do (supervisor_raise)."""
+        self.collect()
+        if supervisor_raise(self.kernel_state, int(fault), int(joint), float(now), math.nan, math.nan, math.nan):
+            self.latches_seen = int(self._i[I_LATCHES])
+            self._report(fault, joint, reason, now)
+
     def reset(self, now: float) -> None:
         """An ECU reset: clear the latched fault (it comes back at once if its cause persists)."""
-        if self.fault is not Fault.NONE:
-            log.info("fault %s cleared by ECU reset at t=%.3f s", self.fault.name, now)
-        self.fault, self.fault_joint, self.fault_reason = Fault.NONE, 0, ""
-        self._d2 = [[0.0] * len(r) for r in self._d2]
-        self._d2_sum = [0.0, 0.0, 0.0]
-        self._d2_n = [0, 0, 0]
-        self._prev_step = [math.nan] * 3
-        self._driven_since = [math.inf] * 3
-        self._overrun_streak = 0
+        fault = self.fault
+        if fault is not Fault.NONE:
+            log.info("fault %s cleared by ECU reset at t=%.3f s", fault.name, now)
+        supervisor_reset(self.kernel_state)
+        self._reason = ""
+        self._verdict_stale = True
 
     @property
     def all_positions_seen(self) -> bool:
-        return self._all_seen
+        return bool(self._i[I_ALL_SEEN])
 
     def state_name(self, driving: bool) -> str:
         """FAULT, ACTIVE or STANDBY (the node adds INIT: it has not heard the ECU yet)."""
-        if self.fault is not Fault.NONE:
+        if self._i[I_FAULT]:
             return "FAULT"
         return "ACTIVE" if driving else "STANDBY"
 
     def history_summary(self) -> dict:
         return {"latched": self.fault.name, "joint": self.fault_joint, "reason": self.fault_reason,
                 "events": [{"t": t, "fault": f, "joint": j, "reason": r} for t, f, j, r in self.history],
-                "counts": dict(self.counts)}
+                "counts": self.counts}
 
     # ---------------------------------------------------------------- per frame
     def bad_position_frame(self, idx: int, result: int, frame_id: int, now: float) -> None:
@@ -200,61 +522,27 @@ class Supervisor:
             self._raise(Fault.E2E_CRC, joint, f"{name} position frame 0x{frame_id:X}: CRC mismatch", now)
 
     def position_counter_ok(self, idx: int, status: SequenceStatus, counter: int, now: float) -> bool:
-        """False (and the fault) for a repeated or jumped counter."""
-        if status is SequenceStatus.REPEATED:
-            self._raise(Fault.E2E_REPEATED, idx + 1, f"{JOINTS[idx]} position: counter {counter} repeated", now)
-            return False
-        if status is SequenceStatus.WRONG_SEQUENCE:
-            self._raise(Fault.E2E_SEQUENCE, idx + 1, f"{JOINTS[idx]} position: counter jumped to {counter}", now)
-            return False
-        return True
+        """False (and the fault) for a repeated or jumped counter (supervisor_position_counter_ok)."""
+        ok = supervisor_position_counter_ok(self.kernel_state, idx, int(status), int(counter), float(now))
+        if not ok:
+            self.collect()
+        return ok
 
     def on_position_value(self, idx: int, position: float, sensor_status, now: float) -> None:
-        lim = self.limits
-        if not self._all_seen:
-            self._seen_positions[idx] = True
-            self._all_seen = all(self._seen_positions)
-        if sensor_status >= 2:
-            self._raise(Fault.SENSOR_STATUS, idx + 1, f"{JOINTS[idx]} sensor reports status {int(sensor_status)}", now)
-        lo, hi = self._range[idx]
-        if not lo <= position <= hi:                        # NaN too
-            self._raise(Fault.OUT_OF_RANGE, idx + 1, f"{JOINTS[idx]} position {position * 1000:.2f} mm outside "
-                        f"0..{self.strokes[idx] * 1000:.0f} mm", now)
-        last = self._last_value[idx]
-        if math.isfinite(last):
-            dt = now - self._last_value_time[idx]
-            if dt < self.timing.period:
-                dt = self.timing.period
-            d = position - last
-            step = abs(d)
-            if step > lim.max_speed * dt + lim.rate_allowance:
-                self._raise(Fault.IMPLAUSIBLE_RATE, idx + 1,
-                            f"{JOINTS[idx]} position jumped {step * 1000:.2f} mm in {dt * 1000:.1f} ms", now)
-            if position != last:
-                self._unchanged_since[idx] = now
-            prev = self._prev_step[idx]
-            if math.isfinite(prev):
-                # the RMS of the second difference over the last noise_window samples (a ring per joint)
-                d2 = (d - prev) ** 2
-                ring = self._d2[idx]
-                k = self._d2_i[idx]
-                self._d2_sum[idx] += d2 - ring[k]
-                ring[k] = d2
-                n = len(ring)
-                self._d2_i[idx] = k + 1 if k + 1 < n else 0
-                if self._d2_n[idx] < n:
-                    self._d2_n[idx] += 1
-                else:
-                    rms = math.sqrt(max(self._d2_sum[idx], 0.0) / n)
-                    if rms > lim.noise_rms:
-                        self._raise(Fault.SENSOR_NOISE, idx + 1,
-                                    f"{JOINTS[idx]} position noise: second difference {rms * 1000:.3f} mm RMS over "
-                                    f"{n} samples (limit {lim.noise_rms * 1000:.3f} mm)", now)
-            self._prev_step[idx] = d
-        else:
-            self._unchanged_since[idx] = now
-        self._last_value[idx] = position
-        self._last_value_time[idx] = now
+        """Sensor idx's new value (supervisor_on_position_value)."""
+        state = self.kernel_state
+        supervisor_on_position_value(state, idx, float(position), int(sensor_status), float(now))
+        if state[2][I_LATCHES] != self.latches_seen:
+            self.collect()
+
+    def position_frame(self, seq_state, idx: int, counter, position: float, sensor_status: int, now: float) -> bool:
+        """A position frame that passed its CRC (gateway/inputs.py): its counter (None: the frame has none)
+        checked with the E2E check whose state is seq_state, then the value; False: the value is not taken."""
+        r = supervisor_position_frame(self.kernel_state, seq_state, idx, counter is not None,
+                                      0 if counter is None else counter, position, sensor_status, now)
+        if r >> 1 != self.latches_seen:
+            self.collect()
+        return r & 1 == 1
 
     def on_ecu(self, frame, status: SequenceStatus, now: float) -> bool:
         if not frame.valid:
@@ -267,17 +555,17 @@ class Supervisor:
         if status is SequenceStatus.WRONG_SEQUENCE:
             self._raise(Fault.E2E_SEQUENCE, 0, f"ECU status: counter jumped to {frame.counter}", now)
             return False
-        self._ecu_seen = True
+        self._i[I_ECU_SEEN] = 1
         return True
 
     def on_foreign_frame(self, msg, now: float) -> None:
         """A frame the contract does not know, or an error frame from the controller."""
         if msg is not None and not msg.is_error_frame:
-            lim = self.limits
-            if now - self._flood_start > lim.flood_window:
-                self._flood_start, self._flood_count = now, 0
-            self._flood_count += 1
-            if self._flood_count > lim.flood_frames:
+            lim, f, i = self.limits, self._f, self._i
+            if now - f[F_FLOOD_START] > lim.flood_window:
+                f[F_FLOOD_START], i[I_FLOOD_COUNT] = now, 0
+            i[I_FLOOD_COUNT] += 1
+            if i[I_FLOOD_COUNT] > lim.flood_frames:
                 self._raise(Fault.BUS_FLOOD, 0, f"more than {lim.flood_frames} unknown frames in "
                             f"{lim.flood_window * 1000:.0f} ms (last ID 0x{msg.arbitration_id:X})", now)
             return
@@ -306,56 +594,39 @@ class Supervisor:
         self._raise(Fault.LOCKSTEP_CLOCK, 0, reason, now)
 
     def nonfinite_output(self, now: float) -> None:
-        self._raise(Fault.NONFINITE_OUTPUT, 0, "controller output is not finite", now)
+        supervisor_nonfinite_output(self.kernel_state, float(now))
+        self.collect()
 
     # ---------------------------------------------------------------- per tick
-    def evaluate(self, now: float, positions: np.ndarray, position_time: np.ndarray, *, ecu_age: float,
+    def evaluate(self, now: float, positions, position_time, *, ecu_age: float,
                  ecu_enabled: bool, estop: bool, last_command: np.ndarray | None = None,
                  overruns: int = 0) -> Verdict:
-        """ecu_enabled: the ECU's last status says AUTO with the enable set; ecu_age: how old it is."""
-        for fault, joint, reason in self._pending:
-            self._raise(fault, joint, reason, now)
-        self._pending.clear()
-        timing, lim = self.timing, self.limits
-        if self._all_seen:
-            limit = timing.sensor_timeout + 1e-9
-            for i in range(3):
-                age = now - position_time[i]
-                if age > limit:
-                    self._raise(Fault.SENSOR_TIMEOUT, i + 1,
-                                f"{JOINTS[i]} position is {age * 1000:.1f} ms old (limit {timing.sensor_timeout * 1000:.1f} ms)"
-                                if math.isfinite(age) else f"{JOINTS[i]} position never received", now)
-        if last_command is not None:
-            driven_since, unchanged = self._driven_since, self._unchanged_since
-            for i in range(3):
-                c = last_command[i]
-                if abs(c) >= lim.frozen_command:
-                    if driven_since[i] > now:
-                        driven_since[i] = now
-                    if now - driven_since[i] >= lim.frozen_time and now - unchanged[i] >= lim.frozen_time:
-                        self._raise(Fault.FROZEN_SENSOR, i + 1,
-                                    f"{JOINTS[i]} position unchanged for {(now - unchanged[i]) * 1000:.0f} ms "
-                                    f"while its valve is driven at {c:+.2f}", now)
-                else:
-                    driven_since[i] = math.inf
-        if overruns > self._last_overruns:
-            self._overrun_streak += overruns - self._last_overruns
-            if self._overrun_streak >= timing.overrun_streak:
-                self._raise(Fault.OVERRUN_STREAK, 0, f"{self._overrun_streak} loop overruns in a row", now)
-        else:
-            self._overrun_streak = 0
-        self._last_overruns = overruns
-        ecu_fresh = ecu_age <= timing.heartbeat_timeout
-        if estop:
-            self._raise(Fault.ESTOP, 0, "E-stop from the ECU", now)
-        elif self._was_enabled and not ecu_fresh:
-            self._raise(Fault.ECU_HEARTBEAT_LOST, 0,
-                        f"ECU heartbeat is {ecu_age * 1000:.0f} ms old (limit {timing.heartbeat_timeout * 1000:.0f} ms)", now)
-        ecu_ok = ecu_enabled and ecu_fresh and not estop
-        data_ok = self._all_seen and math.isfinite(positions[0] + positions[1] + positions[2])
-        self._was_enabled = ecu_ok
+        """ecu_enabled: the ECU's last status says AUTO with the enable set; ecu_age: how old it is
+        (supervisor_evaluate; last_command None: the frozen-sensor check is skipped this tick)."""
+        if self._pending:
+            for fault, joint, reason in self._pending:
+                self._raise(fault, joint, reason, now)
+            self._pending.clear()
+        if positions.__class__ is not np.ndarray:          # the Measurements' lists
+            p = self._positions
+            p[0], p[1], p[2] = positions
+            positions = p
+        if position_time.__class__ is not np.ndarray:
+            p = self._position_time
+            p[0], p[1], p[2] = position_time
+            position_time = p
+        has_command = last_command is not None
+        if has_command and last_command.__class__ is not np.ndarray:
+            last_command = np.asarray(last_command, dtype=float)
+        r = _evaluate(self.kernel_state, float(now), positions, position_time, float(ecu_age), bool(ecu_enabled),
+                      bool(estop), last_command if has_command else self._no_command, has_command, int(overruns))
         # one verdict object, filled in each tick (no allocation in the loop): read it before the next
         v = self._verdict
-        v.may_move = ecu_ok and data_ok and self.fault is Fault.NONE
-        v.fault, v.joint, v.reason, v.enabled = self.fault, self.fault_joint, self.fault_reason, ecu_ok
+        if r >> 2 != self._verdict_latches or self._verdict_stale:
+            self.collect()
+            i = self._i
+            self._verdict_latches, self._verdict_stale = int(i[I_LATCHES]), False
+            v.fault, v.joint, v.reason = _FAULTS[i[I_FAULT]], int(i[I_FAULT_JOINT]), self.fault_reason
+        v.may_move = r & 1 == 1
+        v.enabled = r & 2 == 2
         return v
