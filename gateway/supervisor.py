@@ -127,8 +127,8 @@ class Limits:
 #              I_COUNTS the raises per fault code, from I_ORDER the order in which each code was first raised
 #   noise      float64 (3, noise_window): the squared second differences, a ring per joint
 (F_FAULT_TIME, F_P0, F_P1, F_P2, F_PERIOD, F_SENSOR_TIMEOUT, F_HEARTBEAT_TIMEOUT, F_MAX_SPEED, F_RATE_ALLOWANCE,
- F_FROZEN_TIME, F_FROZEN_COMMAND, F_NOISE_RMS, F_FLOOD_WINDOW, F_FLOOD_START) = range(14)
-N_SCALARS = 14
+ F_FROZEN_TIME, F_FROZEN_COMMAND, F_NOISE_RMS, F_FLOOD_WINDOW, F_FLOOD_START, F_TWO) = range(15)
+N_SCALARS = 15
 (J_LO, J_HI, J_LAST_VALUE, J_LAST_TIME, J_UNCHANGED_SINCE, J_DRIVEN_SINCE, J_PREV_STEP, J_D2_SUM) = range(8)
 N_PER_JOINT = 8
 (I_FAULT, I_FAULT_JOINT, I_LATCHES, I_ALL_SEEN, I_ECU_SEEN, I_WAS_ENABLED, I_OVERRUN_STREAK, I_LAST_OVERRUNS,
@@ -218,7 +218,10 @@ def supervisor_on_position_value(state, idx: int, position: float, sensor_status
         prev = jr[J_PREV_STEP, idx]
         if math.isfinite(prev):
             # the RMS of the second difference over the last noise_window samples (a ring per joint)
-            d2 = (d - prev) ** 2
+            # the exponent 2.0 read from the state, so that this is libm's pow as Python's `** 2`: numba
+            # makes a constant 2 into (d - prev) * (d - prev), which differs from pow in the last bit for
+            # about 0.1 % of values (measured), and the check must be the one the Python rule was
+            d2 = (d - prev) ** f[F_TWO]
             k = i[I_D2_I + idx]
             jr[J_D2_SUM, idx] += d2 - noise[idx, k]
             noise[idx, k] = d2
@@ -361,7 +364,7 @@ class Supervisor:
         f[F_PERIOD], f[F_SENSOR_TIMEOUT], f[F_HEARTBEAT_TIMEOUT] = timing.period, timing.sensor_timeout, timing.heartbeat_timeout
         f[F_MAX_SPEED], f[F_RATE_ALLOWANCE], f[F_NOISE_RMS] = lim.max_speed, lim.rate_allowance, lim.noise_rms
         f[F_FROZEN_TIME], f[F_FROZEN_COMMAND] = lim.frozen_time, lim.frozen_command
-        f[F_FLOOD_WINDOW], f[F_FLOOD_START] = lim.flood_window, -math.inf
+        f[F_FLOOD_WINDOW], f[F_FLOOD_START], f[F_TWO] = lim.flood_window, -math.inf, 2.0
         jr = np.zeros((N_PER_JOINT, 3))
         # the plausible range of each position, decided once
         jr[J_LO] = [-lim.range_margin for _ in self.strokes]
@@ -623,10 +626,24 @@ class Supervisor:
         # one verdict object, filled in each tick (no allocation in the loop): read it before the next
         v = self._verdict
         if r >> 2 != self._verdict_latches or self._verdict_stale:
-            self.collect()
-            i = self._i
-            self._verdict_latches, self._verdict_stale = int(i[I_LATCHES]), False
-            v.fault, v.joint, v.reason = _FAULTS[i[I_FAULT]], int(i[I_FAULT_JOINT]), self.fault_reason
+            self._refresh_verdict_fault(v)
         v.may_move = r & 1 == 1
         v.enabled = r & 2 == 2
         return v
+
+    def current_verdict(self) -> Verdict:
+        """The verdict a compiled caller's supervisor_evaluate wrote into the state (a loop that calls the
+        kernels itself, exhil/running/sim.py, or the node's compiled tick): the same object evaluate()
+        returns, filled from the state, with a fault latched meanwhile collected (its text, log, history)."""
+        i, v = self._i, self._verdict
+        if i[I_LATCHES] != self._verdict_latches or self._verdict_stale:
+            self._refresh_verdict_fault(v)
+        v.may_move = i[I_MAY_MOVE] != 0
+        v.enabled = i[I_ENABLED] != 0
+        return v
+
+    def _refresh_verdict_fault(self, v: Verdict) -> None:
+        self.collect()
+        i = self._i
+        self._verdict_latches, self._verdict_stale = int(i[I_LATCHES]), False
+        v.fault, v.joint, v.reason = _FAULTS[i[I_FAULT]], int(i[I_FAULT_JOINT]), self.fault_reason
