@@ -192,9 +192,16 @@ def supervisor_position_counter_ok(state, idx: int, status: int, counter: int, n
 
 @njit(cache=True, nogil=True)
 def supervisor_on_position_value(state, idx: int, position: float, sensor_status: int, now: float) -> None:
+    """Sensor idx's new position (m) at `now` (_on_position_value)."""
+    _on_position_value(state, idx, position, sensor_status, now)
+
+
+@njit(cache=True, nogil=True)
+def _on_position_value(state, idx: int, position: float, sensor_status: int, now: float) -> int:
     """Sensor idx's new position (m) at `now`: its sensor's status (2 and above is a fault), the position
     within the stroke (NaN is not), a step no cylinder can make in the time since the last value, the RMS
-    of the second difference over the last noise_window values (noise, not motion); when it last changed."""
+    of the second difference over the last noise_window values (noise, not motion); when it last changed.
+    Returns the latch counter (the wrapper's cheap test for a fault to report)."""
     f, jr, i, noise = state
     if i[I_ALL_SEEN] == 0:
         i[I_SEEN + idx] = 1
@@ -238,6 +245,7 @@ def supervisor_on_position_value(state, idx: int, position: float, sensor_status
         jr[J_UNCHANGED_SINCE, idx] = now
     jr[J_LAST_VALUE, idx] = position
     jr[J_LAST_TIME, idx] = now
+    return i[I_LATCHES]
 
 
 @njit(cache=True, nogil=True)
@@ -250,8 +258,7 @@ def supervisor_position_frame(state, seq_state, idx: int, has_counter: bool, cou
         status = sequence_check(seq_state, counter, now)
         if not supervisor_position_counter_ok(state, idx, status, counter, now):
             return 2 * state[2][I_LATCHES]
-    supervisor_on_position_value(state, idx, position, sensor_status, now)
-    return 2 * state[2][I_LATCHES] + 1
+    return 2 * _on_position_value(state, idx, position, sensor_status, now) + 1
 
 
 @njit(cache=True, nogil=True)
@@ -394,6 +401,7 @@ class Supervisor:
         seq = SequenceChecker(resync_after=1.0)
         supervisor_position_frame(s, seq.kernel_state, 0, True, 1, 0.0, 0, 0.0)
         supervisor_on_position_value(s, 0, 0.0, 0, 0.0)
+        _on_position_value(s, 0, 0.0, 0, 0.0)
         supervisor_position_counter_ok(s, 0, 1, 1, 0.0)
         a = np.zeros(3)
         _evaluate(s, 0.0, a, a, 0.0, False, False, a, True, 0)
@@ -429,8 +437,10 @@ class Supervisor:
     def counts(self) -> dict[str, int]:
         """How often each fault was raised (latched or not), in the order they were first raised."""
         i = self._i
-        codes = sorted((c for c in range(N_CODES) if i[I_COUNTS + c]), key=lambda c: i[I_ORDER + c])
-        return {_FAULTS[c].name: int(i[I_COUNTS + c]) for c in codes}
+        raised = np.flatnonzero(i[I_COUNTS:I_ORDER])
+        if not raised.size:
+            return {}
+        return {_FAULTS[c].name: int(i[I_COUNTS + c]) for c in sorted(raised.tolist(), key=lambda c: i[I_ORDER + c])}
 
     def collect(self) -> None:
         """A fault latched by a kernel since the last look: its reason's text from its code and parameters,
@@ -533,9 +543,8 @@ class Supervisor:
 
     def on_position_value(self, idx: int, position: float, sensor_status, now: float) -> None:
         """Sensor idx's new value (supervisor_on_position_value)."""
-        state = self.kernel_state
-        supervisor_on_position_value(state, idx, float(position), int(sensor_status), float(now))
-        if state[2][I_LATCHES] != self.latches_seen:
+        if _on_position_value(self.kernel_state, idx, float(position), int(sensor_status), float(now)) \
+                != self.latches_seen:
             self.collect()
 
     def position_frame(self, seq_state, idx: int, counter, position: float, sensor_status: int, now: float) -> bool:
@@ -622,7 +631,7 @@ class Supervisor:
         if has_command and last_command.__class__ is not np.ndarray:
             last_command = np.asarray(last_command, dtype=float)
         r = _evaluate(self.kernel_state, float(now), positions, position_time, float(ecu_age), bool(ecu_enabled),
-                      bool(estop), last_command if has_command else self._no_command, has_command, int(overruns))
+                      bool(estop), last_command if has_command else self._no_command, has_command, overruns)
         # one verdict object, filled in each tick (no allocation in the loop): read it before the next
         v = self._verdict
         if r >> 2 != self._verdict_latches or self._verdict_stale:

@@ -4,7 +4,8 @@
 From Python, as the gateway's node calls them (gateway/inputs.py per position frame, GatewayParts.update per
 tick), on the bench profile's supervisor: `Supervisor.on_position_value` (three joints, slowly moving
 positions with 10 um steps), `Supervisor.evaluate` (the Measurements' lists, the drive's command array),
-`SequenceChecker.check`. Then the compiled kernels alone (gateway/supervisor.py, dbc/e2e.py), called from
+`SequenceChecker.check`, and a position frame's checks as gateway/inputs.py makes them (the counter, the
+supervisor's counter and value checks: before the kernels three Python calls, now one compiled call). Then the compiled kernels alone (gateway/supervisor.py, dbc/e2e.py), called from
 another compiled function in a loop over the same inputs, as the compiled simulation loop calls them:
 supervisor_on_position_value, supervisor_evaluate, sequence_check. Each figure is the median of 5 blocks of
 `--n` calls, in nanoseconds per call. No fault is raised (the inputs are plausible).
@@ -87,6 +88,38 @@ def bench_python(n: int) -> dict:
         clock[0] = now
     ticks()
     out["evaluate_ns"] = _median_ns(ticks, n)
+    if sup.fault_code:
+        raise SystemExit(f"benchmark inputs raised a fault: {sup.fault_reason}")
+
+    # a position frame, as gateway/inputs.py checks it: the counter, then the value
+    profile, sup = _supervisor()
+    seq = SequenceChecker(max_delta=profile.timing.max_counter_delta, resync_after=profile.timing.sensor_timeout)
+    try:
+        from gateway.supervisor import supervisor_position_frame
+    except ImportError:                      # the code before the kernels: three Python calls
+        supervisor_position_frame = None
+    frame_clock, frame_counter = [0.0], [0]
+
+    def frames():
+        b, c = frame_clock[0], frame_counter[0]
+        if supervisor_position_frame is None:
+            check, ok, value = seq.check, sup.position_counter_ok, sup.on_position_value
+            for k in range(n):
+                c = (c + 1) & 15
+                now = b + times[k]
+                if ok(0, check(c, now), c, now):
+                    value(0, rows[k][0], 0, now)
+        else:
+            frame_checks, sup_state, seq_state = supervisor_position_frame, sup.kernel_state, seq.kernel_state
+            for k in range(n):
+                c = (c + 1) & 15
+                now = b + times[k]
+                r = frame_checks(sup_state, seq_state, 0, True, c, rows[k][0], 0, now)
+                if r >> 1 != sup.latches_seen:
+                    sup.collect()
+        frame_clock[0], frame_counter[0] = b + n * T + 1.0, c
+    frames()
+    out["position_frame_ns"] = _median_ns(frames, n)
     if sup.fault_code:
         raise SystemExit(f"benchmark inputs raised a fault: {sup.fault_reason}")
 
