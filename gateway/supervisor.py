@@ -13,6 +13,13 @@ Checks:
   bus errors and bus-off (error frames, failed sends); a frame on one of the gateway's own transmit
   identifiers that it did not send (another sender: a second gateway, a forger).
 The node asks `evaluate()` once a tick and drives only if the verdict says so.
+
+The per-value and per-tick rules are numba kernels (`supervisor_*`, below) over `Supervisor.kernel_state`, a
+tuple of arrays made once; a compiled caller (the bus-free simulation's loop, a compiled tick) calls them on
+the same arrays. A fault is latched once, in the state (supervisor_raise), by a kernel or by the Python
+methods (frames, bus errors, devices, foreign senders, the lockstep clock); the wrapper makes the reason's
+text from the latched code and parameters, logs it and adds it to the history when it sees the latch
+counter move (`collect`).
 """
 
 from __future__ import annotations
