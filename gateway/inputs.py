@@ -23,7 +23,7 @@ from dbc.fastpath import BAD_LENGTH
 from exhil_lib.clock import TickFollower
 from exhil_lib.machine import JOINTS
 from exhil_lib import roles
-from gateway.supervisor import supervisor_position_frame
+from gateway.supervisor import supervisor_position_frame, supervisor_position_value
 
 
 ECHO_WINDOW = 256     # frames sent and not yet had back that an echoing bus is allowed (a few are usual)
@@ -106,8 +106,10 @@ class GatewayInputs:
         has_status = self.contract.has_role(status_role) and status_role in codec.roles
         decode = codec.decoder([self._position_roles[idx]] + ([status_role] if has_status else []))
         # one compiled call per frame: the counter check, the supervisor's counter and value checks
-        # (gateway/supervisor.py supervisor_position_frame), on the E2E check's and the supervisor's state
+        # (gateway/supervisor.py supervisor_position_frame), on the E2E check's and the supervisor's state;
+        # a frame that carries no counter: the value checks alone, a call with fewer arrays
         frame_checks, seq_state = supervisor_position_frame, self._seq[codec.name].kernel_state
+        value_checks = supervisor_position_value
         sup, cal, frame_id = self.supervisor, self.calibration[idx], codec.frame_id
         sup_state = sup.kernel_state
         meas = self.measurements
@@ -122,14 +124,18 @@ class GatewayInputs:
             counter = r[0]
             p = sign * scale * (r[1] - offset)
             status = int(r[2]) if has_status else 0
-            k = frame_checks(sup_state, seq_state, idx, counter is not None, 0 if counter is None else counter,
-                             p, status, now)
-            if k >> 1 != sup.latches_seen:              # a fault latched: its reason, log line, history
-                sup.collect()
-            if k & 1:                                     # taken: its counter is good (or it has none)
-                positions[idx] = p
-                times[idx] = now
-                statuses[idx] = status
+            if counter is None:
+                if value_checks(sup_state, idx, p, status, now) != sup.latches_seen:
+                    sup.collect()                         # a fault latched: its reason, log line, history
+            else:
+                k = frame_checks(sup_state, seq_state, idx, True, counter, p, status, now)
+                if k >> 1 != sup.latches_seen:
+                    sup.collect()
+                if not k & 1:                             # its counter repeated or jumped: not taken
+                    return
+            positions[idx] = p
+            times[idx] = now
+            statuses[idx] = status
         return read
 
     def on_frame(self, frame, msg, now: float) -> None:

@@ -199,16 +199,17 @@ def supervisor_position_counter_ok(state, idx: int, status: int, counter: int, n
 
 @njit(cache=True, nogil=True)
 def supervisor_on_position_value(state, idx: int, position: float, sensor_status: int, now: float) -> None:
-    """Sensor idx's new position (m) at `now` (_on_position_value)."""
-    _on_position_value(state, idx, position, sensor_status, now)
+    """Sensor idx's new position (m) at `now` (supervisor_position_value)."""
+    supervisor_position_value(state, idx, position, sensor_status, now)
 
 
 @njit(cache=True, nogil=True)
-def _on_position_value(state, idx: int, position: float, sensor_status: int, now: float) -> int:
+def supervisor_position_value(state, idx: int, position: float, sensor_status: int, now: float) -> int:
     """Sensor idx's new position (m) at `now`: its sensor's status (2 and above is a fault), the position
     within the stroke (NaN is not), a step no cylinder can make in the time since the last value, the RMS
     of the second difference over the last noise_window values (noise, not motion); when it last changed.
-    Returns the latch counter (the wrapper's cheap test for a fault to report)."""
+    supervisor_on_position_value that returns the latch counter (the wrapper's cheap test for a fault to
+    report)."""
     f, jr, i, noise = state
     if i[I_ALL_SEEN] == 0:
         i[I_SEEN + idx] = 1
@@ -265,7 +266,7 @@ def supervisor_position_frame(state, seq_state, idx: int, has_counter: bool, cou
         status = sequence_check(seq_state, counter, now)
         if not supervisor_position_counter_ok(state, idx, status, counter, now):
             return 2 * state[2][I_LATCHES]
-    return 2 * _on_position_value(state, idx, position, sensor_status, now) + 1
+    return 2 * supervisor_position_value(state, idx, position, sensor_status, now) + 1
 
 
 @njit(cache=True, nogil=True)
@@ -408,7 +409,7 @@ class Supervisor:
         seq = SequenceChecker(resync_after=1.0)
         supervisor_position_frame(s, seq.kernel_state, 0, True, 1, 0.0, 0, 0.0)
         supervisor_on_position_value(s, 0, 0.0, 0, 0.0)
-        _on_position_value(s, 0, 0.0, 0, 0.0)
+        supervisor_position_value(s, 0, 0.0, 0, 0.0)
         supervisor_position_counter_ok(s, 0, 1, 1, 0.0)
         a = np.zeros(3)
         _evaluate(s, 0.0, a, a, 0.0, False, False, a, True, 0)
@@ -550,7 +551,7 @@ class Supervisor:
 
     def on_position_value(self, idx: int, position: float, sensor_status, now: float) -> None:
         """Sensor idx's new value (supervisor_on_position_value)."""
-        if _on_position_value(self.kernel_state, idx, float(position), int(sensor_status), float(now)) \
+        if supervisor_position_value(self.kernel_state, idx, float(position), int(sensor_status), float(now)) \
                 != self.latches_seen:
             self.collect()
 
