@@ -10,6 +10,12 @@ nominal supply pressure (no load force assumed: the gateway has no pressure sens
 
 (from Q_in = Kv u sqrt(dp_in), Q_out = Kv u sqrt(dp_out), A1 p1 - A2 p2 = 0). The feedback controller
 corrects what the load, friction and the supply sag change.
+
+The rules are the numba kernels `feedforward_command` and `output_stage_apply` (issue 24), over each part's
+`kernel_state`: the feedforward's (f8[3, 3]: the command per m/s extending, retracting, and [FF_ON, 0]
+1.0 with mode "velocity", 0.0 with "none"), the output stage's (f8[4, 3]: deadband, eps, limit, sign). The
+drive's kernels (gateway/drive.py) run the same rules (`feedforward_rows`, `output_stage_rows`) on a copy of
+these constants in the drive chain's state; the Python methods keep their APIs.
 """
 
 from __future__ import annotations
@@ -18,7 +24,64 @@ import math
 
 import numpy as np
 
+from numba import njit
+
+from exhil_lib.jit_cache import forget_unloadable_caches
 from exhil_lib.machine import JOINTS, Machine
+
+forget_unloadable_caches(__file__)     # a cache written before a class it names moved
+
+FF_EXTEND, FF_RETRACT, FF_ON = 0, 1, 2          # rows of the feedforward's array (FF_ON: [2, 0])
+OS_DEADBAND, OS_EPS, OS_LIMIT, OS_SIGN = 0, 1, 2, 3   # rows of the output stage's array
+
+
+@njit(cache=True, nogil=True)
+def feedforward_rows(g, row, velocity, out) -> None:
+    """Reference cylinder velocities (3,), m/s -> feedforward commands (3,), normalised, into out; the
+    gains in rows row + FF_* of g."""
+    if g[row + FF_ON, 0] == 0.0:
+        for i in range(3):
+            out[i] = 0.0
+        return
+    for i in range(3):
+        v = velocity[i]
+        out[i] = v * (g[row + FF_EXTEND, i] if v >= 0.0 else g[row + FF_RETRACT, i])
+
+
+@njit(cache=True, nogil=True)
+def feedforward_command(state, velocity, out) -> None:
+    """VelocityFeedforward's kernel: feedforward_rows on its own array."""
+    feedforward_rows(state[0], 0, velocity, out)
+
+
+@njit(cache=True, nogil=True)
+def output_stage_rows(p, row, feedforward, feedback, out) -> None:
+    """feedforward + feedback (3,) -> valve commands (3,), into out: clamped to +-1, the deadband
+    compensated, limited, the wiring sign; a NaN is left for the supervisor to see. The constants in
+    rows row + OS_* of p."""
+    for i in range(3):
+        u = feedforward[i] + feedback[i]
+        if u != u:                      # NaN: leave it for the supervisor to see
+            out[i] = u
+            continue
+        u = 1.0 if u > 1.0 else (-1.0 if u < -1.0 else u)
+        d = p[row + OS_DEADBAND, i]
+        if d > 0.0:
+            u = (1.0 - d) * u + d * math.tanh(u / p[row + OS_EPS, i])
+        lim = p[row + OS_LIMIT, i]
+        u = lim if u > lim else (-lim if u < -lim else u)
+        out[i] = p[row + OS_SIGN, i] * u
+
+
+@njit(cache=True, nogil=True)
+def output_stage_apply(state, feedforward, feedback, out) -> None:
+    """ValveOutputStage's kernel: output_stage_rows on its own array."""
+    output_stage_rows(state[0], 0, feedforward, feedback, out)
+
+
+def _floats3(x) -> np.ndarray:
+    return x if x.__class__ is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous \
+        else np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(3))
 
 
 class VelocityFeedforward:
@@ -40,18 +103,18 @@ class VelocityFeedforward:
         self.extend_gain = np.array(ext)
         self.retract_gain = np.array(ret)
 
-        self._ext = [self.scale / g for g in ext]
-        self._ret = [self.scale / g for g in ret]
+        g = np.zeros((3, 3))
+        g[FF_EXTEND] = [self.scale / x for x in ext]
+        g[FF_RETRACT] = [self.scale / x for x in ret]
+        g[FF_ON, 0] = 1.0 if mode == "velocity" else 0.0
+        self.kernel_state = (g,)
+        self._out = np.zeros(3)
+        feedforward_command(self.kernel_state, np.zeros(3), self._out)     # warm: load or compile it now
 
     def command(self, velocity) -> list[float]:
-        """Reference cylinder velocities (3,), m/s -> feedforward commands (3,), normalised.
-        (Plain floats: for three values that is several times faster than numpy.)"""
-        if self.mode == "none":
-            return [0.0, 0.0, 0.0]
-        v0, v1, v2 = velocity
-        ext, ret = self._ext, self._ret
-        return [v0 * (ext[0] if v0 >= 0.0 else ret[0]), v1 * (ext[1] if v1 >= 0.0 else ret[1]),
-                v2 * (ext[2] if v2 >= 0.0 else ret[2])]
+        """Reference cylinder velocities (3,), m/s -> feedforward commands (3,), normalised."""
+        feedforward_command(self.kernel_state, _floats3(velocity), self._out)
+        return self._out.tolist()
 
 
 class ValveOutputStage:
@@ -67,25 +130,13 @@ class ValveOutputStage:
         self.limit = [float(valves[j].limit) for j in JOINTS]
         self.sign = [float(valves[j].sign) for j in JOINTS]
         self.eps = [max(d * eps_fraction, 1e-9) for d in self.deadband]
+        p = np.zeros((4, 3))
+        p[OS_DEADBAND], p[OS_EPS], p[OS_LIMIT], p[OS_SIGN] = self.deadband, self.eps, self.limit, self.sign
+        self.kernel_state = (p,)
         self._out = np.zeros(3)
-        self._deadband, self._eps, self._limit, self._sign = self.deadband, self.eps, self.limit, self.sign
+        output_stage_apply(self.kernel_state, np.zeros(3), np.zeros(3), self._out)   # warm: load or compile it
 
     def apply(self, feedforward, feedback) -> np.ndarray:
         """feedforward + feedback (3,) -> valve commands (3,). Returns the same array every call."""
-        out = self._out
-        tanh = math.tanh
-        fb = feedback.tolist() if isinstance(feedback, np.ndarray) else feedback
-        deadband, eps, limit, sign = self._deadband, self._eps, self._limit, self._sign
-        for i in range(3):
-            u = feedforward[i] + fb[i]
-            if u != u:                      # NaN: leave it for the supervisor to see
-                out[i] = u
-                continue
-            u = 1.0 if u > 1.0 else (-1.0 if u < -1.0 else u)
-            d = deadband[i]
-            if d > 0.0:
-                u = (1.0 - d) * u + d * tanh(u / eps[i])
-            lim = limit[i]
-            u = lim if u > lim else (-lim if u < -lim else u)
-            out[i] = sign[i] * u
-        return out
+        output_stage_apply(self.kernel_state, _floats3(feedforward), _floats3(feedback), self._out)
+        return self._out

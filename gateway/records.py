@@ -16,6 +16,9 @@ import math
 
 import numpy as np
 
+from gateway.drive_state import DF_CYCLE_TIME, DF_REPORTED_CYCLE_TIME, DI_DRIVING, DI_INDEX, DI_PHASE
+from gateway.sequencer import PHASES
+
 
 class Measurements:
     __slots__ = ("position", "position_time", "tick_position", "sensor_status", "ecu_mode", "ecu_enable",
@@ -38,18 +41,43 @@ class Measurements:
 
 
 class DriveCommand:
-    __slots__ = ("command", "reference", "ref_velocity", "index", "cycle_time", "reported_cycle_time",
-                 "phase", "driving")
+    """A view of the drive's kernel state (gateway/drive.py, gateway/drive_state.py): the arrays are rows of
+    the state, written in place each tick (the command read-only here: the drive's kernels write it)."""
 
-    def __init__(self, neutral: np.ndarray):
-        self.command = neutral            # this tick's command, normalised -1 .. 1 (neutral: shared, read-only)
-        self.reference = np.zeros(3)      # this tick's reference, m
-        self.ref_velocity = [0.0, 0.0, 0.0]
-        self.index = 0                    # this tick's row of the cycle table
-        self.cycle_time = 0.0             # s into the cycle (0 outside one)
-        self.reported_cycle_time = 0.0    # what the status frame carries: cycle_time in a cycle, else 0
-        self.phase = "idle"               # the sequencer's phase after this tick's update
-        self.driving = False              # the valves follow the controller (or a jog) this tick
+    __slots__ = ("_di", "_df", "command", "reference", "ref_velocity")
+
+    def __init__(self, ints: np.ndarray, floats: np.ndarray, command: np.ndarray, reference: np.ndarray,
+                 ref_velocity: np.ndarray):
+        self._di, self._df = ints, floats
+        self.command = command.view()          # this tick's command, normalised -1 .. 1 (0: neutral)
+        self.command.flags.writeable = False
+        self.reference = reference             # this tick's reference, m
+        self.ref_velocity = ref_velocity       # m/s
+
+    @property
+    def index(self) -> int:
+        """This tick's row of the cycle table."""
+        return int(self._di[DI_INDEX])
+
+    @property
+    def phase(self) -> str:
+        """The sequencer's phase after this tick's update."""
+        return PHASES[self._di[DI_PHASE]]
+
+    @property
+    def driving(self) -> bool:
+        """The valves follow the controller (or a jog) this tick."""
+        return bool(self._di[DI_DRIVING])
+
+    @property
+    def cycle_time(self) -> float:
+        """s into the cycle (0 outside one)."""
+        return float(self._df[DF_CYCLE_TIME])
+
+    @property
+    def reported_cycle_time(self) -> float:
+        """What the status frame carries: cycle_time in a cycle, else 0."""
+        return float(self._df[DF_REPORTED_CYCLE_TIME])
 
 
 class GatewayStatus:
