@@ -38,6 +38,9 @@ import numpy as np
 from numba import njit
 
 from exhil_lib.jit_cache import forget_unloadable_caches
+from gateway import drive_state as _drive_state, feedforward as _feedforward, interlock as _interlock
+from gateway import sequencer as _sequencer
+from gateway.drive_state import forget_stale_caches
 from gateway.drive_state import (DF_CYCLE_TIME, DF_REPORTED_CYCLE_TIME, DI_DRIVING, DI_INDEX, DI_JOG, DI_NONFINITE,
                                  DI_PHASE, DV_COMMAND, DV_ERROR, DV_FEEDFORWARD, DV_REF_VELOCITY, DV_REFERENCE,
                                  DV_ZERO, II_ARMED, II_EVENTS, SI_EVENTS, SI_PHASE, SV_HOLD, V_FF, V_OS)
@@ -47,6 +50,7 @@ from gateway.records import DriveCommand
 from gateway.sequencer import PH_CYCLE, sequencer_hold_here, sequencer_reference
 
 forget_unloadable_caches(__file__)     # a cache written before a class it names moved
+forget_stale_caches(__file__, _drive_state.__file__, _sequencer.__file__, _interlock.__file__, _feedforward.__file__)     # or older than a module it inlines
 
 
 @njit(cache=True, nogil=True)
@@ -78,10 +82,11 @@ def drive_begin(state, t, may_move, fault_code, enabled, positions) -> int:
 
 
 @njit(cache=True, nogil=True)
-def _record(state, driving) -> None:
+def _record(state) -> None:
+    """The phase after this tick, and the cycle time the status frame carries."""
     di, df = state[0], state[1]
     phase = di[SI_PHASE]
-    di[DI_DRIVING], di[DI_PHASE] = driving, phase
+    di[DI_PHASE] = phase
     df[DF_REPORTED_CYCLE_TIME] = df[DF_CYCLE_TIME] if phase == PH_CYCLE else 0.0
 
 
@@ -91,7 +96,8 @@ def drive_neutral(state) -> None:
     command = state[2][DV_COMMAND]
     for i in range(3):
         command[i] = 0.0
-    _record(state, False)
+    state[0][DI_DRIVING] = 0
+    _record(state)
 
 
 @njit(cache=True, nogil=True)
@@ -102,7 +108,8 @@ def _checked(state) -> bool:
         state[0][DI_NONFINITE] = 1
         drive_neutral(state)
         return False
-    _record(state, True)
+    state[0][DI_DRIVING] = 1
+    _record(state)
     return True
 
 

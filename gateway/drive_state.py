@@ -12,6 +12,7 @@ The slots of each part are disjoint ranges, named here. The feedforward's and th
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -54,9 +55,28 @@ N_V = 22
 
 
 def new_state(table_position: np.ndarray, table_velocity: np.ndarray) -> tuple:
-    """The tuple, zeroed (the cycle start NaN), with the cycle table's arrays (C-contiguous float64)."""
+    """The tuple, zeroed (the cycle start NaN), with copies of the cycle table's arrays (C-contiguous,
+    writeable float64 whatever the table's are: one type of state, so the warm-up compiles what the ticks call)."""
     floats = np.zeros(N_F)
     floats[SF_CYCLE_START] = math.nan
     return (np.zeros(N_I, dtype=np.int64), floats, np.zeros((N_V, 3)),
-            np.ascontiguousarray(table_position, dtype=np.float64),
-            np.ascontiguousarray(table_velocity, dtype=np.float64))
+            np.array(table_position, dtype=np.float64, order="C", copy=True),
+            np.array(table_velocity, dtype=np.float64, order="C", copy=True))
+
+
+def forget_stale_caches(source_file: str, *depends_on: str) -> list[Path]:
+    """Delete the numba cache indexes of `source_file` older than a module its kernels call (`depends_on`:
+    their files). numba keys a cache on its own module's file alone, and a kernel compiled with another
+    module's kernels (or constants) inlined would go on running their old code after an edit of that
+    module; without its index numba compiles afresh. A few stat() calls at import."""
+    src = Path(source_file)
+    newest = max(Path(d).stat().st_mtime for d in (*depends_on, __file__))
+    dropped = []
+    for index in (src.parent / "__pycache__").glob(f"{src.stem}.*.nbi"):
+        try:
+            if index.stat().st_mtime < newest:
+                index.unlink()
+                dropped.append(index)
+        except OSError:
+            pass
+    return dropped

@@ -25,12 +25,15 @@ import numpy as np
 from numba import njit
 
 from exhil_lib.jit_cache import forget_unloadable_caches
+from gateway import drive_state as _drive_state, sequencer as _sequencer
+from gateway.drive_state import forget_stale_caches
 from gateway.drive_state import (II_ARMED, II_ARMED_BY, II_CYCLE_SEQ, II_DISARMS, II_EVENTS, II_HAS_CYCLE_SEQ,
                                  II_HAS_START_REQUEST, II_START_REQUEST, II_WHY, II_WHY_FAULT)
 from gateway.sequencer import (WHY_FAULT, WHY_NO_START, WHY_NONE, WHY_NOT_ENABLED, WHY_RESET, WHY_TEXT, WHY_TEXTS,
                                sequencer_abort, sequencer_may_start, sequencer_moving, sequencer_start, why_text)
 
 forget_unloadable_caches(__file__)     # a cache written before a class it names moved
+forget_stale_caches(__file__, _drive_state.__file__, _sequencer.__file__)     # or older than a module it inlines
 
 log = logging.getLogger("exhil.gateway")
 
@@ -72,7 +75,7 @@ def interlock_disarm(state, why, fault, t) -> None:
 @njit(cache=True, nogil=True)
 def interlock_on_reset(state, t) -> None:
     """The ECU's RESET: disarmed, and the starts before it are spent."""
-    interlock_disarm(state, WHY_RESET, 0, t)
+    interlock_disarm(state, np.int64(WHY_RESET), np.int64(0), t)   # (typed int64: no literal variant)
     ii = state[0]
     ii[II_HAS_CYCLE_SEQ], ii[II_HAS_START_REQUEST] = 0, 0
 
@@ -84,13 +87,13 @@ def interlock_update(state, t, fault, enabled) -> None:
     ii = state[0]
     if fault:
         if ii[II_ARMED] or sequencer_moving(state):
-            interlock_disarm(state, WHY_FAULT, fault, t)
+            interlock_disarm(state, np.int64(WHY_FAULT), fault, t)
         if ii[II_HAS_START_REQUEST]:
             ii[II_CYCLE_SEQ], ii[II_HAS_CYCLE_SEQ] = ii[II_START_REQUEST], 1
             ii[II_HAS_START_REQUEST] = 0
     elif not enabled:
         if ii[II_ARMED]:
-            interlock_disarm(state, WHY_NOT_ENABLED, 0, t)
+            interlock_disarm(state, np.int64(WHY_NOT_ENABLED), np.int64(0), t)
     elif not ii[II_ARMED] and ii[II_HAS_START_REQUEST]:
         ii[II_ARMED], ii[II_WHY], ii[II_WHY_FAULT] = 1, WHY_NONE, 0
         ii[II_ARMED_BY] = ii[II_START_REQUEST]

@@ -26,12 +26,15 @@ import numpy as np
 from numba import njit
 
 from exhil_lib.jit_cache import forget_unloadable_caches
+from gateway import drive_state as _drive_state
+from gateway.drive_state import forget_stale_caches
 from gateway.drive_state import (SF_APPROACH_DURATION, SF_APPROACH_T0, SF_APPROACH_T_END, SF_APPROACH_TOLERANCE,
-                                 SF_CYCLE_START, SF_DURATION, SF_PEAK_SPEED, SF_PERIOD, SF_START_DELAY, SI_ABORT_FAULT,
-                                 SI_ABORT_WHY, SI_ABORTS, SI_CYCLE_DONE, SI_CYCLES_BEGUN, SI_EVENTS, SI_HAS_HOLD,
-                                 SI_PHASE, SV_C0, SV_HOLD, SV_REF, SV_VEL, new_state)
+                                 SF_CYCLE_START, SF_DURATION, SF_PEAK_SPEED, SF_PERIOD, SF_START_DELAY,
+                                 SI_ABORT_FAULT, SI_ABORT_WHY, SI_ABORTS, SI_CYCLE_DONE, SI_CYCLES_BEGUN, SI_EVENTS,
+                                 SI_HAS_HOLD, SI_PHASE, SV_C0, SV_HOLD, SV_REF, SV_VEL, new_state)
 
 forget_unloadable_caches(__file__)     # a cache written before a class it names moved
+forget_stale_caches(__file__, _drive_state.__file__)     # or older than a module it inlines
 
 log = logging.getLogger("exhil.gateway")
 

@@ -161,7 +161,7 @@ seq = Sequencer(table, 0.1)
 core = ControlCore(None, VelocityFeedforward(machine), ValveOutputStage(profile.valves))
 drive = Drive(None, seq, StartInterlock(seq), core, np.ones(3))
 t3 = time.perf_counter()
-print(t3 - t2 + 0.0, t2 - t1)
+print(t3 - t2)
 """
 
 
@@ -174,9 +174,7 @@ def compile_times(profile_name: str) -> dict:
         for what in ("empty_cache_s", "cached_s"):
             r = subprocess.run([sys.executable, "-c", _COMPILE_CHILD.format(profile=profile_name)], env=env,
                                capture_output=True, text=True, check=True)
-            build, imports = (float(x) for x in r.stdout.split())
-            out[what] = build
-            out[what.replace("_s", "_import_s")] = imports
+            out[what] = float(r.stdout)
     return out
 
 
