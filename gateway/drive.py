@@ -81,7 +81,7 @@ def drive_begin(state, t, may_move, fault_code, enabled, positions) -> int:
     return 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _record(state) -> None:
     """The phase after this tick, and the cycle time the status frame carries."""
     di, df = state[0], state[1]
@@ -100,7 +100,7 @@ def drive_neutral(state) -> None:
     _record(state)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _checked(state) -> bool:
     """A non-finite command (|command| <= 1, or NaN): neutral, and DI_NONFINITE for the supervisor."""
     command = state[2][DV_COMMAND]

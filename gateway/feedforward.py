@@ -35,7 +35,7 @@ FF_EXTEND, FF_RETRACT, FF_ON = 0, 1, 2          # rows of the feedforward's arra
 OS_DEADBAND, OS_EPS, OS_LIMIT, OS_SIGN = 0, 1, 2, 3   # rows of the output stage's array
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def feedforward_rows(g, row, velocity, out) -> None:
     """Reference cylinder velocities (3,), m/s -> feedforward commands (3,), normalised, into out; the
     gains in rows row + FF_* of g."""
@@ -54,7 +54,7 @@ def feedforward_command(state, velocity, out) -> None:
     feedforward_rows(state[0], 0, velocity, out)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def output_stage_rows(p, row, feedforward, feedback, out) -> None:
     """feedforward + feedback (3,) -> valve commands (3,), into out: clamped to +-1, the deadband
     compensated, limited, the wiring sign; a NaN is left for the supervisor to see. The constants in

@@ -61,7 +61,7 @@ def interlock_request(state, seq) -> None:
     ii[II_START_REQUEST], ii[II_HAS_START_REQUEST] = seq, 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def interlock_disarm(state, why, fault, t) -> None:
     """To neutral until a new START: an approach or a cycle under way aborts (why: a WHY_* code)."""
     ii = state[0]
@@ -80,7 +80,7 @@ def interlock_on_reset(state, t) -> None:
     ii[II_HAS_CYCLE_SEQ], ii[II_HAS_START_REQUEST] = 0, 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def interlock_update(state, t, fault, enabled) -> None:
     """A START arms the gateway while the ECU enables it; a fault (its code, 0: none), the ECU leaving
     AUTO (or its heartbeat, or an E-stop) disarms it, and a start that a fault met is spent."""
@@ -100,7 +100,7 @@ def interlock_update(state, t, fault, enabled) -> None:
         ii[II_EVENTS] |= EV_ARMED
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def interlock_begin_if_due(state, t, may_move, positions) -> None:
     """The START that armed the gateway begins its cycle (after the start delay, not during one)."""
     ii = state[0]

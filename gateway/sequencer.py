@@ -89,7 +89,7 @@ class Approach:
 
 
 # ---------------------------------------------------------------- the kernels
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _max_abs_difference(a, b) -> float:
     """max |a - b| over 3 values, NaN if any is (as np.max(np.abs(a - b)))."""
     m = abs(a[0] - b[0])
@@ -100,7 +100,7 @@ def _max_abs_difference(a, b) -> float:
     return m
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _approach_begin(state, t0, start) -> None:
     """Approach(start, table.position[0], t0): its duration and quintic coefficients (exhil_lib/trajectory.py
     quintic_coefficients with zero velocities and accelerations at both ends, the same operations)."""
@@ -123,7 +123,7 @@ def _approach_begin(state, t0, start) -> None:
         sv[SV_C0 + 5, i] = (12.0 * d - 6.0 * (v1 + v0) * h + (a1 - a0) * h2) / (2.0 * h5)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _begin_cycle(state, t) -> None:
     si, sf = state[0], state[1]
     si[SI_PHASE], si[SI_CYCLE_DONE] = PH_CYCLE, 0
@@ -132,20 +132,20 @@ def _begin_cycle(state, t) -> None:
     si[SI_EVENTS] |= EV_CYCLE_BEGAN
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def sequencer_moving(state) -> bool:
     """An approach or a cycle is under way."""
     phase = state[0][SI_PHASE]
     return phase == PH_APPROACH or phase == PH_CYCLE
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def sequencer_may_start(state, t) -> bool:
     """A START may begin now: after the start delay, not during an approach or a cycle."""
     return t >= state[1][SF_START_DELAY] and not sequencer_moving(state)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def sequencer_start(state, t, positions) -> None:
     """Begin the cycle: at once from its start pose (closer than the approach tolerance), else after an
     approach to it."""
@@ -159,7 +159,7 @@ def sequencer_start(state, t, positions) -> None:
         si[SI_EVENTS] |= EV_APPROACH
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def sequencer_reference(state, t, ref, ref_velocity):
     """This tick's reference position and velocity (written into ref, ref_velocity); returns (cycle
     index, cycle time). An approach that reached its end begins the cycle; a cycle past its table's
@@ -205,7 +205,7 @@ def sequencer_reference(state, t, ref, ref_velocity):
     return k, 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def sequencer_hold_here(state, positions) -> bool:
     """Driving (re)starts: idle or after an abort, the reference is where the machine stands (the hold
     pose). False while a phase has its own reference."""
@@ -220,7 +220,7 @@ def sequencer_hold_here(state, positions) -> bool:
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def sequencer_abort(state, why, fault, t) -> bool:
     """An approach or a cycle under way stops: hold. True if one was. why: a WHY_* code (fault: the
     fault's code with WHY_FAULT)."""
