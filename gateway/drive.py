@@ -174,7 +174,6 @@ class Drive:
         drive_begin(st, 0.0, True, 0, True, p)
         drive_finish(st, z)
         drive_finish_jog(st, z, z)
-        drive_neutral(st)
 
     def update(self, t: float, verdict, positions: np.ndarray) -> bool:
         """This tick's reference and command; True if the valves follow it (False: neutral)."""

@@ -120,15 +120,11 @@ class StartInterlock:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """numba loads the kernels from its cache (or compiles them) at their first call: here, on copies."""
+        """numba loads the kernels from its cache (or compiles them) at their first call: here, on copies,
+        the ones the node calls from its loop (on the ECU's frames); the tick's are the drive's."""
         st = tuple(a.copy() for a in self.kernel_state)
         interlock_on_ecu(st, 0, False, True)
-        interlock_on_ecu(st, 1, True, False)
         interlock_request(st, 1)
-        interlock_update(st, 0.0, 0, True)
-        interlock_begin_if_due(st, 1.0, True, st[3][0].copy())
-        interlock_update(st, 1.0, 1, True)
-        interlock_disarm(st, WHY_TEXT, 0, 1.0)
         interlock_on_reset(st, 1.0)
 
     # ---------------------------------------------------------------- the state, as its readers see it

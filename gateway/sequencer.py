@@ -258,17 +258,8 @@ class Sequencer:
         sf[SF_APPROACH_TOLERANCE], sf[SF_PEAK_SPEED] = self.approach_tolerance, self.peak_speed
         self._sf, self._si, self._sv = sf, si, sv
         self._abort_text: tuple[int, str] | None = None     # (abort count, its text) made by a wrapper
-        self._warm_up()
-
-    def _warm_up(self) -> None:
-        """numba loads the kernels from its cache (or compiles them) at their first call: here, on copies."""
-        st = tuple(a.copy() for a in self.kernel_state)
-        p = st[3][0] + 1.0
-        sequencer_may_start(st, 0.0)
-        sequencer_start(st, 0.0, p)
-        sequencer_reference(st, 0.1, st[2][SV_REF], st[2][SV_VEL])
-        sequencer_abort(st, WHY_RESET, 0, 0.2)
-        sequencer_hold_here(st, p)
+        # no warm-up: the tick calls these rules inside the drive's kernels (warmed there); the Python
+        # methods below compile (or load) theirs at their first call, which no loop makes
 
     # ---------------------------------------------------------------- the state, as its readers see it
     @property
