@@ -27,3 +27,21 @@ def forget_unloadable_caches(source_file: str) -> list[Path]:
             index.unlink(missing_ok=True)
             dropped.append(index)
     return dropped
+
+
+def forget_stale_caches(source_file: str, *depends_on: str) -> list[Path]:
+    """Delete the numba cache indexes of `source_file` older than a module its kernels call (`depends_on`:
+    their files). numba keys a cache on its own module's file alone, and a kernel compiled with another
+    module's kernels (or constants) inlined would go on running their old code after an edit of that
+    module; without its index numba compiles afresh. A few stat() calls at import."""
+    src = Path(source_file)
+    newest = max(Path(d).stat().st_mtime for d in (*depends_on, source_file))
+    dropped = []
+    for index in (src.parent / "__pycache__").glob(f"{src.stem}.*.nbi"):
+        try:
+            if index.stat().st_mtime < newest:
+                index.unlink()
+                dropped.append(index)
+        except OSError:
+            pass
+    return dropped

@@ -121,8 +121,9 @@ def table_estimate(campaign: Campaign, out: str | Path, todo: int, workers: int)
 
 def _warm_up(job: dict) -> float:
     """On a worker: a short run of the campaign's first sample, so that a sample's time is its run's
-    alone from then on (a process's first run loads the compiled plant and laws: 7.5 s against 0.9 s
-    for a sample of the realistic machine here)."""
+    alone from then on: a process's first run loads the compiled simulation loop (exhil/running/sim_loop.py)
+    from numba's cache, or compiles it once (about 12 s here) and writes the cache the other workers and
+    the next campaigns load."""
     from exhil.campaign.runner import run_sample
 
     return run_sample(job)["wall_s"]
@@ -176,7 +177,10 @@ def run_campaign(campaign: Campaign, out: str | Path, *, engine=None, workers: i
             n_workers = engine.worker_count()
             if warm_up:              # (the bench warms its workers itself, outside its timing)
                 engine.quiet_node_logs()
+                t_warm = time.perf_counter()
                 engine.on_every_worker(_warm_up, warm_up_job(jobs[0]))
+                p.news.append(f"each worker loaded the compiled simulation once ({time.perf_counter() - t_warm:.1f} s; "
+                              f"compiled and cached on a first run), not counted in the time left")
             p.t0 = time.perf_counter()           # the rate and time left count from the first submission
             finished = False
             first_times: list[float] = []

@@ -18,9 +18,13 @@ period (exhil/running/sim.py).
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 from numba import njit
 
+from exhil_lib.jit_cache import forget_stale_caches
 from dbc.e2e import sequence_check
 from dbc.quantise import quantise
 from exhil_lib.scenario import loads_at
@@ -34,6 +38,21 @@ from gateway.supervisor import (supervisor_enabled, supervisor_evaluate, supervi
 from plant_server.cycle_clock import CLOCK_OFFSET, cycle_clock_on_status
 from plant_server.model import plant_kernel_step
 from plant_server.sensor_model import sensor_readings
+
+
+def _kernel_modules() -> list[str]:
+    """The files of every kernel the loop inlines: the modules imported here, the drive chain's and the
+    laws' (each law's kernels are compiled into the loop's specialisation for it)."""
+    names = ("dbc.e2e", "dbc.quantise", "exhil_lib.scenario", "gateway.supervisor", "plant_server.cycle_clock",
+             "plant_server.hydraulics", "plant_server.model", "plant_server.sensor_model")
+    files = [sys.modules[n].__file__ for n in names]
+    gateway = Path(sys.modules["gateway.drive"].__file__).parent
+    return files + [str(p) for p in (*gateway.glob("*.py"), *(gateway / "controllers").glob("*.py"))]
+
+
+# numba keys each cache on its own file: the loop's, compiled with the kernels of other modules inlined, is
+# dropped when one of them is newer (exhil_lib/jit_cache.py)
+forget_stale_caches(__file__, *_kernel_modules())
 
 DS_INTS, DS_FLOATS, DS_VECTORS = 0, 1, 2      # the drive chain's state (gateway/drive_state.py)
 PLANT_OUT = 4                                 # the plant's outputs in ExcavatorPlant.kernel_state
