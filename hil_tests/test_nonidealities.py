@@ -75,6 +75,7 @@ def test_every_non_ideality_at_its_off_value_is_the_papers_machine_bit_for_bit(p
     off = with_plant_overrides(realistic, OFF_VALUES)
     # what the realistic layer changes that is not a non-ideality: the paper's values back
     off = with_plant_overrides(off, {"valves.dead_zone": paper.valves.dead_zone,
+                                     "integration.max_substep": paper.integration.max_substep,
                                      **{f"cylinders.{j}.static_friction": paper.cylinders[j].static_friction
                                         for j in JOINTS}})
     off = set_parameter(off, "fluid.temperature", off.fluid.reference_temperature)
