@@ -1,4 +1,5 @@
-"""A first run's wait, said: what numba compiles (the plant model, the cycle's kinematics, the law's step)
+"""A first run's wait, said: what numba compiles (the plant model, the cycle's kinematics, the supervisor's
+checks, the law's step)
 loaded or compiled before the nodes start (`exhil run` calls it; exhil/cli/commands.py)."""
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from exhil_lib.machine import load_machine
 from exhil_lib.profile import Profile
 from exhil_lib.scenario import load_scenario
 from gateway.controllers.base import make_controller
+from gateway.supervisor import Supervisor
 from plant_server.plant_factory import is_fmu_profile, make_plant_model
 
 
@@ -46,6 +48,8 @@ def warm_up(cfg: RunConfig, profile: Profile, say=print, *, plant: bool = True, 
             model.reset(table.position[0])
             model.step(profile.timing.period, np.zeros(3), np.zeros(3))
             model.close()
+        # the supervisor's and the E2E counter check's kernels: its constructor loads (or compiles) them
+        Supervisor(profile.timing, np.ones(3))
         if controller:
             law = make_controller(cfg.controller, resolve_gains(cfg, profile), profile.timing.period)
             law.reset(np.zeros(3))
