@@ -25,7 +25,7 @@ nothing in each of them. Nothing here runs on the tick's path but `on_frame`, `b
 
 from __future__ import annotations
 
-from exhil_lib.errors import BadValue, NotFound
+from exhil_lib.plugins import load_plugin
 
 ENTRY_POINT_GROUP = "exhil.gateway_adapters"
 
@@ -78,20 +78,9 @@ class MachineAdapter:
 def adapter_class(name: str):
     """The adapter registered as `name` in the entry-point group (its module loaded now); an unknown
     name, or one that cannot be loaded, is one line."""
-    from importlib.metadata import entry_points
-    eps = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
-    ep = eps.get(name)
-    if ep is None:
-        hint = "" if eps else f" (no package registers one in {ENTRY_POINT_GROUP!r}: is excavator-hil installed?)"
-        raise NotFound(f"unknown machine adapter {name!r} (the profile's adapter); known: "
-                       f"{', '.join(sorted(eps)) or '(none)'}{hint}")
-    try:
-        cls = ep.load()
-    except Exception as exc:  # noqa: BLE001 - another package's code: say which and why, in one line
-        raise BadValue(f"machine adapter {name!r} ({ep.value}) cannot be loaded: {type(exc).__name__}: {exc}") from exc
-    if not callable(getattr(cls, "for_profile", None)):
-        raise BadValue(f"machine adapter {name!r}: {ep.value} has no for_profile(profile, contract)")
-    return cls
+    return load_plugin(ENTRY_POINT_GROUP, name, what="machine adapter", unknown_note=" (the profile's adapter)",
+                       check=lambda c: None if callable(getattr(c, "for_profile", None))
+                       else "has no for_profile(profile, contract)")
 
 
 def gateway_adapter(profile, contract) -> MachineAdapter:

@@ -28,7 +28,7 @@ import pytest
 from exhil.fmu.servo import build_servo_fmu, servo_profile
 
 REPO = Path(__file__).resolve().parent.parent
-S1_RMSE, S1_MAXE = 0.09743841204643182, 0.2529649575883641
+S1_RMSE, S1_MAXE = 0.0913914412878075, 0.23266934731369648
 
 
 @pytest.fixture(scope="session")

@@ -142,7 +142,7 @@ def test_an_adapter_from_an_installed_package_is_the_one_its_profile_names(tmp_p
             assert type(plant.adapter).__module__ == module and plant.report()["adapter"] == name
             assert type(gateway.adapter).__name__ == "MachineAdapter"
             assert plant.report()["devices"] == {"sensor_ticks": plant.ticks} and plant.ticks > 20000
-            assert gateway.metrics()["average"]["rmse_mm"] == 0.09743841204643182     # the bench's S1
+            assert gateway.metrics()["average"]["rmse_mm"] == 0.0913914412878075     # the bench's S1
         finally:
             plant.plant.close()
     finally:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
-from exhil_lib.errors import BadValue, NotFound
+from exhil_lib.plugins import entry_points_by_name, load_plugin
 from exhil_lib.machine import JOINTS
 
 ENTRY_POINT_GROUP = "exhil.plant_adapters"
@@ -98,17 +98,8 @@ class PlantAdapter:
         yield
 
 
-def _entry_points() -> dict[str, list]:
-    from importlib.metadata import entry_points
-    found: dict[str, list] = {}
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if ep not in found.setdefault(ep.name, []):
-            found[ep.name].append(ep)
-    return found
-
-
 def list_plant_adapters() -> list[str]:
-    return sorted(_entry_points())
+    return sorted(entry_points_by_name(ENTRY_POINT_GROUP))
 
 
 _LOADED: dict[str, type[PlantAdapter]] = {}
@@ -119,24 +110,8 @@ def plant_adapter_class(name: str) -> type[PlantAdapter]:
     cls = _LOADED.get(name)
     if cls is not None:
         return cls
-    eps = _entry_points().get(name)
-    if not eps:
-        known = list_plant_adapters()
-        hint = "" if known else (f" (no package registers one in the {ENTRY_POINT_GROUP!r} entry points: "
-                                 f"is excavator-hil installed? pip install -e .)")
-        raise NotFound(f"unknown machine adapter {name!r} (a profile's `adapter`); known plant adapters: "
-                       f"{', '.join(known) or '(none)'}{hint}")
-    if len({ep.value for ep in eps}) > 1:
-        raise BadValue(f"machine adapter {name!r} is registered by more than one installed package: "
-                       + ", ".join(ep.value for ep in eps))
-    ep = eps[0]
-    try:
-        cls = ep.load()
-    except Exception as exc:  # noqa: BLE001 - another package's code: say which and why, in one line
-        raise BadValue(f"machine adapter {name!r} ({ep.value}) cannot be loaded: {type(exc).__name__}: {exc}") from exc
-    if not (isinstance(cls, type) and issubclass(cls, PlantAdapter)):
-        raise BadValue(f"machine adapter {name!r}: {ep.value} is not a subclass of "
-                       f"plant_server.machine_adapter.PlantAdapter")
+    cls = load_plugin(ENTRY_POINT_GROUP, name, what="machine adapter", base=PlantAdapter,
+                      unknown_note=" (a profile's `adapter`)", known=list_plant_adapters())
     _LOADED[name] = cls
     return cls
 

@@ -317,7 +317,7 @@ class ExcavatorPlant(PlantModel):
         self._delay_periods = 0
         self._delay_substeps = 0
         self._history = np.zeros((1, 3))   # the valve drivers' command history (a ring), set with dt
-        self.kernel_state = None           # plant_kernel_step's arrays, made by prepare(dt)
+        self.kernel_state = None           # plant_kernel_step's arrays, made with dt (compiled_step)
         #: drift velocities (m/s) that the leakage explains at the reset pose, valves centred
         self.drift_velocities = np.zeros(3)
         self.state: PlantState | None = None
@@ -357,9 +357,12 @@ class ExcavatorPlant(PlantModel):
         self._t_base = self._time  # time = t_base + steps * dt, no drift from summing dt
         self._steps = 0
 
-    def prepare(self, dt: float) -> tuple:
+    def compiled_step(self, dt: float):
         """Set the control period (as the first `step` of that dt does) and return the arrays that
-        `plant_kernel_step` advances: a compiled loop steps the plant with them, no Python per period."""
+        `plant_kernel_step` advances: a compiled loop steps the plant with them, no Python per period.
+        None for a subclass whose `step` does more (plant_model.PlantModel.compiled_step)."""
+        if type(self).step is not _BUILT_IN_STEP:
+            return None
         if dt != self._dt:
             self._set_dt(dt)
         return self.kernel_state
@@ -500,6 +503,8 @@ class ExcavatorPlant(PlantModel):
         return 0.5 * float(self._par[hy.P_EPS])
 
 
+_BUILT_IN_STEP = ExcavatorPlant.step     # (the class's own: a study may rebind the module's name to a subclass)
+
 # plant_kernel_step's integers (ExcavatorPlant.kernel_state[6])
 K_NSUB, K_DELAY_PERIODS, K_DELAY_SUBSTEPS, K_HEAD, K_HAS_DELAY = range(5)
 
@@ -507,7 +512,7 @@ K_NSUB, K_DELAY_PERIODS, K_DELAY_SUBSTEPS, K_HEAD, K_HAS_DELAY = range(5)
 @njit(cache=True, nogil=True)
 def plant_kernel_step(state, u, f):
     """One control period of the built-in model, in place: `ExcavatorPlant.step`'s integration (the
-    node's) and the bus-free simulation's compiled loop both call it. state: `ExcavatorPlant.prepare(dt)`;
+    node's) and the bus-free simulation's compiled loop both call it. state: `ExcavatorPlant.compiled_step(dt)`;
     u: (3,) valve commands held over the period, f: (3,) external forces (N). With a valve-driver delay the
     drivers apply a command `delay` after it arrived: the ring `history` holds the last periods + 2
     commands, the oldest at `ints[K_HEAD]`."""

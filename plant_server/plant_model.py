@@ -76,5 +76,11 @@ class PlantModel(ABC):
     def step(self, dt: float, spool_commands, external_forces=None) -> PlantState:
         """Advance one control period dt (s) with the spool commands (3,) and loads (3,) N held over it."""
 
+    def compiled_step(self, dt: float):
+        """The arrays `plant_server.model.plant_kernel_step` advances by one period dt, for a loop that
+        steps the model without Python (the bus-free simulation's); None: the model steps only through
+        `step` (an FMU, or a subclass that does more in its step, as one that records its inputs)."""
+        return None
+
     def close(self) -> None:
         """Free what the model holds outside Python (an FMU's instance and library)."""

@@ -41,11 +41,8 @@ from plant_server.cycle_clock import CycleClock
 from plant_server.plant_factory import make_plant_model
 from plant_server.plant_model import PlantModelFailed
 from plant_server.sensor_model import SensorModel
-from dbc.e2e import SequenceChecker
 from exhil.running import sim_loop
 from exhil_lib.scenario import LoadSchedule
-from gateway.drive_state import SI_PHASE
-from gateway.sequencer import PH_DONE
 
 
 @dataclass
@@ -95,16 +92,18 @@ def _simulate(profile, contract, machine, scenario, controller, table, ff, plant
         contract.quantiser_params(roles.GATEWAY_CYCLE_TIME), calibration,
         np.array([c is not None for c in checks]), LoadSchedule.from_scenario(scenario).table,
         sensors.frames_capacity)
-    counter_states = tuple((c or SequenceChecker()).kernel_state for c in checks)
+    unused = next(iter(parts.counter_checks.values()))       # (a frame without a counter: never called)
+    counter_states = tuple((c or unused).kernel_state for c in checks)
     clock = CycleClock().kernel_state
     feedback = np.zeros(3)
     kernels = (sim, sensors.kernel_state, sensors.rng, counter_states, supervisor.kernel_state,
                parts.drive.kernel_state, law.kernel_update, law.kernel_reset, law.kernel_state, feedback, clock)
     failure = None
-    if hasattr(plant, "prepare"):                # the built-in model: the whole loop in one compiled call
-        ticks = sim_loop.run(*kernels, plant.prepare(T))
+    compiled_plant = plant.compiled_step(T)
+    if compiled_plant is not None:               # the built-in model: the whole loop in one compiled call
+        ticks = sim_loop.run(*kernels, compiled_plant)
     else:                                        # an FMU: its own step once a period, the rest compiled
-        ticks = _fmu_loop(sim, kernels, plant, T)
+        ticks = _stepped_loop(sim, kernels, plant, T, parts.sequencer)
         failure = ticks[1]
         ticks = ticks[0]
     if ticks < 0:
@@ -123,17 +122,16 @@ def _simulate(profile, contract, machine, scenario, controller, table, ff, plant
                      sensors.summary(), fault, failure)
 
 
-def _fmu_loop(sim, kernels, plant, T):
-    """The loop around a plant model without compiled kernels (an FMU): the tick's work compiled
+def _stepped_loop(sim, kernels, plant, T, sequencer):
+    """The loop around a plant model that steps only through Python (an FMU, a recording subclass): the tick's work compiled
     (sim_loop.sense, plant_inputs, gateway_tick), the model's own step called once a period."""
     (sim, sensors, rng, counter_states, sup, drive, update, reset, law_state, feedback, clock) = kernels
     ints = sim[sim_loop.S_INTS]
-    di = drive[0]
     applied, load = sim[sim_loop.S_APPLIED], sim[sim_loop.S_LOAD]
     state = plant.state
     failure = None
     k = -1
-    while di[SI_PHASE] != PH_DONE:
+    while sequencer.phase != "done":
         k += 1
         if k > ints[sim_loop.I_LAST_TICK]:
             return -1, failure

@@ -186,7 +186,7 @@ def gateway_tick(sim, sup, drive, ctrl_update, ctrl_reset, ctrl_state, feedback,
 @njit(cache=True, nogil=True)
 def run(sim, sensors, rng, counter_checks, sup, drive, ctrl_update, ctrl_reset, ctrl_state, feedback, clock,
         plant):
-    """The whole loop with the built-in plant (plant_kernel_step over `plant`, ExcavatorPlant.prepare(T)):
+    """The whole loop with the built-in plant (plant_kernel_step over `plant`, ExcavatorPlant.compiled_step(T)):
     until the cycle is done or a fault ends it. Returns the ticks run; -1: no whole cycle by the last tick
     (a sensor's first frame came too late, or never)."""
     ints = sim[S_INTS]

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from exhil_lib.machine import JOINTS
-from exhil_lib.errors import BadValue, NotFound
+from exhil_lib.plugins import entry_points_by_name, load_plugin
 from exhil_lib.resources import find_resource, read_toml
 
 ENTRY_POINT_GROUP = "exhil.controllers"
@@ -174,19 +174,9 @@ def register(name: str):
     return deco
 
 
-def _entry_points() -> dict[str, list]:
-    """The installed packages' laws by name (not loaded)."""
-    from importlib.metadata import entry_points
-    found: dict[str, list] = {}
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if ep not in found.setdefault(ep.name, []):
-            found[ep.name].append(ep)
-    return found
-
-
 def list_controllers() -> list[str]:
     """Every law by name: the installed packages' (entry points, not loaded) and this process's."""
-    return sorted(set(_entry_points()) | set(_REGISTRY))
+    return sorted(set(entry_points_by_name(ENTRY_POINT_GROUP)) | set(_REGISTRY))
 
 
 def controller_class(name: str) -> type[Controller]:
@@ -195,34 +185,12 @@ def controller_class(name: str) -> type[Controller]:
     cls = _REGISTRY.get(name)
     if cls is not None:
         return cls
-    eps = _entry_points().get(name)
-    if not eps:
-        known = list_controllers()
-        hint = "" if known else (f" (no package registers a law in the {ENTRY_POINT_GROUP!r} entry points: "
-                                 f"is excavator-hil installed? pip install -e .)")
-        raise NotFound(f"unknown controller {name!r}; known: {', '.join(known) or '(none)'}{hint}")
-    if len({ep.value for ep in eps}) > 1:
-        raise BadValue(f"controller {name!r} is registered by more than one installed package: "
-                       + ", ".join(f"{_dist(ep)} ({ep.value})" for ep in eps))
-    ep = eps[0]
-    try:
-        cls = ep.load()
-    except Exception as exc:  # noqa: BLE001 - another package's code: say which and why, in one line
-        raise BadValue(f"controller {name!r} ({ep.value}, from {_dist(ep)}) cannot be loaded: "
-                       f"{type(exc).__name__}: {exc}") from exc
-    if not (isinstance(cls, type) and issubclass(cls, Controller)):
-        raise BadValue(f"controller {name!r}: {ep.value} (from {_dist(ep)}) is not a subclass of "
-                       f"gateway.controllers.base.Controller")
+    cls = load_plugin(ENTRY_POINT_GROUP, name, what="controller", base=Controller, known=list_controllers(),
+                      check=lambda c: None if c.name in (Controller.name, name) or _REGISTRY.get(name) is c
+                      else f"registers itself as {c.name!r}")
     if _REGISTRY.get(name) is not cls:
-        if cls.name != Controller.name and cls.name != name:
-            raise BadValue(f"controller {name!r}: {ep.value} (from {_dist(ep)}) registers itself as {cls.name!r}")
         register(name)(cls)
     return cls
-
-
-def _dist(ep) -> str:
-    dist = getattr(ep, "dist", None)
-    return dist.name if dist is not None else "?"
 
 
 def make_controller(name: str, gains: dict | None = None, period: float = 0.001) -> Controller:
