@@ -148,8 +148,11 @@ def build_control(profile: Profile, cfg: RunConfig):
 
 def cycle_table(scenario: dict, machine, period: float) -> CycleTable:
     """The scenario's dig cycle tabulated at the period: computed once per process (40 ms; tuning,
-    comparisons and restarted nodes build it again and again), shared read-only."""
-    key = (json.dumps(scenario, sort_keys=True, default=str), machine.linkage_geometry, period)
+    comparisons, campaign samples and restarted nodes build it again and again), shared read-only. Keyed by
+    what the cycle is made of (DigCycle.from_scenario: the start, the phases, via_velocities, name,
+    duration), not the file it came from or the plant's settings, which campaign samples change."""
+    cycle = {k: scenario.get(k) for k in ("start", "phases", "via_velocities", "name", "duration")}
+    key = (json.dumps(cycle, sort_keys=True, default=str), machine.linkage_geometry, period)
     table = _TABLES.get(key)
     if table is None:
         table = CycleTable.from_cycle(build_cycle(scenario, machine), period)

@@ -87,7 +87,7 @@ def make_sim(n_rows: int, period: float, no_frames_before: int, status_every: in
             rec, np.full(3, np.nan))                  # the positions this gateway tick worked on
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def sense(sim, sensors, rng, counter_checks, sup, plant_positions, k):
     """Plant tick k: the sensors sample the plant's positions, and the frames that reach the gateway in
     this tick are judged as the gateway's inputs judge them (the E2E counter, then the value), quantised
@@ -114,7 +114,7 @@ def sense(sim, sensors, rng, counter_checks, sup, plant_positions, k):
         supervisor_on_position_value(sup, i, measured[i], 0, t)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def plant_inputs(sim, clock, plant_positions, k):
     """What plant tick k integrates with besides the command: the loads of the gateway's cycle as the plant
     learnt its clock from the status frames (zero before the first), and the true positions it started at."""
@@ -129,7 +129,7 @@ def plant_inputs(sim, clock, plant_positions, k):
         load[0] = load[1] = load[2] = 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def gateway_tick(sim, sup, drive, ctrl_update, ctrl_reset, ctrl_state, feedback, clock, k):
     """Gateway tick k (the ECU enables the valves throughout): supervise, drive, and what the plant takes
     from it: the command as the DBC carries it (neutral when not driving), the status frame's cycle time
