@@ -178,6 +178,7 @@ class Drive:
     def update(self, t: float, verdict, positions: np.ndarray) -> bool:
         """This tick's reference and command; True if the valves follow it (False: neutral)."""
         state = self.kernel_state
+        t = float(t)                # the types the kernels were warmed for (an int t would compile anew)
         code = drive_begin(state, t, verdict.may_move, int(verdict.fault), verdict.enabled, positions)
         di = self._di
         if di[II_EVENTS] or di[SI_EVENTS]:

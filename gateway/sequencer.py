@@ -292,17 +292,17 @@ class Sequencer:
     # ---------------------------------------------------------------- the rules (the kernels)
     def may_start(self, t: float) -> bool:
         """A START may begin now: after the start delay, not during an approach or a cycle."""
-        return sequencer_may_start(self.kernel_state, t)
+        return sequencer_may_start(self.kernel_state, float(t))
 
     def start(self, t: float, positions: np.ndarray) -> None:
         """Begin the cycle: at once from its start pose, else after an approach to it."""
-        sequencer_start(self.kernel_state, t, np.ascontiguousarray(positions, dtype=np.float64))
+        sequencer_start(self.kernel_state, float(t), np.ascontiguousarray(positions, dtype=np.float64))
         self.report(t)
 
     def reference(self, t: float):
         """(reference position, reference velocity, cycle index, cycle time) for this tick."""
         sv = self._sv
-        i, cycle_time = sequencer_reference(self.kernel_state, t, sv[SV_REF], sv[SV_VEL])
+        i, cycle_time = sequencer_reference(self.kernel_state, float(t), sv[SV_REF], sv[SV_VEL])
         self.report(t)
         return sv[SV_REF], sv[SV_VEL], i, cycle_time
 
@@ -316,7 +316,7 @@ class Sequencer:
     def abort(self, why: str, t: float) -> bool:
         """An approach or a cycle under way stops: hold. True if one was."""
         code = next((c for c, text in WHY_TEXTS.items() if text == why), WHY_TEXT)
-        aborted = sequencer_abort(self.kernel_state, code, 0, t)
+        aborted = sequencer_abort(self.kernel_state, code, 0, float(t))
         self.report(t, why)
         return aborted
 
