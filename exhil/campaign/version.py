@@ -51,6 +51,7 @@ CODE = (
     ("plant_server.cycle_clock", None),
     ("gateway.core", None),
     ("gateway.drive", None),
+    ("gateway.drive_state", None),
     ("gateway.feedforward", None),
     ("gateway.interlock", None),
     ("gateway.sequencer", None),
