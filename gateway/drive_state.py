@@ -12,9 +12,10 @@ The slots of each part are disjoint ranges, named here. The feedforward's and th
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
+
+from exhil_lib.jit_cache import forget_stale_caches  # noqa: F401 - the drive chain's modules take it from here
 
 S_INTS, S_FLOATS, S_VECTORS, S_TABLE_POSITION, S_TABLE_VELOCITY = range(5)
 
@@ -62,21 +63,3 @@ def new_state(table_position: np.ndarray, table_velocity: np.ndarray) -> tuple:
     return (np.zeros(N_I, dtype=np.int64), floats, np.zeros((N_V, 3)),
             np.array(table_position, dtype=np.float64, order="C", copy=True),
             np.array(table_velocity, dtype=np.float64, order="C", copy=True))
-
-
-def forget_stale_caches(source_file: str, *depends_on: str) -> list[Path]:
-    """Delete the numba cache indexes of `source_file` older than a module its kernels call (`depends_on`:
-    their files). numba keys a cache on its own module's file alone, and a kernel compiled with another
-    module's kernels (or constants) inlined would go on running their old code after an edit of that
-    module; without its index numba compiles afresh. A few stat() calls at import."""
-    src = Path(source_file)
-    newest = max(Path(d).stat().st_mtime for d in (*depends_on, __file__))
-    dropped = []
-    for index in (src.parent / "__pycache__").glob(f"{src.stem}.*.nbi"):
-        try:
-            if index.stat().st_mtime < newest:
-                index.unlink()
-                dropped.append(index)
-        except OSError:
-            pass
-    return dropped
