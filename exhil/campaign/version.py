@@ -31,6 +31,7 @@ from pathlib import Path
 # class's method ("Campaign.sample"); a package name ending in ".*": its every module
 CODE = (
     ("exhil.running.sim", None),
+    ("exhil.running.sim_loop", None),
     ("exhil.running.run", ("START_DELAY", "RunConfig", "resolve_profile", "build_cycle", "gain_set",
                            "resolve_gains", "build_control", "cycle_table")),
     ("exhil.running.engine", ("shipped_scenario", "scenario_file")),
@@ -49,6 +50,8 @@ CODE = (
     ("plant_server.nonidealities", None),
     ("plant_server.sensor_model", None),
     ("plant_server.cycle_clock", None),
+    ("gateway.assembly", None),
+    ("gateway.records", None),
     ("gateway.core", None),
     ("gateway.drive", None),
     ("gateway.drive_state", None),
@@ -69,6 +72,7 @@ CODE = (
     ("exhil_lib.roles", None),
     ("dbc.codec", None),
     ("dbc.e2e", None),
+    ("dbc.quantise", None),
     ("dbc.fastpath", None),
     ("dbc.canopen_map", None),
 )

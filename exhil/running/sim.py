@@ -17,10 +17,17 @@ to the signals, and nothing else, in the same order as the embedded lockstep run
   plant node's own code (plant_server/cycle_clock.py): each status frame, its cycle time quantised as
   the DBC carries it, heard at the plant's next tick.
 The gateway's parts are the node's own, built by the same builder (gateway/assembly.py, without the
-frames in and out) and ticked by the same update; a machine whose sensors answer only the gateway's
-request of the tick before (its machine adapter's `no_positions_before_tick`) has no position at the
-first ticks. hil_tests check that it gives the same numbers as the lockstep run over the bus, to the
-last digit (the bench and the other machine profiles).
+frames in and out); a machine whose sensors answer only the gateway's request of the tick before (its
+machine adapter's `no_positions_before_tick`) has no position at the first ticks.
+
+How it runs: every rule of the tick is a compiled function over its part's own arrays, the one the nodes
+call too (exhil/running/sim_loop.py names them), and the loop over the cycle is one compiled call with
+the built-in plant (`sim_loop.run`, no Python per tick); a plant that steps only through Python (an FMU)
+is stepped once a period between the tick's two compiled halves; a control law without compiled kernels
+(a plug-in's) runs the Python loop (`_simulate_python`, the parts' Python methods, which call the same
+kernels). numba compiles the loop once per law and caches it on disk (about 10 s the first time). hil_tests
+check that it gives the same numbers as the lockstep run over the bus, to the last digit (the bench and
+the other machine profiles, an FMU, faults), and that the compiled and the Python loop agree.
 """
 
 from __future__ import annotations
