@@ -21,7 +21,8 @@ def _scan(group: str) -> tuple:
 
 def entry_points_by_name(group: str) -> dict[str, list]:
     """The installed packages' entry points of `group` by name (not loaded; one package that lists one
-    twice counts once). Read at the first call of the process (a package installed later needs a new one)."""
+    twice counts once). Read at the first call of the process; `load_plugin` reads again for a name not
+found (a package installed meanwhile)."""
     found: dict[str, list] = {}
     for ep in _scan(group):
         if ep not in found.setdefault(ep.name, []):
@@ -40,6 +41,9 @@ def load_plugin(group: str, name: str, *, what: str, base: type | None = None, c
     wrong, or None): one line (NotFound, BadValue). `known`: the names to list when it is unknown
     (default: the group's); `unknown_note`: said after the name (where it came from)."""
     eps = entry_points_by_name(group).get(name)
+    if not eps:                        # installed since the first look (a test, a notebook): look again
+        _scan.cache_clear()
+        eps = entry_points_by_name(group).get(name)
     if not eps:
         names = sorted(entry_points_by_name(group)) if known is None else known
         hint = "" if names else (f" (no package registers one in the {group!r} entry points: is excavator-hil "

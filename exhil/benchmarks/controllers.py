@@ -32,7 +32,7 @@ from numba import njit
 from gateway.controllers.base import default_gain_set, list_controllers, load_gains, make_controller
 
 
-@njit(cache=True, nogil=True)
+@njit(nogil=True)      # not cached: numba cannot cache a function that takes another as an argument
 def _kernel_loop(update, state, errors, out):
     """The compiled simulation's way: the law's kernel_update (a dispatcher argument) once per row."""
     for k in range(errors.shape[0]):

@@ -104,13 +104,13 @@ def _simulate(profile, contract, machine, scenario, controller, table, ff, plant
     clock = CycleClock().kernel_state
     feedback = np.zeros(3)
     kernels = (sim, sensors.kernel_state, sensors.rng, counter_states, supervisor.kernel_state,
-               parts.drive.kernel_state, law.kernel_update, law.kernel_reset, law.kernel_state, feedback, clock)
+               parts.drive.kernel_state, feedback, clock)
     failure = None
     compiled_plant = plant.compiled_step(T)
     if compiled_plant is not None:               # the built-in model: the whole loop in one compiled call
-        ticks = sim_loop.run(*kernels, compiled_plant)
+        ticks = sim_loop.run(law, *kernels, compiled_plant)
     else:                                        # an FMU: its own step once a period, the rest compiled
-        ticks = _stepped_loop(sim, kernels, plant, T, parts.sequencer)
+        ticks = _stepped_loop(kernels, plant, T, parts.sequencer, law)
         failure = ticks[1]
         ticks = ticks[0]
     if ticks < 0:
@@ -129,12 +129,14 @@ def _simulate(profile, contract, machine, scenario, controller, table, ff, plant
                      sensors.summary(), fault, failure)
 
 
-def _stepped_loop(sim, kernels, plant, T, sequencer):
-    """The loop around a plant model that steps only through Python (an FMU, a recording subclass): the tick's work compiled
-    (sim_loop.sense, plant_inputs, gateway_tick), the model's own step called once a period."""
-    (sim, sensors, rng, counter_states, sup, drive, update, reset, law_state, feedback, clock) = kernels
+def _stepped_loop(kernels, plant, T, sequencer, law):
+    """The loop around a plant model that steps only through Python (an FMU, a recording subclass): the
+    tick's work compiled (sim_loop.sense, plant_inputs, gateway_begin, gateway_finish), the model's own step
+    and the law's (its Python methods, which call its kernels) once a period."""
+    (sim, sensors, rng, counter_states, sup, drive, feedback, clock) = kernels
     ints = sim[sim_loop.S_INTS]
     applied, load = sim[sim_loop.S_APPLIED], sim[sim_loop.S_LOAD]
+    error = drive[sim_loop.DS_VECTORS][sim_loop.DV_ERROR]
     state = plant.state
     failure = None
     k = -1
@@ -151,7 +153,12 @@ def _stepped_loop(sim, kernels, plant, T, sequencer):
                 state = plant.step(T, applied, load)
             except PlantModelFailed as exc:     # as the plant node: the sensors stop, the gateway times them out
                 failure = str(exc)
-        if sim_loop.gateway_tick(sim, sup, drive, update, reset, law_state, feedback, clock, k) == sim_loop.TICK_FAULT:
+        action = sim_loop.gateway_begin(sim, sup, drive, k)
+        if action:
+            if action == 1:
+                law.reset(error)
+            feedback[:] = law.update(error)
+        if sim_loop.gateway_finish(sim, sup, drive, feedback, clock, k, action) == sim_loop.TICK_FAULT:
             break
     return k + 1, failure
 

@@ -8,12 +8,15 @@ the E2E counter check (dbc/e2e.py), the supervisor (gateway/supervisor.py), the 
 quantisation (dbc/quantise.py). Nothing here is a rule of its own: a node and the simulation compute
 each rule with the same function.
 
-    sense(sim, parts_state, k)                 # plant tick k: the sensors' frames reach the gateway
-    gateway_tick(sim, parts_state, k) -> code  # gateway tick k: supervise, drive, record
-    run(sim, parts_state, plant_state)         # the whole loop, the built-in plant stepped in it
+    sense(sim, ..., k)                         # plant tick k: the sensors' frames reach the gateway
+    plant_inputs(sim, clock, positions, k)     # the loads of the gateway's cycle, the true positions
+    action = gateway_begin(sim, sup, drive, k) # gateway tick k: supervise, the drive's decision
+    (the law's kernels: reset on action 1, update on 1 and 2)
+    gateway_finish(sim, ..., k, action)        # the command, the record, the status frame's cycle time
+    run(law, sim, ..., plant)                  # the whole loop, the built-in plant stepped in it
 
-A plant without compiled kernels (an FMU) steps between `sense` and `gateway_tick` from Python, once a
-period (exhil/running/sim.py).
+A plant without compiled kernels (an FMU) steps between `plant_inputs` and `gateway_begin` from Python,
+once a period, and the law through its Python methods (exhil/running/sim.py).
 """
 
 from __future__ import annotations
@@ -35,6 +38,10 @@ from gateway.sequencer import PH_CYCLE, PH_DONE
 from gateway.supervisor import (supervisor_enabled, supervisor_evaluate, supervisor_fault_code,
                                 supervisor_may_move, supervisor_nonfinite_output, supervisor_on_position_value,
                                 supervisor_position_counter_ok)
+from gateway.controllers.afsmc import afsmc_reset, afsmc_update
+from gateway.controllers.fo_astsmc import fo_astsmc_reset, fo_astsmc_update
+from gateway.controllers.pid import pid_reset, pid_update
+from gateway.controllers.tsmc import tsmc_reset, tsmc_update
 from plant_server.cycle_clock import CLOCK_OFFSET, cycle_clock_on_status
 from plant_server.model import plant_kernel_step
 from plant_server.sensor_model import sensor_readings
@@ -130,38 +137,42 @@ def plant_inputs(sim, clock, plant_positions, k):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def gateway_tick(sim, sup, drive, ctrl_update, ctrl_reset, ctrl_state, feedback, clock, k):
-    """Gateway tick k (the ECU enables the valves throughout): supervise, drive, and what the plant takes
-    from it: the command as the DBC carries it (neutral when not driving), the status frame's cycle time
-    heard at the plant's next tick. Returns TICK_FAULT (a fault latched: the run ends), TICK_NEUTRAL or
-    TICK_DRIVING; a driving tick of the cycle is recorded at its row."""
-    ints, floats = sim[S_INTS], sim[S_FLOATS]
-    T = floats[F_PERIOD]
-    t = k * T
-    measured, applied = sim[S_MEASURED], sim[S_APPLIED]
-    di, dv = drive[DS_INTS], drive[DS_VECTORS]
-    command = dv[DV_COMMAND]
-    supervisor_evaluate(sup, t, measured, sim[S_MEASURED_TIME], 0.0, True, False, command, 0)
+def gateway_begin(sim, sup, drive, k):
+    """Gateway tick k up to the law (the ECU enables the valves throughout): supervise, then the drive's
+    decision: 0 neutral, 1 driving begins (the law is reset with the error), 2 driving continues; the
+    error is the drive's (drive_state DV_ERROR)."""
+    t = k * sim[S_FLOATS][F_PERIOD]
+    measured = sim[S_MEASURED]
+    supervisor_evaluate(sup, t, measured, sim[S_MEASURED_TIME], 0.0, True, False, drive[DS_VECTORS][DV_COMMAND], 0)
     positions = sim[S_TICK_POSITION]
     for i in range(3):
         positions[i] = measured[i]
+    return drive_begin(drive, t, supervisor_may_move(sup), supervisor_fault_code(sup), supervisor_enabled(sup),
+                       positions)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def gateway_finish(sim, sup, drive, feedback, clock, k, action):
+    """Gateway tick k after the law (its output `feedback`, when `action` drove): the command, and what the
+    plant takes from it: the command as the DBC carries it (neutral when not driving), the status frame's
+    cycle time heard at the plant's next tick. Returns TICK_FAULT (a fault latched: the run ends),
+    TICK_NEUTRAL or TICK_DRIVING; a driving tick of the cycle is recorded at its row."""
+    ints, floats = sim[S_INTS], sim[S_FLOATS]
+    T = floats[F_PERIOD]
+    applied = sim[S_APPLIED]
+    di, dv = drive[DS_INTS], drive[DS_VECTORS]
     driving = False
-    action = drive_begin(drive, t, supervisor_may_move(sup), supervisor_fault_code(sup), supervisor_enabled(sup),
-                         positions)
     if action != 0:
-        error = dv[DV_ERROR]
-        if action == 1:
-            ctrl_reset(ctrl_state, error)
-        ctrl_update(ctrl_state, error, feedback)
         driving = drive_finish(drive, feedback)
         if not driving:
             di[DI_NONFINITE] = 0
-            supervisor_nonfinite_output(sup, t)
+            supervisor_nonfinite_output(sup, k * T)
     if supervisor_fault_code(sup) != 0:
         return TICK_FAULT
     if not driving:
         applied[0] = applied[1] = applied[2] = 0.0
         return TICK_NEUTRAL
+    command, positions = dv[DV_COMMAND], sim[S_TICK_POSITION]
     q_cmd = sim[S_Q_CMD]
     for j in range(3):
         applied[j] = quantise(q_cmd[j], command[j])
@@ -183,15 +194,13 @@ def gateway_tick(sim, sup, drive, ctrl_update, ctrl_reset, ctrl_state, feedback,
     return TICK_DRIVING
 
 
-@njit(cache=True, nogil=True)
-def run(sim, sensors, rng, counter_checks, sup, drive, ctrl_update, ctrl_reset, ctrl_state, feedback, clock,
-        plant):
-    """The whole loop with the built-in plant (plant_kernel_step over `plant`, ExcavatorPlant.compiled_step(T)):
-    until the cycle is done or a fault ends it. Returns the ticks run; -1: no whole cycle by the last tick
-    (a sensor's first frame came too late, or never)."""
+def _loop(law_update, law_reset, sim, sensors, rng, counter_checks, sup, drive, law_state, feedback, clock, plant):
+    """The whole loop with the built-in plant (plant_kernel_step over `plant`, ExcavatorPlant.compiled_step(T))
+    and the law's kernels: until the cycle is done or a fault ends it. Returns the ticks run; -1: no whole
+    cycle by the last tick (a sensor's first frame came too late, or never)."""
     ints = sim[S_INTS]
     plant_positions = plant[PLANT_OUT][0:3]
-    di = drive[DS_INTS]
+    di, error = drive[DS_INTS], drive[DS_VECTORS][DV_ERROR]
     k = -1
     while di[SI_PHASE] != PH_DONE:
         k += 1
@@ -200,6 +209,58 @@ def run(sim, sensors, rng, counter_checks, sup, drive, ctrl_update, ctrl_reset, 
         sense(sim, sensors, rng, counter_checks, sup, plant_positions, k)
         plant_inputs(sim, clock, plant_positions, k)
         plant_kernel_step(plant, sim[S_APPLIED], sim[S_LOAD])
-        if gateway_tick(sim, sup, drive, ctrl_update, ctrl_reset, ctrl_state, feedback, clock, k) == TICK_FAULT:
+        action = gateway_begin(sim, sup, drive, k)
+        if action != 0:
+            if action == 1:
+                law_reset(law_state, error)
+            law_update(law_state, error, feedback)
+        if gateway_finish(sim, sup, drive, feedback, clock, k, action) == TICK_FAULT:
             break
     return k + 1
+
+
+# numba cannot cache a compiled function that takes another as an argument (its cache index pickles the
+# argument's function by value, and never finds it again): each shipped law gets a loop of its own, its
+# kernels compiled in as constants and cached; a plug-in law's loop is compiled in each process
+_inlined_loop = njit(nogil=True, inline="always")(_loop)
+_plug_in_loop = njit(nogil=True)(_loop)
+
+
+@njit(cache=True, nogil=True)
+def _run_fo_astsmc(sim, sensors, rng, counter_checks, sup, drive, law_state, feedback, clock, plant):
+    return _inlined_loop(fo_astsmc_update, fo_astsmc_reset, sim, sensors, rng, counter_checks, sup, drive, law_state,
+                         feedback, clock, plant)
+
+
+@njit(cache=True, nogil=True)
+def _run_pid(sim, sensors, rng, counter_checks, sup, drive, law_state, feedback, clock, plant):
+    return _inlined_loop(pid_update, pid_reset, sim, sensors, rng, counter_checks, sup, drive, law_state, feedback,
+                         clock, plant)
+
+
+@njit(cache=True, nogil=True)
+def _run_tsmc(sim, sensors, rng, counter_checks, sup, drive, law_state, feedback, clock, plant):
+    return _inlined_loop(tsmc_update, tsmc_reset, sim, sensors, rng, counter_checks, sup, drive, law_state, feedback,
+                         clock, plant)
+
+
+@njit(cache=True, nogil=True)
+def _run_afsmc(sim, sensors, rng, counter_checks, sup, drive, law_state, feedback, clock, plant):
+    return _inlined_loop(afsmc_update, afsmc_reset, sim, sensors, rng, counter_checks, sup, drive, law_state,
+                         feedback, clock, plant)
+
+
+# each shipped law's kernels and loop, by its update kernel
+_SHIPPED = {fo_astsmc_update: (fo_astsmc_reset, _run_fo_astsmc), pid_update: (pid_reset, _run_pid),
+            tsmc_update: (tsmc_reset, _run_tsmc), afsmc_update: (afsmc_reset, _run_afsmc)}
+
+
+def run(law, sim, sensors, rng, counter_checks, sup, drive, feedback, clock, plant) -> int:
+    """The whole loop (`_loop`) for `law` (a Controller with kernels): a shipped law's own cached loop, else
+    the plug-in's, compiled in this process."""
+    update, reset = type(law).kernel_update, type(law).kernel_reset
+    shipped_reset, shipped_run = _SHIPPED.get(update, (None, None))
+    if shipped_run is not None and reset is shipped_reset:
+        return shipped_run(sim, sensors, rng, counter_checks, sup, drive, law.kernel_state, feedback, clock, plant)
+    return _plug_in_loop(update, reset, sim, sensors, rng, counter_checks, sup, drive, law.kernel_state, feedback,
+                         clock, plant)
