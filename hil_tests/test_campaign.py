@@ -362,7 +362,8 @@ value = {loss}
 
 
 def test_a_worker_killed_mid_campaign_costs_no_sample_and_duplicates_none(tmp_path):
-    c = load_campaign(write_campaign(tmp_path, draws=3))          # 12 samples of 0.3-1 s
+    # 12 samples of the whole cycles (0.15-0.3 s each, compiled): the other worker is mid-sample at the kill
+    c = load_campaign(write_campaign(tmp_path, draws=3, horizon=30.0))
     out = tmp_path / "out"
     killed = {}
 
