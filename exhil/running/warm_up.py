@@ -62,3 +62,33 @@ def warm_up(cfg: RunConfig, profile: Profile, say=print, *, plant: bool = True, 
     took = time.perf_counter() - t0
     say(f"compiled in {took:.0f} s; later runs load it from numba's cache")
     return took
+
+
+def compile_simulation(say=print) -> float:
+    """Compile (or load) the bus-free simulation's loop of every shipped law (exhil/running/sim_loop.py)
+    and the nodes' kernels, once, with a short cycle: the test command does it before its sessions, so
+    that their processes and workers load numba's cache instead of compiling the same code side by side.
+    Returns the seconds it took."""
+    from exhil.running.engine import scenario_file, shipped_scenario
+    from exhil.running.sim import simulate
+    from exhil.studies.tune import truncated_scenario
+    from gateway.controllers.base import list_controllers
+
+    t0 = time.perf_counter()
+    short = scenario_file(shipped_scenario(truncated_scenario(load_scenario("s1"), 0.65, "s1")))
+    for law in ("fo-astsmc", "pid", "tsmc", "afsmc"):
+        if law in list_controllers():
+            simulate(RunConfig(scenario=short, controller=law))
+    warm_up(RunConfig(), _bench_profile(), say=lambda line: None)
+    took = time.perf_counter() - t0
+    say(f"the simulation and the nodes' kernels compiled or loaded in {took:.1f} s (numba's cache)")
+    return took
+
+
+def _bench_profile() -> Profile:
+    from exhil.running.run import resolve_profile
+    return resolve_profile(RunConfig())
+
+
+if __name__ == "__main__":
+    compile_simulation()
