@@ -108,10 +108,10 @@ def test_ring_down_measures_a_decaying_oscillation_beside_another_mode():
 def test_the_hose_estimates_move_the_realistic_booms_frequency_as_the_docs_say():
     # docs/plant-validation.md, "What it shows, and what it does not": the validation against Eq. 7 cannot
     # see a wrong parameter (both sides are built from it); the hose wall modulus, an estimate, moves the
-    # realistic boom's hydraulic frequency by about a quarter (7.70 Hz at 11 s of S1, 9.46 with a rigid wall)
+    # realistic boom's hydraulic frequency by about a quarter (7.69 Hz at 11 s of S1, 9.46 with a rigid wall)
     from exhil.studies.plant_validation import SENSITIVITY, estimate_sensitivity
 
     rows = {(r["variant"], r["t"]): r for r in estimate_sensitivity(variants=list(SENSITIVITY)[:2], times=(11.0,))}
     base, rigid = (rows[(v, 11.0)] for v in list(SENSITIVITY)[:2])
-    assert round(base["plant_hz"], 2) == 7.70 and round(rigid["plant_hz"], 2) == 9.46
+    assert round(base["plant_hz"], 2) == 7.69 and round(rigid["plant_hz"], 2) == 9.46
     assert 0.2 < rigid["plant_hz"] / base["plant_hz"] - 1 < 0.3

@@ -44,7 +44,7 @@ class Eq7(NamedTuple):
     parts: dict                  # the parameters it was built from
 
 
-def moving_point(plant, positions, velocities, *, settle: float = 0.4, dt: float = 0.001, iterations: int = 10):
+def moving_point(plant, positions, velocities, *, settle: float = 0.4, dt: float = 0.001, iterations: int = 40):
     """A state in steady motion through `positions` (m) at `velocities` (m/s), valves held open: the
     plant is reset upstream of the pose and driven there open loop, at commands found by secant
     iterations on whole runs (from the static orifice law's guess), until each cylinder arrives at
