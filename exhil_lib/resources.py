@@ -52,11 +52,23 @@ def find_resource(kind: str, name_or_path: str | Path, package: str, *, suffix: 
 
 
 def read_toml(path: str | Path) -> dict:
-    """A TOML file as a dict; a malformed one is the user's to fix, named with its path and line."""
+    """A TOML file as a dict (a fresh one: the caller may change it); a malformed one is the user's to fix,
+    named with its path and line. Parsed once per process while the file stays as it was (its size and
+    modification time): a campaign's samples and a tuner's runs read the same machine and profile files
+    thousands of times (3 ms a sample)."""
+    import copy
     import tomllib
     path = Path(path)
     try:
-        return tomllib.loads(path.read_text())
+        st = path.stat()
+        key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+        parsed = _PARSED.get(key)
+        if parsed is None:
+            parsed = tomllib.loads(path.read_text())
+            if len(_PARSED) > 256:
+                _PARSED.clear()
+            _PARSED[key] = parsed
+        return copy.deepcopy(parsed)
     except tomllib.TOMLDecodeError as exc:
         raise BadValue(f"{path}: malformed TOML: {exc}") from None
     except FileNotFoundError:
@@ -65,3 +77,6 @@ def read_toml(path: str | Path) -> dict:
         raise BadValue(f"{path}: not a TOML file (not text)") from None
     except OSError as exc:                       # a directory, a file this user may not read
         raise BadValue(f"{path}: cannot read it: {exc.strerror or exc}") from None
+
+
+_PARSED: dict = {}
