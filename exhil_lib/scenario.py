@@ -122,9 +122,9 @@ class LoadSchedule:
     plant node and the bus-free simulation's compiled loop evaluate it with that one function."""
 
     def __init__(self, loads: list[dict]):
-        self.entries = [(JOINTS.index(e["joint"]), float(e["start"]), float(e["end"]), float(e["force"]),
-                         float(e.get("rise_time", DEFAULT_RISE_TIME))) for e in loads]
-        self.table = np.array(self.entries, dtype=np.float64).reshape(-1, 5)
+        self.table = np.array([(JOINTS.index(e["joint"]), float(e["start"]), float(e["end"]), float(e["force"]),
+                                float(e.get("rise_time", DEFAULT_RISE_TIME))) for e in loads],
+                              dtype=np.float64).reshape(-1, 5)
 
     @classmethod
     def from_scenario(cls, scenario: dict) -> "LoadSchedule":

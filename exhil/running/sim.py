@@ -93,7 +93,7 @@ def _simulate(profile, contract, machine, scenario, controller, table, ff, plant
                             for c in (profile.calibration[j] for j in JOINTS)])
     sim = sim_loop.make_sim(
         table.n, T, parts.adapter.no_positions_before_tick, parts.status_every or 0,
-        math.ceil(START_DELAY / T) + table.n + int(round(10.0 / T)),
+        _last_tick(table, T),
         np.stack([contract.quantiser_params(r) for r in roles.POSITION]),
         np.stack([contract.quantiser_params(r) for r in roles.VALVE_COMMAND]),
         contract.quantiser_params(roles.GATEWAY_CYCLE_TIME), calibration,
@@ -115,18 +115,27 @@ def _simulate(profile, contract, machine, scenario, controller, table, ff, plant
         ticks = ticks[0]
     if ticks < 0:
         raise RuntimeError("no whole dig cycle: a sensor's first frame came too late (or never)")
-    rec = sim[sim_loop.S_REC]
-    rows = int(sim[sim_loop.S_INTS][sim_loop.I_ROWS])
+    return _result(profile, supervisor, sensors, *sim[sim_loop.S_REC], int(sim[sim_loop.S_INTS][sim_loop.I_ROWS]),
+                   failure)
+
+
+def _last_tick(table, T: float) -> int:
+    """The last tick a whole cycle can need: the start delay, the cycle, 10 s for the first frames."""
+    return math.ceil(START_DELAY / T) + table.n + int(round(10.0 / T))
+
+
+def _result(profile, supervisor, sensors, ref, pos, cmd, true, load, rows: int, failure) -> SimResult:
+    """The run's result from its recorded rows (cut at `rows` when a latched fault ended it)."""
     fault = None
     if supervisor.fault_code:
         fault = {"fault": supervisor.fault.name, "joint": supervisor.fault_joint,
                  "reason": supervisor.fault_reason, "t": supervisor.fault_time}
-        rec = rec[:, :rows]
-    ref, pos, cmd, true, load = (np.ascontiguousarray(rec[r]) for r in range(5))
+        ref, pos, cmd, true, load = ref[:rows], pos[:rows], cmd[:rows], true[:rows], load[:rows]
+    ref, pos, cmd, true, load = (np.ascontiguousarray(a) for a in (ref, pos, cmd, true, load))
     metrics = tracking_metrics(ref, pos) if len(ref) else None
     limit = np.array([profile.valves[j].limit for j in JOINTS])
-    return SimResult(metrics, np.arange(len(ref)) * T, ref, pos, cmd, true, load, np.abs(cmd) >= limit - 1e-9,
-                     sensors.summary(), fault, failure)
+    return SimResult(metrics, np.arange(len(ref)) * profile.timing.period, ref, pos, cmd, true, load,
+                     np.abs(cmd) >= limit - 1e-9, sensors.summary(), fault, failure)
 
 
 def _stepped_loop(kernels, plant, T, sequencer, law):
@@ -167,7 +176,6 @@ def _simulate_python(profile, contract, machine, scenario, controller, table, ff
     """The tick in Python, each part through its Python methods (which call the same kernels): for a
     law without compiled kernels (a plug-in's), and the reference the compiled loop is tested against."""
     cal = [profile.calibration[j] for j in JOINTS]
-    limit = np.array([profile.valves[j].limit for j in JOINTS])
     q_pos = [contract.quantiser(r) for r in roles.POSITION]
     q_cmd = [contract.quantiser(r) for r in roles.VALVE_COMMAND]
     q_cycle_time = contract.quantiser(roles.GATEWAY_CYCLE_TIME)
@@ -192,7 +200,7 @@ def _simulate_python(profile, contract, machine, scenario, controller, table, ff
     applied = np.zeros(3)
     measured, measured_time = meas.position, meas.position_time      # the inputs' record: what arrived
     neutral = np.zeros(3)
-    last_tick = math.ceil(START_DELAY / T) + n + int(round(10.0 / T))
+    last_tick = _last_tick(table, T)
     failure = None                                    # the plant model's, once it failed
     k = -1
     while sequencer.phase != "done":
@@ -236,11 +244,5 @@ def _simulate_python(profile, contract, machine, scenario, controller, table, ff
             rows = i + 1
         if status_every and k % status_every == 0:    # the status frame, heard at the plant's next tick
             cycle_clock.on_status(q_cycle_time(cmd.reported_cycle_time), (k + 1) * T)
-    fault = None
-    if supervisor.fault_code:
-        fault = {"fault": supervisor.fault.name, "joint": supervisor.fault_joint,
-                 "reason": supervisor.fault_reason, "t": supervisor.fault_time}
-        rec = {key: v[:rows] for key, v in rec.items()}
-    metrics = tracking_metrics(rec["ref"], rec["pos"]) if len(rec["ref"]) else None
-    return SimResult(metrics, np.arange(len(rec["ref"])) * T, rec["ref"], rec["pos"], rec["cmd"], rec["true"],
-                     rec["load"], np.abs(rec["cmd"]) >= limit - 1e-9, sensors.summary(), fault, failure)
+    return _result(profile, supervisor, sensors, rec["ref"], rec["pos"], rec["cmd"], rec["true"], rec["load"], rows,
+                   failure)
