@@ -47,6 +47,8 @@ ECHOES_OWN = frozenset({"udp_multicast"})
 # says how to raise it).
 SOCKETCAN_RCVBUF = 1 << 20
 _SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("@ll")
 
 
 def _dup_socket(bus: can.BusABC) -> socket.socket | None:
@@ -138,6 +140,41 @@ def kernel_drops(bus: can.BusABC) -> int | None:
         sock.close()
 
 
+def await_kernel_stamps(timeout: float = 0.5) -> bool:
+    """Wait until the kernel stamps what it receives at arrival; True once it does, False if it did not
+    within `timeout` (or this host has no loopback to probe on).
+
+    Linux takes a packet's receive time only while some socket asks for it, and it turns that on through
+    deferred work (a static key flipped from a work queue) after the first socket asks: a frame that
+    arrives in between is stamped when it is read instead, and a frame read late then looks fresh (the
+    Inbox's receive times, the stale discard). A bus socket that asked for stamps keeps them on while it is
+    open; this probe, a datagram to itself on 127.0.0.1 read 2 ms later, says when they are on."""
+    deadline = time.monotonic() + timeout
+    try:
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    except OSError:
+        return False
+    with rx, tx:
+        try:
+            rx.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            rx.bind(("127.0.0.1", 0))
+            rx.settimeout(timeout)
+            while True:
+                sent = time.time()
+                tx.sendto(b"?", rx.getsockname())
+                time.sleep(0.002)
+                _, ancillary, _, _ = rx.recvmsg(8, socket.CMSG_SPACE(_TIMESPEC.size))
+                stamped = [_TIMESPEC.unpack_from(data) for level, kind, data in ancillary
+                           if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS]
+                if stamped and stamped[0][0] + stamped[0][1] * 1e-9 - sent < 0.001:
+                    return True
+                if time.monotonic() > deadline:
+                    return False
+        except OSError:
+            return False
+
+
 @dataclass(frozen=True)
 class BusTraits:
     """What `open_bus` knows of a bus it opened and the bus object does not say: kept here, beside the
@@ -185,6 +222,8 @@ def open_bus(spec: BusSpec, *, can_filters: list[dict] | None = None, receive_ow
         if spec.interface == "udp_multicast" and receive_own_group_only(bus):
             drop_what_came_before(bus)
         grow_receive_buffer(bus)           # every backend with a socket (socketcan, udp_multicast)
+        if spec.interface in KERNEL_STAMPED:
+            await_kernel_stamps()          # the bus's socket asked for receive times: wait until they are on
         return bus
     except OSError as exc:
         hint = ""

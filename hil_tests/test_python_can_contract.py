@@ -8,7 +8,9 @@ test here fails when python-can changes one of them (and says what of the projec
 - python-can calls the documented `_apply_filters` hook from the constructor and `set_filters`, and recv
   honours a backend's "already filtered" (the embedded bus filters at delivery through them);
 - udp_multicast: recv's `timestamp` is the kernel's receive time on the wall clock (a frame read late is
-  known for late: the Inbox's receive times, catch_up, the stale discard); the sender gets its own frames
+  known for late: the Inbox's receive times, catch_up, the stale discard; open_bus waits until the kernel
+  has turned its receive stamps on, which it does a moment after the first socket asks: before, a frame
+  was stamped when read, 1 run in 6 here); the sender gets its own frames
   back (busio.ECHOES_OWN: the gateway's own-frame watch); `fileno()` is the bus's socket, on which
   python-can has turned SO_TIMESTAMPNS on and the project sets IP_MULTICAST_ALL, SO_RCVBUF and reads
   SO_MEMINFO (through a duplicate of that descriptor: the project reads no non-public attribute of a
