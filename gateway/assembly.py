@@ -30,7 +30,9 @@ from gateway.machine_adapter import gateway_adapter
 from gateway.outputs import GatewayOutputs, status_every
 from gateway.records import Measurements
 from gateway.sequencer import CycleTable, Sequencer
+from gateway.drive_state import DI_NONFINITE, II_EVENTS, SI_EVENTS
 from gateway.supervisor import Limits, Supervisor
+from gateway.tick import update_for
 
 
 def counter_checks(contract, timing) -> dict:
@@ -46,10 +48,36 @@ def counter_checks(contract, timing) -> dict:
 
 class GatewayParts:
     __slots__ = ("supervisor", "sequencer", "interlock", "core", "drive", "adapter", "strokes", "measurements",
-                 "verdict", "command", "status_every", "counter_checks", "inputs", "outputs")
+                 "verdict", "command", "status_every", "counter_checks", "inputs", "outputs", "_fused", "_fused_law", "_fused_args",
+                 "_positions", "_position_time", "_feedback")
 
     def update(self, t: float, ecu_age: float, ecu_enabled: bool, estop: bool, overruns: int = 0) -> bool:
-        """Supervise (the verdict), then the drive (the command): True if the valves follow it."""
+        """Supervise (the verdict), then the drive (the command): True if the valves follow it. A shipped
+        law's tick is one compiled call (gateway/tick.py); a jog, or a law of another package, goes through
+        the parts' methods (`update_by_parts`), which compute the same."""
+        fused = self._fused
+        if fused is None or self.drive.jog is not None or self.core.controller is not self._fused_law:
+            return self.update_by_parts(t, ecu_age, ecu_enabled, estop, overruns)
+        meas, sup = self.measurements, self.supervisor
+        sup.raise_pending(t)
+        p, pt = self._positions, self._position_time
+        p[0], p[1], p[2] = meas.position
+        pt[0], pt[1], pt[2] = meas.position_time
+        sup_state, drive_state, law_state, feedback = self._fused_args
+        driving = fused(sup_state, drive_state, law_state, feedback, float(t), p, pt, meas.tick_position,
+                        float(ecu_age), bool(ecu_enabled), bool(estop), int(overruns))
+        self.verdict = verdict = sup.current_verdict()
+        di = drive_state[0]
+        if di[II_EVENTS] or di[SI_EVENTS]:
+            self.interlock.report(t, verdict)        # the log lines, the on_cycle_begin callback
+        self.core.feedback = feedback
+        if di[DI_NONFINITE]:
+            di[DI_NONFINITE] = 0
+            sup.nonfinite_output(t)
+        return driving
+
+    def update_by_parts(self, t: float, ecu_age: float, ecu_enabled: bool, estop: bool, overruns: int = 0) -> bool:
+        """`update` through the parts' methods: the supervisor's evaluate, then the drive's update."""
         meas = self.measurements
         positions = meas.tick_position
         positions[:] = meas.position
@@ -93,6 +121,11 @@ def build_parts(profile, contract, machine, controller, table: CycleTable,
     p.command = p.drive.out
     p.status_every = status_every(contract, profile.timing.period)   # ticks between status frames
     p.counter_checks = counter_checks(contract, profile.timing)
+    p._fused, p._fused_law = update_for(controller), controller    # (a law swapped in later: by parts)
+    p._positions, p._position_time, p._feedback = np.full(3, np.nan), np.full(3, -np.inf), np.zeros(3)
+    p._fused_args = (p.supervisor.kernel_state, p.drive.kernel_state, controller.kernel_state, p._feedback)
+    if p._fused is not None:
+        _warm_up(p._fused, p._fused_args)
     p.inputs = p.outputs = None
     if frames:
         p.inputs = GatewayInputs(contract, profile, p.supervisor, p.measurements, p.counter_checks,
@@ -100,3 +133,9 @@ def build_parts(profile, contract, machine, controller, table: CycleTable,
                                  adapter=p.adapter, dry_run=dry_run)
         p.outputs = GatewayOutputs(contract, profile.timing.period)
     return p
+
+
+def _warm_up(fused, args) -> None:
+    """numba loads the fused update from its cache (or compiles it) at its first call: here, on copies."""
+    copies = [tuple(a.copy() for a in part) for part in args[:3]]
+    fused(*copies, np.zeros(3), 0.0, np.zeros(3), np.zeros(3), np.zeros(3), 0.0, True, False, 0)

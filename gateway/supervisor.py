@@ -618,15 +618,21 @@ class Supervisor:
         self.collect()
 
     # ---------------------------------------------------------------- per tick
+    def raise_pending(self, now: float) -> None:
+        """The faults found off the tick (a send that failed: bus_error) latched, at the tick's `now`, before
+        its checks (evaluate does this first; a compiled tick's caller calls it)."""
+        if self._pending:
+            for fault, joint, reason in self._pending:
+                self._raise(fault, joint, reason, now)
+            self._pending.clear()
+
     def evaluate(self, now: float, positions, position_time, *, ecu_age: float,
                  ecu_enabled: bool, estop: bool, last_command: np.ndarray | None = None,
                  overruns: int = 0) -> Verdict:
         """ecu_enabled: the ECU's last status says AUTO with the enable set; ecu_age: how old it is
         (supervisor_evaluate; last_command None: the frozen-sensor check is skipped this tick)."""
         if self._pending:
-            for fault, joint, reason in self._pending:
-                self._raise(fault, joint, reason, now)
-            self._pending.clear()
+            self.raise_pending(now)
         if positions.__class__ is not np.ndarray:          # the Measurements' lists
             p = self._positions
             p[0], p[1], p[2] = positions

@@ -231,7 +231,24 @@ def test_a_full_transmit_queue_is_waited_for_within_the_send_timeout_then_report
         assert time.monotonic() - t0 < 1.0
 
 
-def test_a_non_finite_controller_output_is_a_fault():
+class _NanLaw:
+    """A law of another package (no kernels: the gateway ticks it through the parts' methods) whose output
+    turns NaN."""
+
+    def __init__(self, law):
+        self.law = law
+
+    def reset(self, error0):
+        self.law.reset(error0)
+
+    def update(self, error):
+        return self.law.update(error) * np.nan
+
+
+@pytest.mark.parametrize("path", ["compiled", "by-parts"])
+def test_a_non_finite_controller_output_is_a_fault(path):
+    """The shipped law in the gateway's compiled tick (its gains turned NaN) and a Python law through the
+    parts' methods (its output NaN): either way a fault, and neutral."""
     cfg = RunConfig()
     profile = resolve_profile(cfg)
     bad = {"hit": False}
@@ -239,11 +256,13 @@ def test_a_non_finite_controller_output_is_a_fault():
     def on_tick(t, plant, ecu, gateway):
         if t >= 0.5 and not bad["hit"]:
             bad["hit"] = True
-            ctrl = gateway.controller
-            original = ctrl.update
-            ctrl.update = lambda e: original(e) * np.nan            # the law returns NaN from now on
+            if path == "compiled":
+                gateway.controller._p[:] = np.nan                  # the law returns NaN from now on
+            else:
+                gateway.core.controller = _NanLaw(gateway.core.controller)
     gateway, *_ = run_embedded_lockstep(cfg, profile, on_tick=on_tick, max_time=0.6)
     assert gateway.supervisor.fault is Fault.NONFINITE_OUTPUT
+    assert gateway.supervisor.fault_reason == "controller output is not finite"
     assert not gateway.command.driving and np.all(gateway.command.command == 0.0)
 
 

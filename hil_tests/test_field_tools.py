@@ -315,8 +315,38 @@ def test_a_tool_outside_the_project_hears_every_group_of_its_port(tmp_path):
 
 
 # ---------------------------------------------------------------------------- SocketCAN
+RMEM_DEFAULT = Path("/proc/sys/net/core/rmem_default")
+
+
+class _socket_buffers:
+    """The kernel's default socket receive buffer raised to `size` bytes while the block runs, where it may
+    be (root: inside user-mode Linux, the vcan session's kernel), restored after. can.logger cannot be
+    told to ask for a larger one, and the default holds some 250 SocketCAN frames, 60 ms of a recording
+    played back: a logger stalled longer (a busy host) loses frames, which is not what this test is of."""
+
+    def __init__(self, size: int):
+        self.size, self.before = size, None
+
+    def __enter__(self):
+        try:
+            self.before = RMEM_DEFAULT.read_text().strip()
+            RMEM_DEFAULT.write_text(str(self.size))
+        except OSError:
+            self.before = None              # not ours to change here: the kernel's default stays
+        return self
+
+    def __exit__(self, *exc):
+        if self.before is not None:
+            RMEM_DEFAULT.write_text(self.before)
+
+
 @pytest.mark.vcan
 def test_can_logger_and_can_player_on_socketcan(tmp_path):
+    with _socket_buffers(16 << 20):
+        _logger_and_player_on_socketcan(tmp_path)
+
+
+def _logger_and_player_on_socketcan(tmp_path):
     """vcan0 (inside user-mode Linux): can.logger records a plant's sensors and valves on SocketCAN, every
     frame decodes through the DBC; can.player plays the recording back onto vcan0, and a second
     can.logger records the same frames in the same order (at their recorded times: sent as fast as it

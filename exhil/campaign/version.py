@@ -59,6 +59,7 @@ CODE = (
     ("gateway.interlock", None),
     ("gateway.sequencer", None),
     ("gateway.supervisor", None),
+    ("gateway.tick", None),
     ("gateway.outputs", None),
     ("gateway.controllers.*", None),
     ("exhil_lib.machine", None),

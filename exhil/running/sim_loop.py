@@ -10,13 +10,17 @@ each rule with the same function.
 
     sense(sim, ..., k)                         # plant tick k: the sensors' frames reach the gateway
     plant_inputs(sim, clock, positions, k)     # the loads of the gateway's cycle, the true positions
-    action = gateway_begin(sim, sup, drive, k) # gateway tick k: supervise, the drive's decision
-    (the law's kernels: reset on action 1, update on 1 and 2)
-    gateway_finish(sim, ..., k, action)        # the command, the record, the status frame's cycle time
+    driving = gateway_update(law_update, law_reset, sup, drive, ...)   # gateway tick k, the node's own
+                                               # compiled update (gateway/tick.py): supervise, drive, law
+    gateway_after(sim, sup, drive, clock, k, driving)   # the command as the plant takes it, the record,
+                                               # the status frame's cycle time
     run(law, sim, ..., plant)                  # the whole loop, the built-in plant stepped in it
 
-A plant without compiled kernels (an FMU) steps between `plant_inputs` and `gateway_begin` from Python,
-once a period, and the law through its Python methods (exhil/running/sim.py).
+A plant without compiled kernels (an FMU) steps between `plant_inputs` and the gateway's tick from Python,
+once a period, and the law through its Python methods: the tick is then
+    action = gateway_begin(sim, sup, drive, k) # supervise, the drive's decision
+    (the law's Python reset on action 1, update on 1 and 2)
+    gateway_finish(sim, ..., k, action)        # drive_finish, then gateway_after (exhil/running/sim.py).
 """
 
 from __future__ import annotations
@@ -32,9 +36,10 @@ from dbc.e2e import sequence_check
 from dbc.quantise import quantise
 from exhil_lib.scenario import loads_at
 from gateway.drive import drive_begin, drive_finish
-from gateway.drive_state import (DF_REPORTED_CYCLE_TIME, DI_INDEX, DI_NONFINITE, DI_PHASE, DV_COMMAND, DV_ERROR,
+from gateway.drive_state import (DF_REPORTED_CYCLE_TIME, DI_INDEX, DI_NONFINITE, DI_PHASE, DV_COMMAND,
                                  DV_REFERENCE, SI_PHASE)
 from gateway.sequencer import PH_CYCLE, PH_DONE
+from gateway.tick import gateway_update
 from gateway.supervisor import (supervisor_enabled, supervisor_evaluate, supervisor_fault_code,
                                 supervisor_may_move, supervisor_nonfinite_output, supervisor_on_position_value,
                                 supervisor_position_counter_ok)
@@ -50,7 +55,7 @@ from plant_server.sensor_model import sensor_readings
 def _kernel_modules() -> list[str]:
     """The files of every kernel the loop inlines: the modules imported here, the drive chain's and the
     laws' (each law's kernels are compiled into the loop's specialisation for it)."""
-    names = ("dbc.e2e", "dbc.quantise", "exhil_lib.scenario", "gateway.supervisor", "plant_server.cycle_clock",
+    names = ("dbc.e2e", "dbc.quantise", "exhil_lib.scenario", "gateway.supervisor", "gateway.tick", "plant_server.cycle_clock",
              "plant_server.hydraulics", "plant_server.model", "plant_server.sensor_model")
     files = [sys.modules[n].__file__ for n in names]
     gateway = Path(sys.modules["gateway.drive"].__file__).parent
@@ -153,20 +158,28 @@ def gateway_begin(sim, sup, drive, k):
 
 @njit(cache=True, nogil=True, inline="always")
 def gateway_finish(sim, sup, drive, feedback, clock, k, action):
-    """Gateway tick k after the law (its output `feedback`, when `action` drove): the command, and what the
-    plant takes from it: the command as the DBC carries it (neutral when not driving), the status frame's
-    cycle time heard at the plant's next tick. Returns TICK_FAULT (a fault latched: the run ends),
-    TICK_NEUTRAL or TICK_DRIVING; a driving tick of the cycle is recorded at its row."""
+    """Gateway tick k after the law (its output `feedback`, when `action` drove): the command
+    (drive_finish), then `gateway_after`."""
+    driving = False
+    if action != 0:
+        driving = drive_finish(drive, feedback)
+    return gateway_after(sim, sup, drive, clock, k, driving)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def gateway_after(sim, sup, drive, clock, k, driving):
+    """Gateway tick k once its command is made (`driving`: the valves follow it): what the plant takes from
+    it: the command as the DBC carries it (neutral when not driving), the status frame's cycle time heard at
+    the plant's next tick. A command that was not finite (drive_state DI_NONFINITE) is the supervisor's
+    fault. Returns TICK_FAULT (a fault latched: the run ends), TICK_NEUTRAL or TICK_DRIVING; a driving tick
+    of the cycle is recorded at its row."""
     ints, floats = sim[S_INTS], sim[S_FLOATS]
     T = floats[F_PERIOD]
     applied = sim[S_APPLIED]
     di, dv = drive[DS_INTS], drive[DS_VECTORS]
-    driving = False
-    if action != 0:
-        driving = drive_finish(drive, feedback)
-        if not driving:
-            di[DI_NONFINITE] = 0
-            supervisor_nonfinite_output(sup, k * T)
+    if di[DI_NONFINITE]:
+        di[DI_NONFINITE] = 0
+        supervisor_nonfinite_output(sup, k * T)
     if supervisor_fault_code(sup) != 0:
         return TICK_FAULT
     if not driving:
@@ -198,9 +211,10 @@ def _loop(law_update, law_reset, sim, sensors, rng, counter_checks, sup, drive, 
     """The whole loop with the built-in plant (plant_kernel_step over `plant`, ExcavatorPlant.compiled_step(T))
     and the law's kernels: until the cycle is done or a fault ends it. Returns the ticks run; -1: no whole
     cycle by the last tick (a sensor's first frame came too late, or never)."""
-    ints = sim[S_INTS]
+    ints, T = sim[S_INTS], sim[S_FLOATS][F_PERIOD]
     plant_positions = plant[PLANT_OUT][0:3]
-    di, error = drive[DS_INTS], drive[DS_VECTORS][DV_ERROR]
+    di = drive[DS_INTS]
+    measured, measured_time, tick_positions = sim[S_MEASURED], sim[S_MEASURED_TIME], sim[S_TICK_POSITION]
     k = -1
     while di[SI_PHASE] != PH_DONE:
         k += 1
@@ -209,12 +223,10 @@ def _loop(law_update, law_reset, sim, sensors, rng, counter_checks, sup, drive, 
         sense(sim, sensors, rng, counter_checks, sup, plant_positions, k)
         plant_inputs(sim, clock, plant_positions, k)
         plant_kernel_step(plant, sim[S_APPLIED], sim[S_LOAD])
-        action = gateway_begin(sim, sup, drive, k)
-        if action != 0:
-            if action == 1:
-                law_reset(law_state, error)
-            law_update(law_state, error, feedback)
-        if gateway_finish(sim, sup, drive, feedback, clock, k, action) == TICK_FAULT:
+        # gateway tick k, as the node's (gateway/tick.py; the ECU enables the valves throughout)
+        driving = gateway_update(law_update, law_reset, sup, drive, law_state, feedback, k * T, measured,
+                                 measured_time, tick_positions, 0.0, True, False, 0)
+        if gateway_after(sim, sup, drive, clock, k, driving) == TICK_FAULT:
             break
     return k + 1
 
