@@ -1,4 +1,5 @@
-"""The paper's comparison over the CAN path: `exhil compare` on a short horizon, and its indices."""
+"""The paper's comparison over the CAN path: `exhil compare` on a short horizon (bus-free, and over the
+bus: the same figures to the last digit), and its indices."""
 
 from __future__ import annotations
 
@@ -37,23 +38,31 @@ def test_tip_error_and_improvement():
 
 
 @pytest.mark.slow
-def test_compare_on_a_short_horizon_over_the_bus(tmp_path):
+def test_compare_on_a_short_horizon_bus_free_and_over_the_bus(tmp_path):
     out = run_compare(horizon=1.5, workers=2, progress=lambda *_: None)
     runs = out.pop("_runs")
+    # over the bus (--over-bus): real frames went through, and every figure and row is the bus-free one's
+    bus = run_compare(horizon=1.5, workers=2, progress=lambda *_: None, over_bus=True,
+                      controllers=["fo-astsmc", "pid"], scenarios=["s1", "s2"])
+    for (s, c, a), r in bus.pop("_runs").items():
+        assert r["frames_in"] > 3 * 1500 and r["frames_out"] > 1500          # frames really went through
+        assert r["metrics"] == runs[(s, c, a)]["metrics"], (s, c)
+        for k in ("t", "reference", "position", "command", "loads"):
+            assert np.array_equal(np.asarray(r[k]), np.asarray(runs[(s, c, a)][k])), (s, c, k)
+    assert bus["method"]["over_bus"] and not out["method"]["over_bus"]
+    assert "in lockstep on the embedded bus" in markdown(bus) and "bus-free" in markdown(out)
     for s in ("s1", "s2"):
         ranking = out["results"][s]["ranking_by_rmse"]
         assert sorted(ranking) == sorted(CONTROLLERS)
         for c in CONTROLLERS:
             r = out["results"][s][c]
-            assert r["samples"] == 1501                    # 1.5 s at 1 kHz, every tick over the bus
+            assert r["samples"] == 1501                    # 1.5 s at 1 kHz, every tick of the cycle
             values = [r["average"]["rmse_mm"], r["average"]["maxe_mm"]] + \
                      [r["joints"][j][k] for j in JOINTS for k in ("rmse_mm", "maxe_mm")]
             assert all(math.isfinite(v) and v >= 0 for v in values)
             assert all(math.isfinite(out["chattering"][s][c][j]["tv_per_s"]) for j in JOINTS)
             assert math.isfinite(out["tip"][s][c]["rmse_mm"])
         assert set(out["improvement"][s]) == {"afsmc", "tsmc", "pid"}
-    for (s, c, a), r in runs.items():
-        assert r["frames_in"] > 3 * 1500 and r["frames_out"] > 1500          # frames really went through
     # the known answers: each cell is what one run of that controller on that scenario gives alone (the
     # parallel workers' results land in the right cells), bit for bit; the ranking is the order of the
     # RMSEs; the improvement is the paper's formula applied to the cells

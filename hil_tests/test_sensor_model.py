@@ -41,6 +41,21 @@ def test_ideal_sensors_report_the_truth_on_their_tick():
     assert model.readings(np.array([0.1, 0.2, 0.3])) == [(0, 0.1, False), (1, 0.2, False), (2, 0.3, False)]
 
 
+def test_ideal_sensors_without_noise_give_the_kernels_frames_without_calling_it():
+    """readings() answers the ideal, noiseless model itself (the bench's 1 kHz path): the frames, the
+    counters and the generator are what the kernel gives and leaves."""
+    from plant_server.sensor_model import sensor_readings
+    a, b = SensorModel(Sensors(), T), SensorModel(Sensors(), T)
+    cap = b.frames_capacity
+    out = np.zeros(cap, np.int64), np.zeros(cap), np.zeros(cap, np.bool_)
+    truth = np.random.default_rng(5).uniform(0.1, 0.5, (50, 3))
+    for p in truth:
+        n = sensor_readings(b.kernel_state, b.rng, p, *out)
+        assert a.readings(p) == list(zip(out[0][:n].tolist(), out[1][:n].tolist(), out[2][:n].tolist()))
+    assert a.summary() == b.summary() and a.rng.random() == b.rng.random()
+    assert all(np.array_equal(x, y) for x, y in zip(a.kernel_state, b.kernel_state))
+
+
 def test_noise_rms_and_independence():
     model = SensorModel(Sensors(noise_rms=2e-6, seed=3, latency=1e-5), T)
     truth = np.full((20000, 3), 0.3)

@@ -168,7 +168,7 @@ class SensorModel:
             np.zeros((N_SENSORS, queue_capacity)), np.zeros((N_SENSORS, queue_capacity)),
             np.zeros((N_SENSORS, queue_capacity), np.int64), np.zeros((N_SENSORS, queue_capacity), np.bool_),
             np.zeros((N_NEW_F, new_capacity)), np.zeros(new_capacity, np.int64), np.zeros(self.frames_capacity))
-        self._counts = self.kernel_state[K_COUNTS]
+        self._counts, self._scalars = self.kernel_state[K_COUNTS], self.kernel_state[K_SCALARS]
         self._out_sensor = np.zeros(self.frames_capacity, np.int64)
         self._out_value = np.zeros(self.frames_capacity)
         self._out_lost = np.zeros(self.frames_capacity, np.bool_)
@@ -214,6 +214,12 @@ class SensorModel:
         x = np.ascontiguousarray(true_positions, dtype=np.float64)
         if x.shape != (N_SENSORS,):                                 # the kernel reads three, unchecked
             raise ValueError(f"true_positions: one per sensor (3,), got shape {x.shape}")
+        scalars = self._scalars
+        if scalars[S_IDEAL] != 0.0 and not scalars[S_NOISE] > 0.0:
+            # the kernel's ideal path without noise, which draws nothing and counts nothing: each sensor
+            # its true position, at once (a call into the kernel costs 8x this on the bench's 1 kHz path)
+            x0, x1, x2 = x.tolist()
+            return [(0, x0, False), (1, x1, False), (2, x2, False)]
         if self.rng is not self._addressed_rng:                     # (rebound: address the new one)
             self._addressed_rng, self._rng_addresses = self.rng, generator_addresses(self.rng)
         n = _sensor_readings_at(self.kernel_state, self._rng_addresses, x,

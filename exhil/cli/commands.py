@@ -266,6 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--alpha-sweep", action="store_true", help="also Table 3: FO-ASTSMC at alpha 0.1-0.95")
     cp.add_argument("--horizon", type=positive(float, 3600.0),
                     help="only the first HORIZON s of the cycle (quick checks: no verdict, figures not the paper's)")
+    cp.add_argument("--over-bus", action="store_true",
+                    help="each run in lockstep on the embedded bus, real frames through the DBC (default: the "
+                         "bus-free simulation of the same path, equal to it to the last digit and faster)")
     cp.add_argument("--workers", type=positive(int, MAX_WORKERS), help="parallel runs (default: 2)")
     cp.add_argument("--controllers", metavar="A,B", type=controller_list,
                     help="the laws to compare, by name (default: every registered law)")

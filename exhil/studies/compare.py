@@ -1,8 +1,11 @@
 """`exhil compare`: the paper's comparison, run over the CAN path, next to the paper's own tables.
 
-Every number comes from a closed-loop run in lockstep on the embedded bus. The plant, the ECU and the
-gateway exchange real frames through the DBC: encoding, quantisation, E2E and the one-period delay are
-all included. What it runs:
+Every number comes from a closed-loop run of the CAN path: the bus-free simulation (exhil/running/sim.py,
+one compiled call a run), which computes what the plant, the ECU and the gateway do with their frames
+(the DBC's quantisation, the E2E counter, the one-period delay) and equals a lockstep run on the embedded
+bus to the last digit (hil_tests/test_compare.py checks it here, test_closed_loop.py on every profile).
+`--over-bus` runs each in lockstep on the embedded bus instead, real frames through the DBC (slower, the
+same figures, and the frames counted). What it runs:
 
 - Every registered law (FO-ASTSMC, TSMC, AFSMC and PID, and any law added as docs/controllers.md says;
   `--controllers A,B` picks some) on S1 and on S2. The gains come from `gains/<controller>.toml`,
@@ -65,6 +68,7 @@ class Job:
     horizon: float | None = None      # s of the cycle (tests); None: the whole cycle
     profile: str | None = None
     feedforward: str = "velocity"     # "none": every law without the shared feedforward, on its own gains
+    over_bus: bool = False            # in lockstep on the embedded bus (else the bus-free simulation)
 
     @property
     def label(self) -> str:
@@ -73,23 +77,46 @@ class Job:
 
 
 def run_job(job: Job) -> dict:
-    """One closed loop over the embedded bus (in a worker process)."""
-    from exhil.running.run import START_DELAY, RunConfig, resolve_profile, run_embedded_lockstep
+    """One closed loop (in a worker process): the bus-free simulation, or over the embedded bus."""
+    from exhil.running.run import RunConfig, resolve_profile
     cfg = RunConfig(scenario=job.scenario, controller=job.controller, profile=job.profile,
                     feedforward=job.feedforward,
                     gain_overrides={"common.alpha": job.alpha} if job.alpha is not None else {})
     profile = resolve_profile(cfg)
     t0 = time.perf_counter()
+    out = (_over_bus if job.over_bus else _bus_free)(job, cfg, profile)
+    if "aborted" in out:
+        return {"job": job.__dict__, "aborted": out["aborted"]}
+    return {"job": job.__dict__, **out, "wall_s": time.perf_counter() - t0,
+            "loads": _plant_loads(job.scenario, out["t"])}
+
+
+def _over_bus(job: Job, cfg, profile) -> dict:
+    from exhil.running.run import START_DELAY, run_embedded_lockstep
     max_time = START_DELAY + job.horizon if job.horizon is not None else None
     gateway, clock, wall, nodes = run_embedded_lockstep(cfg, profile, max_time=max_time)
     if gateway.sequencer.cycle_aborted:
-        return {"job": job.__dict__, "aborted": gateway.sequencer.cycle_aborted}
+        return {"aborted": gateway.sequencer.cycle_aborted}
     rec = gateway.recording()
-    metrics = gateway.metrics()
-    return {"job": job.__dict__, "metrics": metrics, "t": rec["t"], "reference": rec["reference"],
-            "position": rec["position"], "command": rec["command"], "wall_s": time.perf_counter() - t0,
-            "frames_in": gateway.inbox.frames_in, "frames_out": gateway.frames_out,
-            "loads": _plant_loads(job.scenario, rec["t"])}
+    return {"metrics": gateway.metrics(), "t": rec["t"], "reference": rec["reference"], "position": rec["position"],
+            "command": rec["command"], "frames_in": gateway.inbox.frames_in, "frames_out": gateway.frames_out}
+
+
+def _bus_free(job: Job, cfg, profile) -> dict:
+    """The simulation of the whole cycle; a horizon keeps the rows a lockstep run to it records (the cycle's
+    first horizon / period + 1 ticks: what comes later cannot change them)."""
+    from exhil.running.sim import simulate
+    from exhil_lib.metrics import tracking_metrics
+    r = simulate(cfg, profile=profile)
+    if r.fault is not None or r.plant_failure is not None:
+        return {"aborted": f"{r.fault['fault']}: {r.fault['reason']}" if r.fault is not None else r.plant_failure}
+    n = len(r.t)
+    metrics = r.metrics
+    if job.horizon is not None and round(job.horizon / profile.timing.period) + 1 < n:
+        n = round(job.horizon / profile.timing.period) + 1
+        metrics = tracking_metrics(np.ascontiguousarray(r.reference[:n]), np.ascontiguousarray(r.position[:n]))
+    return {"metrics": metrics, "t": r.t[:n], "reference": r.reference[:n], "position": r.position[:n],
+            "command": r.command[:n]}
 
 
 def _plant_loads(scenario: str, t: np.ndarray) -> np.ndarray:
@@ -127,17 +154,20 @@ def improvement(fo: float, other: float) -> float:
 # ---------------------------------------------------------------------------- the comparison
 def run_compare(*, alpha_sweep: bool = False, horizon: float | None = None, workers: int | None = None,
                 controllers=None, scenarios=None, progress=print, profile: str | None = None,
-                feedforward: str = "velocity") -> dict:
+                feedforward: str = "velocity", over_bus: bool = False) -> dict:
     from exhil_lib.machine import load_machine
     controllers = list(controllers or every_law())
     scenarios = scenarios or SCENARIOS
-    jobs = [Job(s, c, horizon=horizon, profile=profile, feedforward=feedforward) for s in scenarios for c in controllers]
+    jobs = [Job(s, c, horizon=horizon, profile=profile, feedforward=feedforward, over_bus=over_bus)
+            for s in scenarios for c in controllers]
     if alpha_sweep:
-        jobs += [Job("s1", "fo-astsmc", alpha=a, horizon=horizon, profile=profile, feedforward=feedforward)
-                 for a in sorted(set(ALPHAS_TABLE3 + ALPHAS_FINE))]
+        jobs += [Job("s1", "fo-astsmc", alpha=a, horizon=horizon, profile=profile, feedforward=feedforward,
+                     over_bus=over_bus) for a in sorted(set(ALPHAS_TABLE3 + ALPHAS_FINE))]
     workers = workers or max(1, min(2, os.cpu_count() or 1))
     results, t0, done = {}, time.perf_counter(), 0
-    progress(f"compare: {len(jobs)} closed-loop runs over the embedded CAN bus, {workers} at a time")
+    how = ("in lockstep over the embedded CAN bus" if over_bus else
+           "bus-free (the CAN path simulated, equal to a lockstep bus run to the last digit; --over-bus for the bus)")
+    progress(f"compare: {len(jobs)} closed-loop runs {how}, {workers} at a time")
     with cf.ProcessPoolExecutor(max_workers=workers) as pool:
         futures = {pool.submit(run_job, j): j for j in jobs}
         for fut in cf.as_completed(futures):
@@ -153,7 +183,10 @@ def run_compare(*, alpha_sweep: bool = False, horizon: float | None = None, work
             progress(f"[{done}/{len(jobs)}] {job.label}: {what} ({elapsed:.0f} s elapsed, about {eta:.0f} s left)")
     machine = load_machine()
     out = {"results": {}, "chattering": {}, "tip": {}, "improvement": {}, "paper": PAPER,
-           "method": {"bus": "python-can virtual, embedded, lockstep (frames through dbc/excavator.dbc)",
+           "method": {"bus": ("python-can virtual, embedded, lockstep (frames through dbc/excavator.dbc)" if over_bus
+                              else "bus-free simulation of the CAN path (exhil/running/sim.py: the DBC's "
+                                   "quantisation, E2E counter and one-period delay; equal to the lockstep run "
+                                   "on the embedded bus to the last digit; --over-bus runs that)"),
                       "feedforward": ("shared reference-velocity feedforward, the same for every controller"
                                       if feedforward == "velocity" else
                                       "none: every controller supplies the whole valve command"),
@@ -162,7 +195,7 @@ def run_compare(*, alpha_sweep: bool = False, horizon: float | None = None, work
                                 "gains/no-feedforward/<controller>.toml") + ", tuned on S1 only (exhil tune)",
                       "chattering_index": "total variation of the valve command per second (1/s); "
                                           "power above 20 Hz as a share of the command's power",
-                      "horizon_s": horizon},
+                      "horizon_s": horizon, "over_bus": over_bus},
            "controllers": controllers}
     for s in scenarios:
         out["results"][s], out["chattering"][s], out["tip"][s] = {}, {}, {}
@@ -261,14 +294,18 @@ def verdict(out: dict) -> list[str]:
 
 # ---------------------------------------------------------------------------- reporting
 def markdown(out: dict) -> str:
-    if out["method"].get("feedforward_mode", "velocity") == "velocity":
-        how = ["Closed loop in lockstep on the embedded bus (frames through the DBC), gains tuned on S1 only, the same",
-               "shared feedforward for every controller. Errors in mm; the paper's figures (AMESim-Simulink) beside ours."]
+    if out["method"].get("over_bus"):
+        path = ["Closed loop in lockstep on the embedded bus (frames through the DBC, `--over-bus`),"]
     else:
-        how = ["Closed loop in lockstep on the embedded bus (frames through the DBC), WITHOUT the shared feedforward:",
-               "each law supplies the whole valve command, with gains tuned that way on S1 only",
-               "(gains/no-feedforward/, the same budget and seed for every law). Errors in mm; the paper's figures",
-               "(AMESim-Simulink) beside ours."]
+        path = ["Closed loop through the CAN path, bus-free (the DBC's quantisation, E2E counter and one-period delay",
+                "simulated; the same figures as in lockstep on the embedded bus to the last digit, `--over-bus`),"]
+    if out["method"].get("feedforward_mode", "velocity") == "velocity":
+        how = path + ["gains tuned on S1 only, the same shared feedforward for every controller. Errors in mm; the",
+                      "paper's figures (AMESim-Simulink) beside ours."]
+    else:
+        how = path + ["WITHOUT the shared feedforward: each law supplies the whole valve command, with gains tuned that",
+                      "way on S1 only (gains/no-feedforward/, the same budget and seed for every law). Errors in mm;",
+                      "the paper's figures (AMESim-Simulink) beside ours."]
     caveats = horizon_caveats(out)
     laws = out.get("controllers", CONTROLLERS)
     others = [c.upper() for c in laws if c != "fo-astsmc"]
@@ -337,7 +374,7 @@ def main(args) -> int:
               f"the built-in model's valve gains, which an FMU plant does not have)", flush=True)
     out = run_compare(alpha_sweep=args.alpha_sweep, horizon=args.horizon, workers=args.workers, scenarios=scenarios,
                       profile=args.profile, feedforward=getattr(args, "feedforward", "velocity"),
-                      controllers=getattr(args, "controllers", None))
+                      controllers=getattr(args, "controllers", None), over_bus=getattr(args, "over_bus", False))
     md = markdown(out)
     print()
     print(md)
