@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
 import pytest
 
 from exhil.benchmarks.drive import _parts, _ticks
