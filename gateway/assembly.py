@@ -32,7 +32,7 @@ from gateway.records import Measurements
 from gateway.sequencer import CycleTable, Sequencer
 from gateway.drive_state import DI_NONFINITE, II_EVENTS, SI_EVENTS
 from gateway.supervisor import Limits, Supervisor
-from gateway.tick import update_for
+from gateway.tick import (DRIVE_LAYOUT, IO_LAYOUT, SUPERVISOR_LAYOUT, address_table, layout, update_for)
 
 
 def counter_checks(contract, timing) -> dict:
@@ -48,33 +48,51 @@ def counter_checks(contract, timing) -> dict:
 
 class GatewayParts:
     __slots__ = ("supervisor", "sequencer", "interlock", "core", "drive", "adapter", "strokes", "measurements",
-                 "verdict", "command", "status_every", "counter_checks", "inputs", "outputs", "_fused", "_fused_law", "_fused_args",
-                 "_positions", "_position_time", "_feedback")
+                 "verdict", "command", "status_every", "counter_checks", "inputs", "outputs", "_fused", "_fused_law", "_fused_layout",
+                 "_fused_states", "_table", "_positions", "_position_time", "_feedback")
 
     def update(self, t: float, ecu_age: float, ecu_enabled: bool, estop: bool, overruns: int = 0) -> bool:
         """Supervise (the verdict), then the drive (the command): True if the valves follow it. A shipped
         law's tick is one compiled call (gateway/tick.py); a jog, or a law of another package, goes through
         the parts' methods (`update_by_parts`), which compute the same."""
         fused = self._fused
-        if fused is None or self.drive.jog is not None or self.core.controller is not self._fused_law:
+        law = self.core.controller
+        if fused is None or self.drive.jog is not None or law is not self._fused_law:
             return self.update_by_parts(t, ecu_age, ecu_enabled, estop, overruns)
         meas, sup = self.measurements, self.supervisor
+        states = self._fused_states      # the table is of these: a part that made new state, a new table
+        if sup.kernel_state is not states[0] or self.drive.kernel_state is not states[1] or \
+                law.kernel_state is not states[2] or meas.tick_position is not states[3]:
+            if not self._make_table():
+                return self.update_by_parts(t, ecu_age, ecu_enabled, estop, overruns)
         sup.raise_pending(t)
         p, pt = self._positions, self._position_time
         p[0], p[1], p[2] = meas.position
         pt[0], pt[1], pt[2] = meas.position_time
-        sup_state, drive_state, law_state, feedback = self._fused_args
-        driving = fused(sup_state, drive_state, law_state, feedback, float(t), p, pt, meas.tick_position,
-                        float(ecu_age), bool(ecu_enabled), bool(estop), int(overruns))
+        driving = fused(self._table, float(t), float(ecu_age), bool(ecu_enabled), bool(estop), int(overruns))
         self.verdict = verdict = sup.current_verdict()
-        di = drive_state[0]
+        di = states[1][0]
         if di[II_EVENTS] or di[SI_EVENTS]:
             self.interlock.report(t, verdict)        # the log lines, the on_cycle_begin callback
-        self.core.feedback = feedback
+        self.core.feedback = self._feedback
         if di[DI_NONFINITE]:
             di[DI_NONFINITE] = 0
             sup.nonfinite_output(t)
         return driving
+
+    def _make_table(self) -> bool:
+        """The compiled update's table of the arrays it ticks (gateway/tick.py), of the parts' state as it is
+        now; False (and no compiled update from now on) where a state is not of the layout it is compiled for."""
+        law, meas = self.core.controller, self.measurements
+        sup_state, drive_state, law_state = self.supervisor.kernel_state, self.drive.kernel_state, law.kernel_state
+        io = (self._feedback, self._positions, self._position_time, meas.tick_position)
+        arrays = (*sup_state, *drive_state, *io, *law_state)
+        if layout(arrays) != SUPERVISOR_LAYOUT + DRIVE_LAYOUT + IO_LAYOUT + self._fused_layout:
+            self._fused = None
+            return False
+        self._table = address_table(arrays)
+        self._fused_states = (sup_state, drive_state, law_state, meas.tick_position, arrays)   # (keeps them alive)
+        return True
 
     def update_by_parts(self, t: float, ecu_age: float, ecu_enabled: bool, estop: bool, overruns: int = 0) -> bool:
         """`update` through the parts' methods: the supervisor's evaluate, then the drive's update."""
@@ -121,11 +139,13 @@ def build_parts(profile, contract, machine, controller, table: CycleTable,
     p.command = p.drive.out
     p.status_every = status_every(contract, profile.timing.period)   # ticks between status frames
     p.counter_checks = counter_checks(contract, profile.timing)
-    p._fused, p._fused_law = update_for(controller), controller    # (a law swapped in later: by parts)
     p._positions, p._position_time, p._feedback = np.full(3, np.nan), np.full(3, -np.inf), np.zeros(3)
-    p._fused_args = (p.supervisor.kernel_state, p.drive.kernel_state, controller.kernel_state, p._feedback)
-    if p._fused is not None:
-        _warm_up(p._fused, p._fused_args)
+    p._fused, p._fused_law = None, controller          # (a law swapped in later: by parts)
+    compiled = update_for(controller)
+    if compiled is not None:
+        p._fused, p._fused_layout = compiled
+        if p._make_table():
+            _warm_up(p._fused, p._fused_states[4])
     p.inputs = p.outputs = None
     if frames:
         p.inputs = GatewayInputs(contract, profile, p.supervisor, p.measurements, p.counter_checks,
@@ -135,7 +155,8 @@ def build_parts(profile, contract, machine, controller, table: CycleTable,
     return p
 
 
-def _warm_up(fused, args) -> None:
-    """numba loads the fused update from its cache (or compiles it) at its first call: here, on copies."""
-    copies = [tuple(a.copy() for a in part) for part in args[:3]]
-    fused(*copies, np.zeros(3), 0.0, np.zeros(3), np.zeros(3), np.zeros(3), 0.0, True, False, 0)
+def _warm_up(fused, arrays) -> None:
+    """numba loads the compiled update from its cache (or compiles it) at its first call: here, on copies of
+    the arrays (the parts' own are left as they are)."""
+    copies = [a.copy() for a in arrays]
+    fused(address_table(copies), 0.0, 0.0, True, False, 0)

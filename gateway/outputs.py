@@ -14,6 +14,10 @@ A value outside its signal's range is clamped by the encoder (a cycle time past 
 
 from __future__ import annotations
 
+import operator
+
+import numpy as np
+
 from dbc.codec import BusContract, choice_table
 from exhil_lib import roles
 from exhil_lib.frames import CanFrame
@@ -27,6 +31,14 @@ def status_every(contract: BusContract, period: float) -> int | None:
     if not contract.has_role(roles.GATEWAY_STATE):
         return None
     return max(1, int(round((contract.cycle_time(roles.GATEWAY_STATE) or 0.01) / period)))
+
+
+def _picker(joints: list[int]):
+    """command list -> the tuple of the spools a frame carries, in its order."""
+    if len(joints) == 1:
+        k = joints[0]
+        return lambda c: (c[k],)
+    return operator.itemgetter(*joints)
 
 
 class GatewayOutputs:
@@ -44,6 +56,10 @@ class GatewayOutputs:
                                  [0.0] * (len(spools) + len(enables)), len(spools))
                                 for codec, spools, enables in self.valve_frames]
         self._valve_out = [None] * len(self._valve_encoders)     # the frames of the last call
+        # per frame, decided once: its encoder, its spools picked from the command (a tuple, even of one),
+        # its enables set, and its neutral arguments (every spool 0, every enable off)
+        self._valve_calls = [(encode, _picker(joints), (1,) * (len(values) - n), (0.0,) * n + (0,) * (len(values) - n))
+                             for encode, joints, values, n in self._valve_encoders]
         self.status_every = status_every(contract, period)    # ticks between status frames (None: none)
         self._status_fault = 0                        # the fault code in the last status frame sent
         if self.status_every:
@@ -57,16 +73,13 @@ class GatewayOutputs:
     def valves(self, command) -> list:
         """Valve command frames; `command` None: neutral with the valve enable off."""
         out = self._valve_out
-        for f, (encode, joints, values, n) in enumerate(self._valve_encoders):
-            if command is None:
-                for i in range(len(values)):
-                    values[i] = 0.0 if i < n else 0
-            else:
-                for i, k in enumerate(joints):
-                    values[i] = float(command[k])
-                for i in range(n, len(values)):
-                    values[i] = 1
-            out[f] = encode(*values)
+        if command is None:
+            for f, (encode, _, _, neutral) in enumerate(self._valve_calls):
+                out[f] = encode(*neutral)
+            return out
+        c = command.tolist() if command.__class__ is np.ndarray else [float(x) for x in command]
+        for f, (encode, spools, enables, _) in enumerate(self._valve_calls):
+            out[f] = encode(*spools(c), *enables)
         return out
 
     def status(self, state: str, fault: int, fault_joint: int, cycle_time: float, overruns: int,

@@ -10,10 +10,11 @@ drive's error (its `kernel_reset` / `kernel_update`), then `drive_finish`. The s
 order: the figures are the Python path's to the bit. A non-finite command leaves DI_NONFINITE set for the
 caller (the node raises it from Python, with its text; the simulation in its loop).
 
-The node calls `update_for(law)`: a shipped law's own cached function (numba cannot cache one that takes
-another compiled function as an argument, so each shipped law gets one with its kernels compiled in), None
-for any other law (the node keeps the parts' methods: a plug-in law's kernels are not compiled per process
-on the node's start). The bus-free simulation inlines `gateway_update` into its loop (exhil/running/sim_loop.py).
+The node calls `update_for(law)`: a shipped law's own cached function over one table of the arrays'
+addresses (below; numba cannot cache a function that takes another compiled function as an argument, so
+each shipped law gets one with its kernels compiled in), None for any other law (the node keeps the parts'
+methods: a plug-in law's kernels are not compiled per process on the node's start). The bus-free
+simulation inlines `gateway_update` into its loop (exhil/running/sim_loop.py).
 """
 
 from __future__ import annotations
@@ -21,7 +22,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from numba import njit
+import numpy as np
+from numba import carray, njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from exhil_lib.jit_cache import forget_stale_caches
 from gateway.controllers.afsmc import afsmc_reset, afsmc_update
@@ -59,49 +63,123 @@ def gateway_update(law_update, law_reset, sup, drive, law_state, feedback, t, po
     return drive_finish(drive, feedback)
 
 
-@njit(cache=True, nogil=True)
-def _update_fo_astsmc(sup, drive, law_state, feedback, t, positions, position_time, tick_positions, ecu_age,
-                      ecu_enabled, estop, overruns):
-    return gateway_update(fo_astsmc_update, fo_astsmc_reset, sup, drive, law_state, feedback, t, positions,
-                          position_time, tick_positions, ecu_age, ecu_enabled, estop, overruns)
+# ---------------------------------------------------------------- the node's call, from one table of addresses
+# numba unboxes each array argument of a call from Python (a memory-info record made and freed, the array
+# object read: some 75 ns an array here, three to five times that right after a wait, cold); the tick's
+# 25 arrays cost more than its work. The node passes one int64 table instead, a row per array (its
+# address and shape: `address_table`), made once before the loop: the kernel views the same memory
+# (numba.carray) and ticks exactly as with the arrays (hil_tests/test_gateway_tick.py). The arrays must live
+# and stay where they are while the table is used: the parts own them and write them in place (the node
+# checks that the parts still hold the same state tuples before each call, and makes a new table if not).
+
+# an array's kind in a layout: f8 1-D, f8 2-D, i8 1-D
+_KINDS = {("f", 1): "f", ("f", 2): "F", ("i", 1): "i"}
+SUPERVISOR_LAYOUT, DRIVE_LAYOUT, IO_LAYOUT = "fFiF", "ifFFF", "ffff"    # io: feedback, positions, their times, the tick's
+
+
+def layout(arrays) -> str | None:
+    """The kinds of `arrays` (f, F, i), or None when one is not a C-contiguous, aligned, writeable float64
+    or int64 array of one or two dimensions (such a state stays with the parts' methods)."""
+    out = []
+    for a in arrays:
+        if not isinstance(a, np.ndarray) or a.dtype.kind not in "fi" or a.dtype.itemsize != 8 or \
+                not (a.flags.c_contiguous and a.flags.aligned and a.flags.writeable) or a.dtype.byteorder not in "=|<":
+            return None
+        kind = _KINDS.get((a.dtype.kind, a.ndim))
+        if kind is None:
+            return None
+        out.append(kind)
+    return "".join(out)
+
+
+def address_table(arrays) -> np.ndarray:
+    """(n, 3) int64: each array's address, rows and columns (0 for one dimension)."""
+    return np.array([[a.ctypes.data, a.shape[0], a.shape[1] if a.ndim == 2 else 0] for a in arrays], dtype=np.int64)
+
+
+@intrinsic
+def _pointer(typingctx, address):
+    """The integer `address` as a pointer (for numba.carray)."""
+    if not isinstance(address, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], cgutils.voidptr_t)
+    return types.voidptr(address), codegen
+
+
+@njit(nogil=True, inline="always")
+def _f(table, r):
+    return carray(_pointer(table[r, 0]), (table[r, 1],), np.float64)
+
+
+@njit(nogil=True, inline="always")
+def _F(table, r):
+    return carray(_pointer(table[r, 0]), (table[r, 1], table[r, 2]), np.float64)
+
+
+@njit(nogil=True, inline="always")
+def _i(table, r):
+    return carray(_pointer(table[r, 0]), (table[r, 1],), np.int64)
+
+
+@njit(nogil=True, inline="always")
+def _update_at(law_update, law_reset, table, law_state, t, ecu_age, ecu_enabled, estop, overruns):
+    """gateway_update over the arrays of rows 0-12 of `table` (SUPERVISOR_LAYOUT, DRIVE_LAYOUT, IO_LAYOUT)."""
+    sup = (_f(table, 0), _F(table, 1), _i(table, 2), _F(table, 3))
+    drive = (_i(table, 4), _f(table, 5), _F(table, 6), _F(table, 7), _F(table, 8))
+    return gateway_update(law_update, law_reset, sup, drive, law_state, _f(table, 9), t, _f(table, 10),
+                          _f(table, 11), _f(table, 12), ecu_age, ecu_enabled, estop, overruns)
+
+
+# each shipped law: its layout (rows 13 on), and its update over the table, the law's state viewed as it is
+FO_ASTSMC_LAYOUT, PID_LAYOUT, TSMC_LAYOUT, AFSMC_LAYOUT = "FFfFFifFfffF", "FFfFffF", "FFfFffF", "FFfFFFfF"
 
 
 @njit(cache=True, nogil=True)
-def _update_pid(sup, drive, law_state, feedback, t, positions, position_time, tick_positions, ecu_age,
-                ecu_enabled, estop, overruns):
-    return gateway_update(pid_update, pid_reset, sup, drive, law_state, feedback, t, positions, position_time,
-                          tick_positions, ecu_age, ecu_enabled, estop, overruns)
+def _update_fo_astsmc(table, t, ecu_age, ecu_enabled, estop, overruns):
+    law = (_F(table, 13), _F(table, 14), _f(table, 15), _F(table, 16), _F(table, 17), _i(table, 18),
+           _f(table, 19), _F(table, 20), _f(table, 21), _f(table, 22), _f(table, 23), _F(table, 24))
+    return _update_at(fo_astsmc_update, fo_astsmc_reset, table, law, t, ecu_age, ecu_enabled, estop, overruns)
 
 
 @njit(cache=True, nogil=True)
-def _update_tsmc(sup, drive, law_state, feedback, t, positions, position_time, tick_positions, ecu_age,
-                 ecu_enabled, estop, overruns):
-    return gateway_update(tsmc_update, tsmc_reset, sup, drive, law_state, feedback, t, positions, position_time,
-                          tick_positions, ecu_age, ecu_enabled, estop, overruns)
+def _update_pid(table, t, ecu_age, ecu_enabled, estop, overruns):
+    law = (_F(table, 13), _F(table, 14), _f(table, 15), _F(table, 16), _f(table, 17), _f(table, 18), _F(table, 19))
+    return _update_at(pid_update, pid_reset, table, law, t, ecu_age, ecu_enabled, estop, overruns)
 
 
 @njit(cache=True, nogil=True)
-def _update_afsmc(sup, drive, law_state, feedback, t, positions, position_time, tick_positions, ecu_age,
-                  ecu_enabled, estop, overruns):
-    return gateway_update(afsmc_update, afsmc_reset, sup, drive, law_state, feedback, t, positions,
-                          position_time, tick_positions, ecu_age, ecu_enabled, estop, overruns)
+def _update_tsmc(table, t, ecu_age, ecu_enabled, estop, overruns):
+    law = (_F(table, 13), _F(table, 14), _f(table, 15), _F(table, 16), _f(table, 17), _f(table, 18), _F(table, 19))
+    return _update_at(tsmc_update, tsmc_reset, table, law, t, ecu_age, ecu_enabled, estop, overruns)
 
 
-# each shipped law's fused update, by its kernels
-_SHIPPED = {(fo_astsmc_update, fo_astsmc_reset): _update_fo_astsmc, (pid_update, pid_reset): _update_pid,
-            (tsmc_update, tsmc_reset): _update_tsmc, (afsmc_update, afsmc_reset): _update_afsmc}
+@njit(cache=True, nogil=True)
+def _update_afsmc(table, t, ecu_age, ecu_enabled, estop, overruns):
+    law = (_F(table, 13), _F(table, 14), _f(table, 15), _F(table, 16), _F(table, 17), _F(table, 18),
+           _f(table, 19), _F(table, 20))
+    return _update_at(afsmc_update, afsmc_reset, table, law, t, ecu_age, ecu_enabled, estop, overruns)
+
+
+# each shipped law's update over a table, and the layout of its state, by its kernels
+_SHIPPED = {(fo_astsmc_update, fo_astsmc_reset): (_update_fo_astsmc, FO_ASTSMC_LAYOUT),
+            (pid_update, pid_reset): (_update_pid, PID_LAYOUT),
+            (tsmc_update, tsmc_reset): (_update_tsmc, TSMC_LAYOUT),
+            (afsmc_update, afsmc_reset): (_update_afsmc, AFSMC_LAYOUT)}
 
 
 def update_for(law):
-    """The fused update compiled for `law`'s kernels (a shipped law), or None (a law of another package)."""
+    """(the update compiled for `law`'s kernels, over a table, the layout its state must have), or None: a
+    law of another package, or a subclass with an update of its own (its Python methods are ticked)."""
     cls = type(law)
-    fused = _SHIPPED.get((cls.kernel_update, cls.kernel_reset))
-    if fused is None:
+    shipped = _SHIPPED.get((cls.kernel_update, cls.kernel_reset))
+    if shipped is None:
         return None
     owner = next(c for c in cls.__mro__ if "kernel_update" in vars(c))
     if cls.update is not owner.update or cls.reset is not owner.reset:
-        return None                       # a subclass with an update of its own: its Python methods
-    return fused
+        return None
+    return shipped
 
 
 def kernel_modules() -> list[str]:

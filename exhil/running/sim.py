@@ -43,7 +43,6 @@ from exhil_lib.metrics import tracking_metrics
 from exhil.running.run import START_DELAY, RunConfig, build_control, resolve_profile
 from exhil_lib.scenario import external_forces
 from gateway.assembly import build_parts
-from gateway.drive_state import DV_ERROR, S_VECTORS
 from exhil_lib import roles
 from plant_server.cycle_clock import CycleClock
 from plant_server.plant_factory import make_plant_model
@@ -146,7 +145,7 @@ def _stepped_loop(kernels, plant, T, sequencer, law):
     (sim, sensors, rng, counter_states, sup, drive, feedback, clock) = kernels
     ints = sim[sim_loop.S_INTS]
     applied, load = sim[sim_loop.S_APPLIED], sim[sim_loop.S_LOAD]
-    error = drive[S_VECTORS][DV_ERROR]
+    error = drive[sim_loop.DS_VECTORS][sim_loop.DV_ERROR]
     state = plant.state
     failure = None
     k = -1

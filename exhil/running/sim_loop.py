@@ -38,6 +38,7 @@ from exhil_lib.scenario import loads_at
 from gateway.drive import drive_begin, drive_finish
 from gateway.drive_state import (DF_REPORTED_CYCLE_TIME, DI_INDEX, DI_NONFINITE, DI_PHASE, DV_COMMAND,
                                  DV_REFERENCE, SI_PHASE)
+from gateway.drive_state import DV_ERROR  # noqa: F401 - sim.py reads it here
 from gateway.sequencer import PH_CYCLE, PH_DONE
 from gateway.tick import gateway_update
 from gateway.supervisor import (supervisor_enabled, supervisor_evaluate, supervisor_fault_code,
