@@ -31,17 +31,21 @@ def record_run(cfg: RunConfig, profile) -> tuple[float, int, list]:
 
     def on_start(plant, ecu, gateway):
         for index, node in enumerate((plant, ecu, gateway)):
-            send = node.bus.send
+            send = node.send             # every frame a node sends in its loop goes through its send
 
-            def recording(msg, timeout=None, _send=send, _index=index):
+            def recording(msg, _send=send, _index=index):
                 sent.append((tick[0], _index, msg.arbitration_id, msg.is_extended_id, bytes(msg.data)))
-                return _send(msg, timeout)
-            node.bus.send = recording
+                return _send(msg)
+            node.send = recording
 
     def on_tick(t, plant, ecu, gateway):
         tick[0] += 1
 
-    gateway, clock, wall, _ = run_embedded_lockstep(cfg, profile, on_start=on_start, on_tick=on_tick)
+    gateway, clock, wall, nodes = run_embedded_lockstep(cfg, profile, on_start=on_start, on_tick=on_tick)
+    sent_by_nodes = gateway.frames_out + nodes["plant"].frames_out + nodes["ecu"].frames_out
+    if len(sent) < sent_by_nodes:
+        print(f"  ({sent_by_nodes - len(sent)} of the {sent_by_nodes} frames the nodes sent went past their "
+              f"send(): not replayed)", flush=True)
     return wall, tick[0], sent
 
 
