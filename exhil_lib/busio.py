@@ -140,39 +140,42 @@ def kernel_drops(bus: can.BusABC) -> int | None:
         sock.close()
 
 
-def await_kernel_stamps(timeout: float = 0.5) -> bool:
-    """Wait until the kernel stamps what it receives at arrival; True once it does, False if it did not
-    within `timeout` (or this host has no loopback to probe on).
+def kernel_stamps_on(timeout: float = 0.5) -> socket.socket | None:
+    """A socket that asks the kernel for receive stamps, returned once the kernel stamps what it receives
+    at arrival (None if it did not within `timeout`, or where there is no loopback to probe on). Keep it
+    open while the bus's socket is made, then close it.
 
-    Linux takes a packet's receive time only while some socket asks for it, and it turns that on through
-    deferred work (a static key flipped from a work queue) after the first socket asks: a frame that
-    arrives in between is stamped when it is read instead, and a frame read late then looks fresh (the
-    Inbox's receive times, the stale discard). A bus socket that asked for stamps keeps them on while it is
-    open; this probe, a datagram to itself on 127.0.0.1 read 2 ms later, says when they are on."""
+    Linux takes a packet's receive time only while some socket asks for it, and when the first one asks
+    it turns that on through deferred work (a static key flipped from a work queue): a frame that arrives
+    in between is stamped when it is read, and a frame read late then looks fresh (the Inbox's receive
+    times, the stale discard). While this socket holds the stamps on, the bus's socket asks for them with
+    no deferral. The probe: a datagram to itself on 127.0.0.1, read 2 ms later; stamped at arrival, its
+    time is before the read's."""
     deadline = time.monotonic() + timeout
     try:
         rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     except OSError:
-        return False
-    with rx, tx:
-        try:
-            rx.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-            rx.bind(("127.0.0.1", 0))
-            rx.settimeout(timeout)
-            while True:
-                sent = time.time()
-                tx.sendto(b"?", rx.getsockname())
-                time.sleep(0.002)
-                _, ancillary, _, _ = rx.recvmsg(8, socket.CMSG_SPACE(_TIMESPEC.size))
-                stamped = [_TIMESPEC.unpack_from(data) for level, kind, data in ancillary
-                           if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS]
-                if stamped and stamped[0][0] + stamped[0][1] * 1e-9 - sent < 0.001:
-                    return True
-                if time.monotonic() > deadline:
-                    return False
-        except OSError:
-            return False
+        return None
+    try:
+        rx.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(timeout)
+        address = rx.getsockname()
+        while True:
+            rx.sendto(b"?", address)
+            time.sleep(0.002)
+            before_read = time.time()
+            _, ancillary, _, _ = rx.recvmsg(8, socket.CMSG_SPACE(_TIMESPEC.size))
+            stamped = [_TIMESPEC.unpack_from(data) for level, kind, data in ancillary
+                       if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS]
+            if stamped and stamped[0][0] + stamped[0][1] * 1e-9 < before_read - 0.001:
+                return rx
+            if time.monotonic() > deadline:
+                rx.close()
+                return None
+    except OSError:
+        rx.close()
+        return None
 
 
 @dataclass(frozen=True)
@@ -216,14 +219,14 @@ def open_bus(spec: BusSpec, *, can_filters: list[dict] | None = None, receive_ow
         kwargs.setdefault("preserve_timestamps", False)
     if listen_only and spec.interface not in (*IN_PROCESS, "udp_multicast", "socketcan"):
         kwargs.setdefault("listen_only", True)   # vendor adapters: the controller itself stays silent
+    # receive stamps on before the bus's socket asks for them (kernel_stamps_on), held until it has
+    stamps = kernel_stamps_on() if spec.interface in KERNEL_STAMPED else None
     try:
         bus = can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
         _traits[bus] = BusTraits(accept, spec.interface in KERNEL_STAMPED, spec.interface in ECHOES_OWN)
         if spec.interface == "udp_multicast" and receive_own_group_only(bus):
             drop_what_came_before(bus)
         grow_receive_buffer(bus)           # every backend with a socket (socketcan, udp_multicast)
-        if spec.interface in KERNEL_STAMPED:
-            await_kernel_stamps()          # the bus's socket asked for receive times: wait until they are on
         return bus
     except OSError as exc:
         hint = ""
@@ -231,6 +234,9 @@ def open_bus(spec: BusSpec, *, can_filters: list[dict] | None = None, receive_ow
             hint = (f" (is {spec.channel} up? `ip link add dev {spec.channel} type vcan && ip link set up "
                     f"{spec.channel}` on a bench; `exhil uml -- ...` where the kernel has no SocketCAN)")
         raise can.CanInitializationError(f"cannot open {spec}: {exc}{hint}") from exc
+    finally:
+        if stamps is not None:
+            stamps.close()
 
 
 # SocketCAN answers ENOBUFS when the interface's transmit queue is full (a slow reader, a busy kernel):

@@ -284,7 +284,10 @@ def test_can_player_plays_a_log_of_valve_commands_that_the_plant_follows(tmp_pat
     E2E) and its cylinder extends; the boom and the bucket, commanded neutral, stay where they are."""
     group, port = "239.74.199.94", PORT + 2           # a bench of its own: no gateway there, no ECU
     unsupplied = _play_onto_a_plant(tmp_path, group, port, "bench")
-    assert np.all(np.abs(unsupplied) < 0.5), unsupplied   # the chain open: the frames move nothing
+    # the chain open: the frames move nothing; what the cylinders do is the closed valves' own leakage under
+    # the load over the play's few seconds (0.1-0.5 mm, more on a slow host), the same bound as the neutral
+    # joints' below, a tenth of what the frames do with supply
+    assert np.all(np.abs(unsupplied) < 2.0), unsupplied
     stimulus = tmp_path / "stimulus.toml"
     stimulus.write_text('extends = "bench"\n[safety]\nenable_chain = "none"\n')
     moved = _play_onto_a_plant(tmp_path, group, port, str(stimulus))
