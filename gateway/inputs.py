@@ -16,17 +16,56 @@ status word) goes no further.
 from __future__ import annotations
 
 import collections
+from pathlib import Path
 
+import numpy as np
+from numba import njit, typeof
+
+import dbc.e2e
+import dbc.frame_kernel
 from dbc.codec import BusContract, choice_value
 from dbc.e2e import SequenceStatus
 from dbc.fastpath import BAD_LENGTH
+from dbc.frame_kernel import NO_COUNTER, decode_plan, decode_pair
 from exhil_lib.clock import TickFollower
+from exhil_lib.jit_cache import forget_stale_caches
 from exhil_lib.machine import JOINTS
 from exhil_lib import roles
+from gateway import supervisor as _supervisor_module
+from gateway import tick as _tick_module
 from gateway.supervisor import supervisor_position_frame, supervisor_position_value
+from gateway.tick import SUPERVISOR_LAYOUT, _F, _f, _i, address_table, layout
+
+# the position frame's kernel inlines the decoder and the supervisor's and E2E's kernels (numba keys a cache
+# on this file alone)
+forget_stale_caches(__file__, dbc.frame_kernel.__file__, dbc.e2e.__file__, _supervisor_module.__file__,
+                    _tick_module.__file__)
 
 
 ECHO_WINDOW = 256     # frames sent and not yet had back that an echoing bus is allowed (a few are usual)
+
+# the position frame's table (gateway/tick.py address_table): the supervisor's state, the message's E2E
+# counter check, the decoder's plan, the sensor's calibration (sign, scale, offset)
+POSITION_FRAME_LAYOUT = SUPERVISOR_LAYOUT + "iff" + "f"
+
+
+@njit(cache=True, nogil=True)
+def position_frame_at(table, data, idx: int, now: float):
+    """One position frame in one call: decoded (dbc/frame_kernel.py decode_pair), the position calibrated,
+    then the supervisor's checks as `supervisor_position_frame` (or, for a frame without a counter,
+    `supervisor_position_value`) make them. Returns (code, position, status): code BAD_LENGTH or BAD_CRC,
+    or 2 * the latch counter + 1 if the value is taken, + 0 if not."""
+    sup = (_f(table, 0), _F(table, 1), _i(table, 2), _F(table, 3))
+    seq = (_i(table, 4), _f(table, 5))
+    cal = _f(table, 7)
+    code, counter, value, st = decode_pair(_f(table, 6), data)
+    if code != 0:
+        return code, 0.0, 0
+    p = cal[0] * cal[1] * (value - cal[2])         # Calibration.to_position
+    status = int(st)
+    if counter == NO_COUNTER:
+        return 2 * supervisor_position_value(sup, idx, p, status, now) + 1, p, status
+    return supervisor_position_frame(sup, seq, idx, True, counter, p, status, now), p, status
 
 
 def _ignore(*args) -> None:
@@ -65,7 +104,7 @@ class GatewayInputs:
         status frames, which the gateway does not use, to nobody. Everything else: on_frame."""
         c = self.contract
         for idx, role in enumerate(self._position_roles):
-            inbox.route(c.codec_for_role(role), self._position_reader(idx))
+            inbox.route(c.codec_for_role(role), self.position_reader(idx))
         for role in roles.VALVE_STATE:
             if c.has_role(role):
                 inbox.route(c.codec_for_role(role), None)
@@ -100,14 +139,16 @@ class GatewayInputs:
             sup.foreign_sender(frame_id, now)
         return read
 
-    def _position_reader(self, idx: int):
+    def position_reader(self, idx: int, compiled: bool = True):
+        """Sensor idx's frame reader: one compiled call a frame (position_frame_at), or, `compiled` False
+        or where the message or the states do not suit it, the fast path's decoder and the supervisor's
+        kernel from Python; the two agree frame for frame (hil_tests/test_frame_kernel.py)."""
         codec = self.contract.codec_for_role(self._position_roles[idx])
         status_role = self._status_roles[idx]
         has_status = self.contract.has_role(status_role) and status_role in codec.roles
         decode = codec.decoder([self._position_roles[idx]] + ([status_role] if has_status else []))
-        # one compiled call per frame: the counter check, the supervisor's counter and value checks
-        # (gateway/supervisor.py supervisor_position_frame), on the E2E check's and the supervisor's state;
-        # a frame that carries no counter: the value checks alone, a call with fewer arrays
+        # from Python: the fast path's decoder, then one kernel: the counter check, the supervisor's counter
+        # and value checks (gateway/supervisor.py supervisor_position_frame); without a counter the value's
         frame_checks, seq_state = supervisor_position_frame, self._seq[codec.name].kernel_state
         value_checks = supervisor_position_value
         sup, cal, frame_id = self.supervisor, self.calibration[idx], codec.frame_id
@@ -116,7 +157,7 @@ class GatewayInputs:
         positions, times, statuses = meas.position, meas.position_time, meas.sensor_status
         sign, scale, offset = cal.sign, cal.scale, cal.offset      # Calibration.to_position, inlined
 
-        def read(msg, now: float) -> None:
+        def read_in_python(msg, now: float) -> None:
             r = decode(msg.data)
             if r.__class__ is int:                        # BAD_LENGTH or BAD_CRC
                 sup.bad_position_frame(idx, r, frame_id, now)
@@ -136,6 +177,33 @@ class GatewayInputs:
             positions[idx] = p
             times[idx] = now
             statuses[idx] = status
+
+        # the same in one compiled call (position_frame_at) where the message is on the fast path and the
+        # states are of the layout: a frame decoded in Python, then checked by a kernel, is two calls
+        plan = decode_plan(codec, [self._position_roles[idx], status_role if has_status else None])
+        arrays = (*sup_state, *seq_state, plan, np.array([sign, scale, offset])) if plan is not None else ()
+        if not compiled or plan is None or layout(arrays) != POSITION_FRAME_LAYOUT:
+            return read_in_python
+        table = address_table(arrays)
+        kernel = position_frame_at
+        kernel.compile((typeof(table), typeof(bytearray(1)), typeof(idx), typeof(0.0)))   # now, not at a frame
+
+        def read(msg, now: float) -> None:
+            data = msg.data
+            if data.__class__ is not bytearray or now.__class__ is not float:
+                read_in_python(msg, now)                  # the kernel is compiled for these types only
+                return
+            k, p, status = kernel(table, data, idx, now)
+            if k < 0:                                     # BAD_LENGTH or BAD_CRC
+                sup.bad_position_frame(idx, k, frame_id, now)
+                return
+            if k >> 1 != sup.latches_seen:
+                sup.collect()                             # a fault latched: its reason, log line, history
+            if k & 1:
+                positions[idx] = p
+                times[idx] = now
+                statuses[idx] = status
+        read.keeps = arrays                               # the table's arrays live as long as the reader
         return read
 
     def on_frame(self, frame, msg, now: float) -> None:

@@ -54,13 +54,16 @@ def warm_up(cfg: RunConfig, profile: Profile, say=print, *, plant: bool = True, 
             law = make_controller(cfg.controller, resolve_gains(cfg, profile), profile.timing.period)
             law.reset(np.zeros(3))
             law.update(np.zeros(3))
-            # the gateway's compiled update for this law (gateway/tick.py): the parts load it when built
+            # the gateway's compiled update for this law (gateway/tick.py) and its position frames' reader
+            # (gateway/inputs.py): the parts load them when built
             from dbc.codec import BusContract
             from exhil.running.run import START_DELAY, build_control
             from gateway.assembly import build_parts
             machine, _, law, table, ff = build_control(profile, cfg)
-            build_parts(profile, BusContract.from_profile(profile), machine, law, table, ff, start_delay=START_DELAY,
-                        frames=False)
+            parts = build_parts(profile, BusContract.from_profile(profile), machine, law, table, ff,
+                                start_delay=START_DELAY)
+            if parts.inputs is not None:
+                parts.inputs.position_reader(0)
     finally:
         done.set()
         thread.join()
