@@ -16,7 +16,6 @@ status word) goes no further.
 from __future__ import annotations
 
 import collections
-from pathlib import Path
 
 import numpy as np
 from numba import njit, typeof

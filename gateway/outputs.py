@@ -52,14 +52,13 @@ class GatewayOutputs:
         for role in enable_roles:
             groups[contract.message_for_role(role)][2].append(role)
         self.valve_frames = list(groups.values())
-        self._valve_encoders = [(codec.encoder([r for _, r in spools] + enables, CanFrame.build), [k for k, _ in spools],
-                                 [0.0] * (len(spools) + len(enables)), len(spools))
-                                for codec, spools, enables in self.valve_frames]
-        self._valve_out = [None] * len(self._valve_encoders)     # the frames of the last call
         # per frame, decided once: its encoder, its spools picked from the command (a tuple, even of one),
         # its enables set, and its neutral arguments (every spool 0, every enable off)
-        self._valve_calls = [(encode, _picker(joints), (1,) * (len(values) - n), (0.0,) * n + (0,) * (len(values) - n))
-                             for encode, joints, values, n in self._valve_encoders]
+        self._valve_calls = [(codec.encoder([r for _, r in spools] + enables, CanFrame.build),
+                              _picker([k for k, _ in spools]), (1,) * len(enables),
+                              (0.0,) * len(spools) + (0,) * len(enables))
+                             for codec, spools, enables in self.valve_frames]
+        self._valve_out = [None] * len(self._valve_calls)        # the frames of the last call
         self.status_every = status_every(contract, period)    # ticks between status frames (None: none)
         self._status_fault = 0                        # the fault code in the last status frame sent
         if self.status_every:

@@ -19,7 +19,6 @@ simulation inlines `gateway_update` into its loop (exhil/running/sim_loop.py).
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -44,19 +43,29 @@ DS_VECTORS = 2      # the drive chain's rows of 3 (gateway/drive_state.py)
 
 
 @njit(nogil=True, inline="always")
+def gateway_decide(sup, drive, t, positions, position_time, tick_positions, ecu_age, ecu_enabled, estop,
+                   overruns) -> int:
+    """Gateway tick at `t` up to the law: the supervisor's checks, the tick's positions copied, the drive's
+    decision: 0 neutral, 1 driving begins (the law is reset with the drive's error, drive_state DV_ERROR),
+    2 driving continues. A loop that steps its law from Python calls this, then drive_finish."""
+    supervisor_evaluate(sup, t, positions, position_time, ecu_age, ecu_enabled, estop, drive[DS_VECTORS][DV_COMMAND],
+                        overruns)
+    for i in range(3):
+        tick_positions[i] = positions[i]
+    return drive_begin(drive, t, supervisor_may_move(sup), supervisor_fault_code(sup), supervisor_enabled(sup),
+                       tick_positions)
+
+
+@njit(nogil=True, inline="always")
 def gateway_update(law_update, law_reset, sup, drive, law_state, feedback, t, positions, position_time,
                    tick_positions, ecu_age, ecu_enabled, estop, overruns) -> bool:
     """Gateway tick at `t` from the measured `positions` (and when each arrived): True if the valves follow
     the drive's command (drive_state DV_COMMAND) this tick; the law's output into `feedback`."""
-    dv = drive[DS_VECTORS]
-    supervisor_evaluate(sup, t, positions, position_time, ecu_age, ecu_enabled, estop, dv[DV_COMMAND], overruns)
-    for i in range(3):
-        tick_positions[i] = positions[i]
-    action = drive_begin(drive, t, supervisor_may_move(sup), supervisor_fault_code(sup), supervisor_enabled(sup),
-                         tick_positions)
+    action = gateway_decide(sup, drive, t, positions, position_time, tick_positions, ecu_age, ecu_enabled, estop,
+                            overruns)
     if action == 0:
         return False
-    error = dv[DV_ERROR]
+    error = drive[DS_VECTORS][DV_ERROR]
     if action == 1:
         law_reset(law_state, error)
     law_update(law_state, error, feedback)
@@ -181,8 +190,3 @@ def update_for(law):
         return None
     return shipped
 
-
-def kernel_modules() -> list[str]:
-    """The files whose kernels `gateway_update` inlines (for a loop that inlines it in turn)."""
-    return [sys.modules[__name__].__file__, *[str(p) for p in (*_GATEWAY.glob("*.py"),
-                                                                *(_GATEWAY / "controllers").glob("*.py"))]]

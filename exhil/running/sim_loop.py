@@ -35,14 +35,13 @@ from exhil_lib.jit_cache import forget_stale_caches
 from dbc.e2e import sequence_check
 from dbc.quantise import quantise
 from exhil_lib.scenario import loads_at
-from gateway.drive import drive_begin, drive_finish
+from gateway.drive import drive_finish
 from gateway.drive_state import (DF_REPORTED_CYCLE_TIME, DI_INDEX, DI_NONFINITE, DI_PHASE, DV_COMMAND,
                                  DV_REFERENCE, SI_PHASE)
 from gateway.drive_state import DV_ERROR  # noqa: F401 - sim.py reads it here
 from gateway.sequencer import PH_CYCLE, PH_DONE
-from gateway.tick import gateway_update
-from gateway.supervisor import (supervisor_enabled, supervisor_evaluate, supervisor_fault_code,
-                                supervisor_may_move, supervisor_nonfinite_output, supervisor_on_position_value,
+from gateway.tick import gateway_decide, gateway_update
+from gateway.supervisor import (supervisor_fault_code, supervisor_nonfinite_output, supervisor_on_position_value,
                                 supervisor_position_counter_ok)
 from gateway.controllers.afsmc import afsmc_reset, afsmc_update
 from gateway.controllers.fo_astsmc import fo_astsmc_reset, fo_astsmc_update
@@ -56,8 +55,8 @@ from plant_server.sensor_model import sensor_readings
 def _kernel_modules() -> list[str]:
     """The files of every kernel the loop inlines: the modules imported here, the drive chain's and the
     laws' (each law's kernels are compiled into the loop's specialisation for it)."""
-    names = ("dbc.e2e", "dbc.quantise", "exhil_lib.scenario", "gateway.supervisor", "gateway.tick", "plant_server.cycle_clock",
-             "plant_server.hydraulics", "plant_server.model", "plant_server.sensor_model")
+    names = ("dbc.e2e", "dbc.quantise", "exhil_lib.scenario", "plant_server.cycle_clock", "plant_server.hydraulics",
+             "plant_server.model", "plant_server.sensor_model")
     files = [sys.modules[n].__file__ for n in names]
     gateway = Path(sys.modules["gateway.drive"].__file__).parent
     return files + [str(p) for p in (*gateway.glob("*.py"), *(gateway / "controllers").glob("*.py"))]
@@ -147,14 +146,8 @@ def gateway_begin(sim, sup, drive, k):
     """Gateway tick k up to the law (the ECU enables the valves throughout): supervise, then the drive's
     decision: 0 neutral, 1 driving begins (the law is reset with the error), 2 driving continues; the
     error is the drive's (drive_state DV_ERROR)."""
-    t = k * sim[S_FLOATS][F_PERIOD]
-    measured = sim[S_MEASURED]
-    supervisor_evaluate(sup, t, measured, sim[S_MEASURED_TIME], 0.0, True, False, drive[DS_VECTORS][DV_COMMAND], 0)
-    positions = sim[S_TICK_POSITION]
-    for i in range(3):
-        positions[i] = measured[i]
-    return drive_begin(drive, t, supervisor_may_move(sup), supervisor_fault_code(sup), supervisor_enabled(sup),
-                       positions)
+    return gateway_decide(sup, drive, k * sim[S_FLOATS][F_PERIOD], sim[S_MEASURED], sim[S_MEASURED_TIME],
+                          sim[S_TICK_POSITION], 0.0, True, False, 0)
 
 
 @njit(cache=True, nogil=True, inline="always")

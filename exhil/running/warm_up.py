@@ -8,11 +8,10 @@ import time
 
 import numpy as np
 
-from exhil.running.run import RunConfig, cycle_table, resolve_gains
+from exhil.running.run import RunConfig, cycle_table
 from exhil_lib.machine import load_machine
 from exhil_lib.profile import Profile
 from exhil_lib.scenario import load_scenario
-from gateway.controllers.base import make_controller
 from gateway.supervisor import Supervisor
 from plant_server.plant_factory import is_fmu_profile, make_plant_model
 
@@ -51,15 +50,14 @@ def warm_up(cfg: RunConfig, profile: Profile, say=print, *, plant: bool = True, 
         # the supervisor's and the E2E counter check's kernels: its constructor loads (or compiles) them
         Supervisor(profile.timing, np.ones(3))
         if controller:
-            law = make_controller(cfg.controller, resolve_gains(cfg, profile), profile.timing.period)
-            law.reset(np.zeros(3))
-            law.update(np.zeros(3))
-            # the gateway's compiled update for this law (gateway/tick.py) and its position frames' reader
-            # (gateway/inputs.py): the parts load them when built
+            # the law's step, and the gateway's compiled update for it (gateway/tick.py) and its position
+            # frames' reader (gateway/inputs.py): the parts load them when built
             from dbc.codec import BusContract
             from exhil.running.run import START_DELAY, build_control
             from gateway.assembly import build_parts
             machine, _, law, table, ff = build_control(profile, cfg)
+            law.reset(np.zeros(3))
+            law.update(np.zeros(3))
             parts = build_parts(profile, BusContract.from_profile(profile), machine, law, table, ff,
                                 start_delay=START_DELAY)
             if parts.inputs is not None:
