@@ -44,6 +44,8 @@ def _to_raw(signal, v: str) -> str | None:
         return f"round({v})"
     if _is_integer(scale) and _is_integer(offset):
         return f"_lin_int({v}, {int(offset)!r}, {int(scale)!r})"
+    if offset == 0:                  # v - 0 is v (-0.0 too): one operation less
+        return f"round({v} / {scale!r})"
     return f"round(({v} - {offset!r}) / {scale!r})"
 
 
@@ -140,10 +142,9 @@ def encoder(codec, roles: list[str], frame=Frame):
         word.append(f"((c & {(1 << cs.length) - 1}) << {cs.start})")
     e2e = codec.e2e
     lines.append(f"    w = {' | '.join(word)}")
-    if e2e.scheme is Scheme.AUTOSAR_P2:       # the CRC from the word's bytes, into byte 0
-        lines += _crc_lines(lambda k: f"((w >> {8 * k}) & 255)", m.length, e2e.data_id, "crc")
-        lines.append("    w = (w & ~255) | crc")
     lines.append(f"    p = bytearray(w.to_bytes({m.length}, 'little'))")
+    if e2e.scheme is Scheme.AUTOSAR_P2:       # the CRC from the payload's bytes (small ints), into byte 0
+        lines += _crc_lines(lambda k: f"p[{k}]", m.length, e2e.data_id, "p[0]")
     if e2e.scheme is Scheme.J1939:
         b = e2e.checksum_byte
         lines.append(f"    p[{b}] = (p[{b}] & 15) | (_j1939(p, {m.frame_id}, {b}) << 4)")
