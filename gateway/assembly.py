@@ -32,7 +32,8 @@ from gateway.records import Measurements
 from gateway.sequencer import CycleTable, Sequencer
 from gateway.drive_state import DI_NONFINITE, II_EVENTS, SI_EVENTS
 from gateway.supervisor import Limits, Supervisor
-from gateway.tick import (DRIVE_LAYOUT, IO_LAYOUT, SUPERVISOR_LAYOUT, address_table, layout, update_for)
+from exhil_lib.array_table import address_table, layout
+from gateway.tick import DRIVE_LAYOUT, IO_LAYOUT, SUPERVISOR_LAYOUT, update_for
 
 
 def counter_checks(contract, timing) -> dict:

@@ -27,17 +27,19 @@ from dbc.e2e import SequenceStatus
 from dbc.fastpath import BAD_LENGTH
 from dbc.frame_kernel import NO_COUNTER, decode_plan, decode_pair
 from exhil_lib.clock import TickFollower
+import exhil_lib.array_table
+from exhil_lib.array_table import address_table, layout, view_F, view_f, view_i
 from exhil_lib.jit_cache import forget_stale_caches
 from exhil_lib.machine import JOINTS
 from exhil_lib import roles
 from gateway import supervisor as _supervisor_module
 from gateway import tick as _tick_module
 from gateway.supervisor import supervisor_position_frame, supervisor_position_value
-from gateway.tick import SUPERVISOR_LAYOUT, _F, _f, _i, address_table, layout
+from gateway.tick import SUPERVISOR_LAYOUT
 
 # the position frame's kernel inlines the decoder and the supervisor's and E2E's kernels (numba keys a cache
 # on this file alone)
-forget_stale_caches(__file__, dbc.frame_kernel.__file__, dbc.e2e.__file__, _supervisor_module.__file__,
+forget_stale_caches(__file__, exhil_lib.array_table.__file__, dbc.frame_kernel.__file__, dbc.e2e.__file__, _supervisor_module.__file__,
                     _tick_module.__file__)
 
 
@@ -54,10 +56,10 @@ def position_frame_at(table, data, idx: int, now: float):
     then the supervisor's checks as `supervisor_position_frame` (or, for a frame without a counter,
     `supervisor_position_value`) make them. Returns (code, position, status): code BAD_LENGTH or BAD_CRC,
     or 2 * the latch counter + 1 if the value is taken, + 0 if not."""
-    sup = (_f(table, 0), _F(table, 1), _i(table, 2), _F(table, 3))
-    seq = (_i(table, 4), _f(table, 5))
-    cal = _f(table, 7)
-    code, counter, value, st = decode_pair(_f(table, 6), data)
+    sup = (view_f(table, 0), view_F(table, 1), view_i(table, 2), view_F(table, 3))
+    seq = (view_i(table, 4), view_f(table, 5))
+    cal = view_f(table, 7)
+    code, counter, value, st = decode_pair(view_f(table, 6), data)
     if code != 0:
         return code, 0.0, 0
     p = cal[0] * cal[1] * (value - cal[2])         # Calibration.to_position

@@ -21,11 +21,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-from numba import carray, njit, types
-from numba.core import cgutils
-from numba.extending import intrinsic
+from numba import njit
 
+import exhil_lib.array_table
+from exhil_lib.array_table import view_F, view_f, view_i
 from exhil_lib.jit_cache import forget_stale_caches
 from gateway.controllers.afsmc import afsmc_reset, afsmc_update
 from gateway.controllers.fo_astsmc import fo_astsmc_reset, fo_astsmc_update
@@ -37,7 +36,7 @@ from gateway.supervisor import supervisor_enabled, supervisor_evaluate, supervis
 
 # numba keys each cache on its own file: this one inlines every kernel of the gateway's package
 _GATEWAY = Path(__file__).parent
-forget_stale_caches(__file__, *[str(p) for p in (*_GATEWAY.glob("*.py"), *(_GATEWAY / "controllers").glob("*.py"))])
+forget_stale_caches(__file__, exhil_lib.array_table.__file__, *[str(p) for p in (*_GATEWAY.glob("*.py"), *(_GATEWAY / "controllers").glob("*.py"))])
 
 DS_VECTORS = 2      # the drive chain's rows of 3 (gateway/drive_state.py)
 
@@ -73,72 +72,22 @@ def gateway_update(law_update, law_reset, sup, drive, law_state, feedback, t, po
 
 
 # ---------------------------------------------------------------- the node's call, from one table of addresses
-# numba unboxes each array argument of a call from Python (a memory-info record made and freed, the array
-# object read: some 75 ns an array here, three to five times that right after a wait, cold); the tick's
-# 25 arrays cost more than its work. The node passes one int64 table instead, a row per array (its
-# address and shape: `address_table`), made once before the loop: the kernel views the same memory
-# (numba.carray) and ticks exactly as with the arrays (hil_tests/test_gateway_tick.py). The arrays must live
-# and stay where they are while the table is used: the parts own them and write them in place (the node
-# checks that the parts still hold the same state tuples before each call, and makes a new table if not).
+# The tick's 25 arrays cost more to unbox from Python than its work: the node passes one table of their
+# addresses (exhil_lib/array_table.py), made once before the loop, and the kernel views the same memory;
+# it ticks exactly as with the arrays (hil_tests/test_gateway_tick.py). The parts own the arrays and write
+# them in place; the node checks that they still hold the same state tuples before each call, and makes a
+# new table if not.
 
-# an array's kind in a layout: f8 1-D, f8 2-D, i8 1-D
-_KINDS = {("f", 1): "f", ("f", 2): "F", ("i", 1): "i"}
 SUPERVISOR_LAYOUT, DRIVE_LAYOUT, IO_LAYOUT = "fFiF", "ifFFF", "ffff"    # io: feedback, positions, their times, the tick's
-
-
-def layout(arrays) -> str | None:
-    """The kinds of `arrays` (f, F, i), or None when one is not a C-contiguous, aligned, writeable float64
-    or int64 array of one or two dimensions (such a state stays with the parts' methods)."""
-    out = []
-    for a in arrays:
-        if not isinstance(a, np.ndarray) or a.dtype.kind not in "fi" or a.dtype.itemsize != 8 or \
-                not (a.flags.c_contiguous and a.flags.aligned and a.flags.writeable) or a.dtype.byteorder not in "=|<":
-            return None
-        kind = _KINDS.get((a.dtype.kind, a.ndim))
-        if kind is None:
-            return None
-        out.append(kind)
-    return "".join(out)
-
-
-def address_table(arrays) -> np.ndarray:
-    """(n, 3) int64: each array's address, rows and columns (0 for one dimension)."""
-    return np.array([[a.ctypes.data, a.shape[0], a.shape[1] if a.ndim == 2 else 0] for a in arrays], dtype=np.int64)
-
-
-@intrinsic
-def _pointer(typingctx, address):
-    """The integer `address` as a pointer (for numba.carray)."""
-    if not isinstance(address, types.Integer):
-        return None
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], cgutils.voidptr_t)
-    return types.voidptr(address), codegen
-
-
-@njit(nogil=True, inline="always")
-def _f(table, r):
-    return carray(_pointer(table[r, 0]), (table[r, 1],), np.float64)
-
-
-@njit(nogil=True, inline="always")
-def _F(table, r):
-    return carray(_pointer(table[r, 0]), (table[r, 1], table[r, 2]), np.float64)
-
-
-@njit(nogil=True, inline="always")
-def _i(table, r):
-    return carray(_pointer(table[r, 0]), (table[r, 1],), np.int64)
 
 
 @njit(nogil=True, inline="always")
 def _update_at(law_update, law_reset, table, law_state, t, ecu_age, ecu_enabled, estop, overruns):
     """gateway_update over the arrays of rows 0-12 of `table` (SUPERVISOR_LAYOUT, DRIVE_LAYOUT, IO_LAYOUT)."""
-    sup = (_f(table, 0), _F(table, 1), _i(table, 2), _F(table, 3))
-    drive = (_i(table, 4), _f(table, 5), _F(table, 6), _F(table, 7), _F(table, 8))
-    return gateway_update(law_update, law_reset, sup, drive, law_state, _f(table, 9), t, _f(table, 10),
-                          _f(table, 11), _f(table, 12), ecu_age, ecu_enabled, estop, overruns)
+    sup = (view_f(table, 0), view_F(table, 1), view_i(table, 2), view_F(table, 3))
+    drive = (view_i(table, 4), view_f(table, 5), view_F(table, 6), view_F(table, 7), view_F(table, 8))
+    return gateway_update(law_update, law_reset, sup, drive, law_state, view_f(table, 9), t, view_f(table, 10),
+                          view_f(table, 11), view_f(table, 12), ecu_age, ecu_enabled, estop, overruns)
 
 
 # each shipped law: its layout (rows 13 on), and its update over the table, the law's state viewed as it is
@@ -147,27 +96,27 @@ FO_ASTSMC_LAYOUT, PID_LAYOUT, TSMC_LAYOUT, AFSMC_LAYOUT = "FFfFFifFfffF", "FFfFf
 
 @njit(cache=True, nogil=True)
 def _update_fo_astsmc(table, t, ecu_age, ecu_enabled, estop, overruns):
-    law = (_F(table, 13), _F(table, 14), _f(table, 15), _F(table, 16), _F(table, 17), _i(table, 18),
-           _f(table, 19), _F(table, 20), _f(table, 21), _f(table, 22), _f(table, 23), _F(table, 24))
+    law = (view_F(table, 13), view_F(table, 14), view_f(table, 15), view_F(table, 16), view_F(table, 17), view_i(table, 18),
+           view_f(table, 19), view_F(table, 20), view_f(table, 21), view_f(table, 22), view_f(table, 23), view_F(table, 24))
     return _update_at(fo_astsmc_update, fo_astsmc_reset, table, law, t, ecu_age, ecu_enabled, estop, overruns)
 
 
 @njit(cache=True, nogil=True)
 def _update_pid(table, t, ecu_age, ecu_enabled, estop, overruns):
-    law = (_F(table, 13), _F(table, 14), _f(table, 15), _F(table, 16), _f(table, 17), _f(table, 18), _F(table, 19))
+    law = (view_F(table, 13), view_F(table, 14), view_f(table, 15), view_F(table, 16), view_f(table, 17), view_f(table, 18), view_F(table, 19))
     return _update_at(pid_update, pid_reset, table, law, t, ecu_age, ecu_enabled, estop, overruns)
 
 
 @njit(cache=True, nogil=True)
 def _update_tsmc(table, t, ecu_age, ecu_enabled, estop, overruns):
-    law = (_F(table, 13), _F(table, 14), _f(table, 15), _F(table, 16), _f(table, 17), _f(table, 18), _F(table, 19))
+    law = (view_F(table, 13), view_F(table, 14), view_f(table, 15), view_F(table, 16), view_f(table, 17), view_f(table, 18), view_F(table, 19))
     return _update_at(tsmc_update, tsmc_reset, table, law, t, ecu_age, ecu_enabled, estop, overruns)
 
 
 @njit(cache=True, nogil=True)
 def _update_afsmc(table, t, ecu_age, ecu_enabled, estop, overruns):
-    law = (_F(table, 13), _F(table, 14), _f(table, 15), _F(table, 16), _F(table, 17), _F(table, 18),
-           _f(table, 19), _F(table, 20))
+    law = (view_F(table, 13), view_F(table, 14), view_f(table, 15), view_F(table, 16), view_F(table, 17), view_F(table, 18),
+           view_f(table, 19), view_F(table, 20))
     return _update_at(afsmc_update, afsmc_reset, table, law, t, ecu_age, ecu_enabled, estop, overruns)
 
 
