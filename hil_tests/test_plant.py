@@ -179,6 +179,26 @@ def _leakage_drift(machine, force, ps, i):
     return flows(p1)[0] / a1
 
 
+def test_the_integrators_kinematics_are_the_linkages_to_the_bit():
+    """advance takes each joint angle's sine and cosine once a substep and gives them to the lengths, the
+    ratios and the mass matrix; those must be exhil_lib.linkage's and rigid_body's own values, bit for bit
+    (every lockstep figure rests on it), over the strokes and beyond them."""
+    from exhil_lib.linkage import cylinder_lengths, length_ratios
+
+    for name in ("mini_excavator", "realistic"):
+        m = load_machine(name)
+        g = m.linkage_geometry
+        plant = ExcavatorPlant(m)
+        lo = plant.joint_angles(np.zeros(3))
+        hi = plant.joint_angles(plant.strokes)
+        rng = np.random.default_rng(7)
+        for t in rng.uniform(np.minimum(lo, hi) - 0.05, np.maximum(lo, hi) + 0.05, size=(400, 3)):
+            sc = (math.sin(t[0]), math.cos(t[0]), math.sin(t[1]), math.cos(t[1]), math.sin(t[2]), math.cos(t[2]))
+            assert hy.lengths_and_ratios(g, *sc, t[2]) == cylinder_lengths(g, *t) + length_ratios(g, *t)
+            w = rng.normal(0.0, 0.5, 3)
+            assert hy.rigid_body_trig(plant._par, *sc, *w) == hy.rigid_body(plant._par, *t, *w)
+
+
 POSES = [(0.1, 0.1, 0.1), (0.5, 0.5, 0.5), (0.9, 0.9, 0.9), (0.02, 0.95, 0.3), (0.97, 0.03, 0.98)]
 
 

@@ -28,12 +28,16 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.core import cgutils
+from numba.extending import intrinsic
 
-from exhil_lib.linkage import cylinder_lengths, length_ratios
-from exhil_lib.jit_cache import forget_unloadable_caches
+from exhil_lib import linkage
+from exhil_lib.linkage import _FD_STEP, _circle_intersection, cylinder_lengths, length_ratios
+from exhil_lib.jit_cache import forget_stale_caches, forget_unloadable_caches
 from exhil_lib.machine import LinkageGeometry
 
 forget_unloadable_caches(__file__)     # a cache written before a class it names moved
+forget_stale_caches(__file__, linkage.__file__)     # the kernels inline the linkage's (numba sees its own file only)
 
 # the geometry travels to the kernels as a float64 array (unboxing a 27-float NamedTuple costs ~5 us
 # per call) and is rebuilt inside: keep geometry_from_array in step with LinkageGeometry's fields
@@ -47,6 +51,20 @@ def geometry_from_array(a):
     return LinkageGeometry(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11],
                            a[12], a[13], a[14], a[15], a[16], a[17], a[18], a[19], a[20], a[21],
                            a[22], a[23], a[24], a[25], a[26])
+
+
+@intrinsic
+def _unmanaged(typingctx, arr):
+    """The same array without its memory record: numba then counts no references to it inside a kernel
+    (an atomic increment and decrement around every helper call that takes it, a third of the plant
+    kernel's time). Only for an array that its caller keeps alive while the kernel runs."""
+    def codegen(context, builder, signature, args):
+        src = context.make_array(arr)(context, builder, value=args[0])
+        dst = context.make_array(arr)(context, builder)
+        context.populate_array(dst, data=src.data, shape=src.shape, strides=src.strides,
+                               itemsize=src.itemsize, meminfo=None)
+        return dst._getvalue()
+    return arr(arr), codegen
 
 
 # ---------------------------------------------------------------------------------------- layout
@@ -313,7 +331,7 @@ def valve_flows(x, ps, p1, p2, pt, kv, p_lam, eps):
 
 
 # ------------------------------------------------------------------------------ non-idealities
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def spool_opening(x, par):
     """Metering opening of an overlapped spool with a flow-versus-opening curve (signed, -1..1):
     nothing inside the overlap, then the curve (piecewise linear) over the rest of the travel."""
@@ -357,7 +375,7 @@ def _edge(k, dp, p_lam, r):
     return k * f, k * d
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _meter_in(k, dp, p_lam, r, par):
     """A meter-in edge (P -> A or P -> B) behind the load-drop check and the pressure compensator."""
     slope = 1.0
@@ -377,7 +395,7 @@ def _meter_in(k, dp, p_lam, r, par):
     return _edge(k, dp, p_lam, r)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def valve_flows_ext(x, ps, p1, p2, pt, kv, p_lam, eps, par, r):
     """valve_flows with the valve's and the lines' non-idealities: overlap and flow curve, load-drop
     check and compensator on the meter-in edges, a laminar line of resistance r in series with each
@@ -393,7 +411,7 @@ def valve_flows_ext(x, ps, p1, p2, pt, kv, p_lam, eps, par, r):
     return q_pa, q_at, q_pb, q_bt, d_pa + d_at, d_pb + d_bt, d_pa + d_pb
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def port_valves(p, pt, par):
     """Port relief (out to tank) and anti-cavitation make-up check (in from tank) on one port:
     (net outflow m^3/s, its slope d/dp >= 0)."""
@@ -421,7 +439,7 @@ def lugre(v, zb, fc, fs, vs, bv, s0, s1):
     return s0 * zb + s1 * zd + bv * v, s1 + bv, gv
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def tip_jacobian(par, t1, t2, t3):
     """Bucket tip (x, z) in the base frame and its Jacobian d(x, z)/d(theta): (x, z, jx1, jx2, jx3,
     jz1, jz2, jz3), and the bucket line's absolute angle."""
@@ -441,7 +459,7 @@ def tip_jacobian(par, t1, t2, t3):
             -(s1 + s2 + s3), -(s2 + s3), -s3, c1 + c2 + c3, c2 + c3, c3, a3)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def soil_force(par, t1, t2, t3, w1, w2, w3):
     """Digging resistance at the bucket tip (Zelenin): F = Kz depth^1.35 along -v (built up over the
     smoothing velocity), plus psi F across the motion, pointing up. Returns (torques from the normal
@@ -481,7 +499,7 @@ def soil_force(par, t1, t2, t3, w1, w2, w3):
             jx2 * jx2 + jz2 * jz2, jx2 * jx3 + jz2 * jz3, jx3 * jx3 + jz3 * jz3, f * th, depth, speed, a3)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def bucket_with_payload(par, soil_mass):
     """Write the bucket link's mass, centre of mass and inertia with the payload and the soil it
     carries (a point mass at the payload's centre of mass) into par's link entries."""
@@ -500,7 +518,7 @@ def bucket_with_payload(par, soil_mass):
     par[P_I + 2] = par[P_BKT_I] + mb * (dbx * dbx + dbz * dbz) + mp * (dpx * dpx + dpz * dpz)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def pump_flow(z, ps, par):
     """Flow the pump delivers into the supply node and its slope d/dps (its leakage)."""
     if par[P_ENGINE] > 0.0:
@@ -510,7 +528,7 @@ def pump_flow(z, ps, par):
     return q - par[P_CPLEAK] * ps, par[P_CPLEAK]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def governor_torque(w, par):
     """Droop governor: rated torque at rated speed, none at high idle, within 0 .. full-load torque."""
     t = par[P_TRATED] * (par[P_WHI] - w) / (par[P_WHI] - par[P_WRATED])
@@ -519,14 +537,14 @@ def governor_torque(w, par):
     return t if t < par[P_TMAX] else par[P_TMAX]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def pump_torque(ps, par):
     """Torque the pump takes at the engine shaft, N m."""
     return par[P_DRAD] * ps / par[P_ETAHM] * par[P_RATIO]
 
 
 # ------------------------------------------------------------------------------ rigid body
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def rigid_body(par, t1, t2, t3, w1, w2, w3):
     """Planar boom/arm/bucket chain in relative joint angles.
 
@@ -538,6 +556,13 @@ def rigid_body(par, t1, t2, t3, w1, w2, w3):
     sum_k S_jk a_k'^2 with S the same sum over sines; then M = T' M_a T, b = T' (S a'^2 + G_a).
     Only the sines and cosines of the three joint angles are evaluated; the rest are identities.
     """
+    return rigid_body_trig(par, math.sin(t1), math.cos(t1), math.sin(t2), math.cos(t2), math.sin(t3),
+                           math.cos(t3), w1, w2, w3)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def rigid_body_trig(par, s1, c1, s2, c2, s3, c3, w1, w2, w3):
+    """rigid_body from the sines and cosines of the joint angles (the integrator has them already)."""
     m1 = par[P_M]
     m2 = par[P_M + 1]
     m3 = par[P_M + 2]
@@ -550,12 +575,6 @@ def rigid_body(par, t1, t2, t3, w1, w2, w3):
     l1 = par[P_L1]
     l2 = par[P_L2]
     g = par[P_GRAV]
-    s1 = math.sin(t1)
-    c1 = math.cos(t1)
-    s2 = math.sin(t2)
-    c2 = math.cos(t2)
-    s3 = math.sin(t3)
-    c3 = math.cos(t3)
     # absolute angles a2 = t1 + t2, a3 = a2 + t3, and t2 + t3
     ca2 = c1 * c2 - s1 * s2
     sa2 = s1 * c2 + c1 * s2
@@ -596,6 +615,47 @@ def rigid_body(par, t1, t2, t3, w1, w2, w3):
     M12 = A12 + A13 + A22 + 2.0 * A23 + A33
     M11 = A11 + A22 + A33 + 2.0 * (A12 + A13 + A23)
     return M11, M12, M13, M22, M23, M33, q1 + q2 + q3, q2 + q3, q3
+
+
+@njit(cache=True, nogil=True, inline="always")
+def lengths_and_ratios(g, s1, c1, s2, c2, s3, c3, t3):
+    """exhil_lib.linkage's cylinder_lengths and length_ratios at the joint angles whose sines and cosines
+    are given (t3: the bucket's angle itself, for its four-bar's derivative), the same expressions so
+    the same values to the bit (hil_tests/test_plant.py holds them equal)."""
+    dx = c1 * g.boom_rod_x - s1 * g.boom_rod_z - g.boom_base_x
+    dz = s1 * g.boom_rod_x + c1 * g.boom_rod_z - g.boom_base_z
+    d = math.sqrt(dx * dx + dz * dz)
+    l1 = d
+    px = c1 * g.boom_rod_x - s1 * g.boom_rod_z
+    pz = s1 * g.boom_rod_x + c1 * g.boom_rod_z
+    r1 = (dx * (-pz) + dz * px) / d
+    dx = g.boom_length + c2 * g.arm_rod_x - s2 * g.arm_rod_z - g.arm_base_x
+    dz = s2 * g.arm_rod_x + c2 * g.arm_rod_z - g.arm_base_z
+    l2 = math.sqrt(dx * dx + dz * dz)
+    rx = c2 * g.arm_rod_x - s2 * g.arm_rod_z
+    rz = s2 * g.arm_rod_x + c2 * g.arm_rod_z
+    dx = g.boom_length + rx - g.arm_base_x
+    dz = rz - g.arm_base_z
+    r2 = (dx * (-rz) + dz * rx) / math.sqrt(dx * dx + dz * dz)
+    kx = g.arm_length + c3 * g.link_pin_x - s3 * g.link_pin_z
+    kz = s3 * g.link_pin_x + c3 * g.link_pin_z
+    hx, hz = _circle_intersection(g.rocker_x, g.rocker_z, g.rocker_length, kx, kz, g.link_length)
+    dx = hx - g.bucket_base_x
+    dz = hz - g.bucket_base_z
+    l3 = math.sqrt(dx * dx + dz * dz)
+    return l1, l2, l3, r1, r2, (_bucket_length(g, t3 + _FD_STEP) - _bucket_length(g, t3 - _FD_STEP)) / (2.0 * _FD_STEP)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _bucket_length(g, theta3):
+    c = math.cos(theta3)
+    s = math.sin(theta3)
+    kx = g.arm_length + c * g.link_pin_x - s * g.link_pin_z
+    kz = s * g.link_pin_x + c * g.link_pin_z
+    hx, hz = _circle_intersection(g.rocker_x, g.rocker_z, g.rocker_length, kx, kz, g.link_length)
+    dx = hx - g.bucket_base_x
+    dz = hz - g.bucket_base_z
+    return math.sqrt(dx * dx + dz * dz)
 
 
 @njit(cache=True, nogil=True)
@@ -651,6 +711,9 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
     where it is not stiff (h D / M <= 2), rising towards 1 - 1/x where it is (no ringing).
     """
     g = geometry_from_array(ga)
+    z = _unmanaged(z)
+    cyl = _unmanaged(cyl)
+    par = _unmanaged(par)
     beta = par[P_BETA]
     kv = par[P_KV]
     plam = par[P_PLAM]
@@ -694,8 +757,13 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
     t1 = z[0]
     t2 = z[1]
     t3 = z[2]
-    l1, l2, l3 = cylinder_lengths(g, t1, t2, t3)
-    r1, r2, r3 = length_ratios(g, t1, t2, t3)
+    sn1 = math.sin(t1)
+    cs1 = math.cos(t1)
+    sn2 = math.sin(t2)
+    cs2 = math.cos(t2)
+    sn3 = math.sin(t3)
+    cs3 = math.cos(t3)
+    l1, l2, l3, r1, r2, r3 = lengths_and_ratios(g, sn1, cs1, sn2, cs2, sn3, cs3, t3)
     qp_total = 0.0
     q_rel = 0.0
 
@@ -780,7 +848,7 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
             else:
                 tau3 = force * r
                 dmp3 = c * r * r
-        M11, M12, M13, M22, M23, M33, b1, b2, b3 = rigid_body(par, t1, t2, t3, w1, w2, w3)
+        M11, M12, M13, M22, M23, M33, b1, b2, b3 = rigid_body_trig(par, sn1, cs1, sn2, cs2, sn3, cs3, w1, w2, w3)
         if soil_on:
             (tn1, tn2, tn3, cs, q11, q12, q13, q22, q23, q33, dig, depth, speed,
              a3) = soil_force(par, t1, t2, t3, w1, w2, w3)
@@ -838,8 +906,14 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
                     rr = v / cyl[CY_VS, i]
                     gv = cyl[CY_FC, i] + (cyl[CY_FS, i] - cyl[CY_FC, i]) * (math.exp(-rr * rr) if abs(rr) < 6.0 else 0.0)
                     z[Z_BR + i] = (z[Z_BR + i] + h * v) / (1.0 + h * s0 * abs(v) / gv)
-        l1, l2, l3 = cylinder_lengths(g, t1, t2, t3)
-        r1, r2, r3 = length_ratios(g, t1, t2, t3)
+        # the joint angles' sines and cosines, once a substep: the lengths, the ratios and the mass matrix
+        sn1 = math.sin(t1)
+        cs1 = math.cos(t1)
+        sn2 = math.sin(t2)
+        cs2 = math.cos(t2)
+        sn3 = math.sin(t3)
+        cs3 = math.cos(t3)
+        l1, l2, l3, r1, r2, r3 = lengths_and_ratios(g, sn1, cs1, sn2, cs2, sn3, cs3, t3)
 
         # 3. pressures
         ps = z[Z_PS]

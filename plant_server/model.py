@@ -16,11 +16,16 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from exhil_lib import linkage
 from exhil_lib.errors import BadValue
+from exhil_lib.jit_cache import forget_stale_caches
 from exhil_lib.linkage import Linkage
 from exhil_lib.machine import JOINTS, Integration, Machine
 from plant_server import hydraulics as hy
 from plant_server.plant_model import PlantModel, PlantState  # noqa: F401 - PlantState: where callers find it
+
+# plant_kernel_step's cache holds the hydraulics' kernels it calls, and numba keys it on this file alone
+forget_stale_caches(__file__, hy.__file__, linkage.__file__)
 
 #: largest integration substep by default, s (docs/plant.md, "Integration": stable far beyond this, the
 #: size is set by accuracy; 20 substeps per 1 ms control period); a machine's [integration] sets its own
