@@ -32,6 +32,11 @@ from plant_server import hydraulics as hy
 MACHINES = (("bench", None), ("realistic", "realistic"))
 
 
+def _fail(message: str):
+    print(f"exhil.benchmarks.plant_kernel: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 @njit(nogil=True)
 def _replay(advance, z, cyl, par, g, applied, previous, n_prev, loads, nsub, h, out):
     for k in range(applied.shape[0]):
@@ -45,8 +50,7 @@ def revision_kernels(rev: str, folder: Path):
         text = subprocess.run(["git", "show", f"{rev}:plant_server/hydraulics.py"], cwd=root, check=True,
                               capture_output=True, text=True).stdout
     except (OSError, subprocess.CalledProcessError) as e:
-        raise SystemExit(f"cannot read plant_server/hydraulics.py at {rev!r}: "
-                         f"{getattr(e, 'stderr', '') or e}".strip())
+        _fail(f"cannot read plant_server/hydraulics.py at {rev!r}: {(getattr(e, 'stderr', '') or str(e)).strip()}")
     path = folder / "hydraulics_against.py"
     path.write_text(text)
     spec = importlib.util.spec_from_file_location("hydraulics_against", path)
@@ -54,7 +58,7 @@ def revision_kernels(rev: str, folder: Path):
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
     if (mod.NZ, mod.N_P, mod.N_OUT) != (hy.NZ, hy.N_P, hy.N_OUT):
-        raise SystemExit(f"{rev}'s kernel has another state or parameter layout: not comparable")
+        _fail(f"{rev}'s kernel has another state or parameter layout: not comparable")
     return mod
 
 

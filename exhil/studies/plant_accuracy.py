@@ -2,6 +2,7 @@
 fine reference over the same command history, and the choice of the leanest one within the sensors' resolution.
 
     python -m exhil.studies.plant_accuracy [--json docs/plant-accuracy.json] [--no-closed-loop]
+    python -m exhil.studies.plant_accuracy --costs-only --json docs/plant-accuracy.json
 
 For the paper's machine (profile bench) and the realistic machine (profile realistic), on S1 and S2:
 - the closed loop (FO-ASTSMC, the bus-free simulation, the plant at euler with 20 substeps: the
@@ -20,7 +21,9 @@ For the paper's machine (profile bench) and the realistic machine (profile reali
 - with the closed loop (default): every controller's S1 and S2 tracking figures at the reference, at
   euler with 20 substeps and at the chosen integration, beside their spread under a change no one would
   call a change (the arm's Coulomb friction x (1 +- 1e-5), at the chosen integration).
-Every figure but the costs is deterministic and independent of the integration the machine files set.
+Every figure but the costs is deterministic and independent of the integration the machine files set;
+--costs-only measures the costs again (in a quieter hour: the host's load moves them) into an existing JSON,
+its accuracy figures kept, and makes the choice again with them.
 docs/plant.md ("Integration") has the figures and the choice.
 """
 
@@ -331,6 +334,18 @@ def run_study(closed: bool = True, controllers=CONTROLLERS, progress=print) -> d
     return result
 
 
+def measure_costs_again(r: dict, progress=print) -> dict:
+    """r (a study's JSON) with the kernel costs measured again and the choice made again with them."""
+    t0 = time.perf_counter()
+    histories = [record(label, prof, "s1", integration=HISTORY_INTEGRATION) for label, prof in MACHINES]
+    progress("  kernel cost per period over the S1 replays ...")
+    costs = kernel_costs(histories, INTEGRATIONS)
+    cases = {label: [c for c in r["cases"] if c["machine"] == label] for label, _ in MACHINES}
+    return {**r, "kernel_us_per_period": costs,
+            "choice": {label: choose(label, cases[label], costs[label], r["bound_um"]) for label, _ in MACHINES},
+            "costs_wall_s": time.perf_counter() - t0}
+
+
 def report(r: dict) -> str:
     """The figures as Markdown tables (docs/plant.md, "Integration")."""
     out = []
@@ -388,12 +403,19 @@ def main(argv=None) -> None:
     ap.add_argument("--json", help="write the figures as JSON")
     ap.add_argument("--no-closed-loop", action="store_true", help="only the open-loop replays and the costs")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="closed loop: these controllers")
+    ap.add_argument("--costs-only", action="store_true",
+                    help="measure the kernel costs again into the --json file, its accuracy figures kept")
     a = ap.parse_args(argv)
     controllers = [c.strip() for c in a.controllers.split(",") if c.strip()]
-    r = run_study(not a.no_closed_loop, controllers)
+    if a.costs_only:
+        if not a.json or not Path(a.json).is_file():
+            ap.exit(2, "exhil.studies.plant_accuracy: --costs-only needs --json with an existing study's JSON\n")
+        r = measure_costs_again(json.loads(Path(a.json).read_text()))
+    else:
+        r = run_study(not a.no_closed_loop, controllers)
     print()
     print(report(r))
-    print(f"\n({r['wall_s']:.0f} s)")
+    print(f"\n({r.get('costs_wall_s', r['wall_s']):.0f} s)")
     if a.json:
         Path(a.json).write_text(json.dumps(r, indent=1) + "\n")
         print(f"wrote {a.json}")
