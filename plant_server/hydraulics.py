@@ -709,9 +709,13 @@ def advance(z, cyl, par, ga, u, u_prev, n_prev, fext, nsub, h, out):
     The trapezoidal scheme (par[P_SCHEME] = 1) meters the flows at the spool's mean over the substep
     instead of its end, and weighs the implicit damping (friction, end stops, digging) by theta = 1/2
     where it is not stiff (h D / M <= 2), rising towards 1 - 1/x where it is (no ringing).
+
+    Cost (docs/plant.md, "How the kernel is built"): the helpers that take the tables are inlined and the
+    tables viewed without their memory record, so the loop counts no references; each joint angle's sine
+    and cosine is taken once a substep (lengths_and_ratios, rigid_body_trig).
     """
     g = geometry_from_array(ga)
-    z = _unmanaged(z)
+    z = _unmanaged(z)           # the caller holds them for the call
     cyl = _unmanaged(cyl)
     par = _unmanaged(par)
     beta = par[P_BETA]
