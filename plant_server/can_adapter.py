@@ -157,6 +157,12 @@ class CanPlantAdapter(PlantAdapter):
     def bind(self, node) -> None:
         super().bind(node)
         self.faults = node.faults
+        # Calibration.to_signal's two constants per sensor, for the tick (the same operations in the same
+        # order: position / (sign * scale) + offset)
+        self._to_signal = [(c.sign * c.scale, c.offset) for c in self.calibration]
+        # sensors that pass the true positions through (ideal, noiseless: SensorModel.passes_through) read
+        # the model's positions at once, three frames in sensor order, none lost
+        self._pass_through = node.sensors.passes_through
         if self.faults is None:
             for name, joints in self._valve_messages.items():
                 node.inbox.route(self.contract.codecs[name], self._valve_reader(name, joints))
@@ -240,8 +246,19 @@ class CanPlantAdapter(PlantAdapter):
             for msg in faults.release_delayed(t):
                 node.send(msg)
         if faults is None:
-            encoders, cal, send = self._sensor_encoders, self.calibration, node.send
-            for i, position, lost in node.sensors.readings(node.state.positions):
+            x = node.live_positions
+            if x is None:
+                x = node.state.positions
+            send = node.send
+            if self._pass_through:
+                x0, x1, x2 = x.tolist()
+                (e0, e1, e2), ((d0, o0), (d1, o1), (d2, o2)) = self._sensor_encoders, self._to_signal
+                send(e0(x0 / d0 + o0, 0))
+                send(e1(x1 / d1 + o1, 0))
+                send(e2(x2 / d2 + o2, 0))
+                return
+            encoders, cal = self._sensor_encoders, self.calibration
+            for i, position, lost in node.sensors.readings(x):
                 msg = encoders[i](cal[i].to_signal(position), 0)
                 if not lost:                   # a lost frame was built (its counter advanced), never arrives
                     send(msg)

@@ -16,11 +16,17 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from exhil_lib import array_table
+from exhil_lib.array_table import address_table, view_F, view_f, view_i
 from exhil_lib.errors import BadValue
+from exhil_lib.jit_cache import forget_stale_caches
 from exhil_lib.linkage import Linkage
 from exhil_lib.machine import JOINTS, Integration, Machine
 from plant_server import hydraulics as hy
 from plant_server.plant_model import PlantModel, PlantState  # noqa: F401 - PlantState: where callers find it
+
+# numba keys each cache on its own file: this one's kernels compile in the integrator's and the table's views
+forget_stale_caches(__file__, hy.__file__, array_table.__file__)
 
 #: largest integration substep by default, s (docs/plant.md, "Integration": stable far beyond this, the
 #: size is set by accuracy; 20 substeps per 1 ms control period); a machine's [integration] sets its own
@@ -318,9 +324,11 @@ class ExcavatorPlant(PlantModel):
         self._delay_substeps = 0
         self._history = np.zeros((1, 3))   # the valve drivers' command history (a ring), set with dt
         self.kernel_state = None           # plant_kernel_step's arrays, made with dt (compiled_step)
+        self._table = None                 # ... their addresses, for `advance` (made with them)
         #: drift velocities (m/s) that the leakage explains at the reset pose, valves centred
         self.drift_velocities = np.zeros(3)
-        self.state: PlantState | None = None
+        self._state: PlantState | None = None
+        self._state_due = False            # `advance` has stepped: `state` is built when first read
         self.reset(0.5 * self.strokes)
         self._load_integrator()
 
@@ -329,6 +337,14 @@ class ExcavatorPlant(PlantModel):
         copies of the state, so that it is not the first tick's (~0.1 s: a deadline missed in real time)."""
         z, out, u = self._z.copy(), self._out.copy(), self._zeros3
         hy.advance(z, self._cyl.copy(), self._par.copy(), self._g.copy(), u, u, 0, u, 1, 1e-4, out)
+        copies = (z, self._cyl.copy(), self._par.copy(), self._g.copy(), out, np.zeros((1, 3)),
+                  np.array([1, 0, 0, 0, 0], dtype=np.int64), np.array([1e-4]))
+        _plant_kernel_step_at(address_table(copies), u, u)
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_table"] = None             # the addresses are this object's arrays' (a copy has its own)
+        return state
 
     # ---------------------------------------------------------------------------- set-up
     def _set_dt(self, dt: float) -> None:
@@ -353,6 +369,7 @@ class ExcavatorPlant(PlantModel):
                               dtype=np.int64)
         self.kernel_state = (self._z, self._cyl, self._par, self._g, self._out, self._history, self._ints,
                              np.array([self._h]))
+        self._table = None
         self._dt = dt
         self._t_base = self._time  # time = t_base + steps * dt, no drift from summing dt
         self._steps = 0
@@ -462,12 +479,41 @@ class ExcavatorPlant(PlantModel):
         elif type(f) is not np.ndarray or f.dtype != np.float64 or f.shape != _SHAPE3 \
                 or not f.flags.c_contiguous:
             f = _vector3(f, "external_forces")
-        plant_kernel_step(self.kernel_state, u, f)
+        self.advance(dt, u, f)
+        return self.state
+
+    def advance(self, dt: float, u: np.ndarray, f: np.ndarray) -> None:
+        """`step` without its checks and its PlantState: the plant node's tick (u, f: its own float64 (3,)
+        C-contiguous arrays). `state` is built from the outputs when it is first read; `live_positions`
+        shows the positions at once."""
+        if dt != self._dt:
+            self._set_dt(dt)
+        table = self._table
+        if table is None:
+            table = self._table = address_table(self.kernel_state)
+        _plant_kernel_step_at(table, u, f)
         self._steps += 1
         self._time = self._t_base + self._steps * dt
-        st = self._make_state()
-        self.state = st
-        return st
+        self._state_due = True
+
+    @property
+    def state(self) -> PlantState | None:
+        """The last state (reset's or step's): fresh copies, safe to keep."""
+        if self._state_due:
+            self._state = self._make_state()
+            self._state_due = False
+        return self._state
+
+    @state.setter
+    def state(self, value: PlantState | None) -> None:
+        self._state = value
+        self._state_due = False
+
+    @property
+    def live_positions(self) -> np.ndarray:
+        """The cylinder positions (3,) m of the last state, as an array the model updates in place at each
+        step (the node's sensors read it every tick; `state.positions` is a copy)."""
+        return self._out[0:3]
 
     def _make_state(self) -> PlantState:
         c = self._out.copy()
@@ -529,3 +575,12 @@ def plant_kernel_step(state, u, f):
     before = (newest - m - 1) % n
     hy.advance(z, cyl, par, g, history[applied], history[before], ints[K_DELAY_SUBSTEPS], f, ints[K_NSUB], h[0],
                out)
+
+
+@njit(cache=True, nogil=True)
+def _plant_kernel_step_at(table, u, f):
+    """plant_kernel_step over `ExcavatorPlant.kernel_state` given by the table of its addresses
+    (exhil_lib/array_table.py: one array unboxed instead of eight on a call from Python)."""
+    state = (view_f(table, 0), view_F(table, 1), view_f(table, 2), view_f(table, 3), view_f(table, 4),
+             view_F(table, 5), view_i(table, 6), view_f(table, 7))
+    plant_kernel_step(state, u, f)

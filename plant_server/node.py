@@ -78,7 +78,15 @@ class PlantNode(NodeRuntime):
         self.behind = 0                            # periods owed to the wall clock (real time only)
         self.caught_up = 0                         # periods simulated late, after the loop skipped deadlines
         self.lost_time = 0.0                       # seconds owed beyond MAX_BEHIND, never simulated
-        self.state = plant.state
+        self._state = plant.state
+        # the built-in model's step without its checks and its state record (ExcavatorPlant.advance: the
+        # state is built when something reads it); every other model (an FMU, a user's, a subclass whose
+        # step does more) through its `step`
+        self._advance = None
+        if getattr(plant, "advance", None) is not None and plant.compiled_step(self.period) is not None:
+            self._advance = plant.advance
+        # the true positions the sensors read each tick, updated in place by the model (None: the state's)
+        self.live_positions = plant.live_positions if self._advance is not None else None
         self.spools = np.zeros(3)
         self.loads = np.zeros(3)
         self._spool_buffer = np.zeros(3)            # this tick's spool commands (filled in place)
@@ -86,6 +94,7 @@ class PlantNode(NodeRuntime):
         self._loads = np.zeros(3)                   # the scenario's loads at this tick (filled in place)
         self._loads_at = LoadSchedule.from_scenario(self.scenario)
         self._no_loads.flags.writeable = False
+        self._zero_loads = np.zeros(3)              # the same, writeable: what `advance` takes
         self._gateway_seen = False
         self._ecu_seen = False
         self.trace: list[tuple] = []
@@ -224,32 +233,51 @@ class PlantNode(NodeRuntime):
         elif self._cut_said:
             self._cut_said = False
         self.spools = spools
-        if self._tick_encoder is not None:
-            self.send(self._tick_encoder(self.ticks & 0xFFFF))
+        encoder = self._tick_encoder
+        if encoder is not None:
+            self.send(encoder(self.ticks & 0xFFFF))
         cycle_time = self.cycle_clock.at(t)
-        self.loads = self._loads_at(cycle_time, self._loads) if cycle_time is not None else self._no_loads
+        self.loads = loads = self._loads_at(cycle_time, self._loads) if cycle_time is not None else self._no_loads
         if self.telemetry is not None:
             self.telemetry.offer(self, t)        # the true state at t, and what the valves apply next
         # a machine does not pause while its simulator stalls: deadlines a real-time clock skipped are
         # owed, and simulated a little faster than real time until paid (lockstep never owes any)
-        if self._last_t is not None:
-            self.behind += max(0, int(round((t - self._last_t) / self.period)) - 1)
-            if self.behind > MAX_BEHIND:
-                self.lost_time += (self.behind - MAX_BEHIND) * self.period
-                self.behind = MAX_BEHIND
+        period = self.period
+        last = self._last_t
+        if last is not None:
+            owed = int(round((t - last) / period)) - 1
+            if owed > 0:
+                self.behind += owed
+                if self.behind > MAX_BEHIND:
+                    self.lost_time += (self.behind - MAX_BEHIND) * period
+                    self.behind = MAX_BEHIND
         self._last_t = t
         extra = min(self.behind, CATCH_UP_PER_TICK)
-        self.behind -= extra
-        self.caught_up += extra
+        if extra:
+            self.behind -= extra
+            self.caught_up += extra
         if self.model_failure is None:
+            advance = self._advance
             try:
-                for _ in range(1 + extra):
-                    self.state = self.plant.step(self.period, spools, self.loads)
+                if advance is not None and spools is self._spool_buffer:
+                    f = loads if loads is not self._no_loads else self._zero_loads
+                    advance(period, spools, f)
+                    for _ in range(extra):
+                        advance(period, spools, f)
+                else:
+                    for _ in range(1 + extra):
+                        self._state = self.plant.step(period, spools, loads)
             except PlantModelFailed as exc:
                 self.model_failure = str(exc)
                 log.error("plant model failed: %s; the sensors stop", exc)
         adapter.after_step(self.ticks)
         self.ticks += 1
+
+    @property
+    def state(self):
+        """The plant's state at this tick (a PlantState; the model's own, built when read, for the
+        built-in model)."""
+        return self.plant.state if self._advance is not None else self._state
 
     def finish(self) -> None:
         if self.supply is not None:

@@ -195,6 +195,13 @@ class SensorModel:
                             self._out_sensor, self._out_value, self._out_lost)
 
     @property
+    def passes_through(self) -> bool:
+        """Ideal and noiseless: each tick's frames are the true positions, one per sensor in sensor order,
+        none lost, and `readings` draws and counts nothing (a caller may read the positions itself)."""
+        scalars = self._scalars
+        return bool(scalars[S_IDEAL] != 0.0 and not scalars[S_NOISE] > 0.0)
+
+    @property
     def frames_late(self) -> int:
         """Frames read one or more ticks after the tick they were due in."""
         return int(self._counts[C_FRAMES_LATE])
