@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 
 from dbc.codec import choice_table
-from dbc.e2e import SequenceChecker, SequenceStatus
+from dbc.e2e import INITIAL, REPEATED, WRONG_SEQUENCE, SequenceChecker, SequenceStatus, sequence_check
 from exhil_lib import roles
 from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
@@ -174,32 +174,41 @@ class CanPlantAdapter(PlantAdapter):
         enables = [self._enable_roles[i] if self._enable_roles[i] in codec.roles else None for i in joints]
         decode = codec.decoder(roles + [r for r in enables if r is not None])
         slot = {r: 1 + len(roles) + k for k, r in enumerate(r for r in enables if r is not None)}
-        check, valves = self._seq[name].check, self.valves
-        senders = self._senders[name]
-        everything = len(self._valve_messages)
+        seq_state, senders = self._seq[name].kernel_state, self._senders[name]
+        # per joint: its valve, the slot of its command in the decoded tuple, of its enable (None: none)
+        valves = tuple(self.valves[i] for i in joints)
+        plan = tuple((self.valves[i], 1 + n, slot[enables[n]] if enables[n] is not None else None)
+                     for n, i in enumerate(joints))
+        seen, everything = self._commands_seen, len(self._valve_messages)
 
         def read(msg, now: float) -> None:
             r = decode(msg.data)
             valid = r.__class__ is not int
-            if valid and r[0] is not None:
-                status = check(r[0], now)
-                valid = status is not SequenceStatus.REPEATED and status is not SequenceStatus.WRONG_SEQUENCE
-                if status is SequenceStatus.INITIAL:
-                    senders.reset()                     # a new sequence after a silence: one sender again
-                two = senders.see(r[0])
-                for i in joints:
-                    valves[i].two_senders = two
-            for n, i in enumerate(joints):
-                if valid:
-                    enable = enables[n]
-                    valves[i].on_command(r[1 + n], r[slot[enable]] if enable is not None else 1, True, now)
-                else:
-                    valves[i].on_command(0.0, False, False, now)
+            if valid:
+                counter = r[0]
+                if counter is not None:
+                    status = sequence_check(seq_state, counter, now)     # SequenceChecker.check
+                    valid = status != REPEATED and status != WRONG_SEQUENCE
+                    if status == INITIAL:
+                        senders.reset()                 # a new sequence after a silence: one sender again
+                    two = senders.see(counter)
+                    for v in valves:
+                        v.two_senders = two
+            if valid:
+                for v, k, e in plan:
+                    v.on_command(r[k], r[e] if e is not None else 1, True, now)
+            else:
+                for v in valves:
+                    v.on_command(0.0, False, False, now)
             # lockstep: the gateway has answered (valid or not) once every valve command frame is in
-            self._commands_seen.add(name)
-            if len(self._commands_seen) == everything:
+            seen.add(name)
+            if len(seen) == everything:
                 self.answered = True
         return read
+
+    def passes(self, message: str) -> bool:
+        """Without fault injection, `take` hands back every frame but the valves' commands unchanged."""
+        return self.faults is None and message not in self._valve_messages
 
     def take(self, frame, msg, now: float):
         if frame is None:
@@ -282,8 +291,10 @@ class CanPlantAdapter(PlantAdapter):
         self.answered = False
         self._commands_seen.clear()
         sign = self.valve_sign
-        for i, v in enumerate(self.valves):
-            spools[i] = v.spool_command(t) * sign[i]
+        v0, v1, v2 = self.valves
+        spools[0] = v0.spool_command(t) * sign[0]
+        spools[1] = v1.spool_command(t) * sign[1]
+        spools[2] = v2.spool_command(t) * sign[2]
         if self.faults is not None:
             spools = self.faults.on_spools(spools, t)
         return spools

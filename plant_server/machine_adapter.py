@@ -65,6 +65,11 @@ class PlantAdapter:
         the node (the gateway's status, the ECU's)."""
         return frame
 
+    def passes(self, message: str) -> bool:
+        """`take` hands every frame of this DBC message back unchanged, and does nothing else with it (the
+        node may then read them on a fast path of its own, which never calls `take`). The base: no."""
+        return False
+
     def apply_commands(self, t: float, spools, running: bool):
         """After the read: each valve's spool command over the next period written into `spools` (the
         valve's sign applied) and returned (fault injection may return another array); `running`: the

@@ -124,6 +124,7 @@ class PlantNode(NodeRuntime):
         # the 1 kHz path (dbc/fastpath.py): a compiled encoder for the tick
         self._tick_encoder = self._sim_codec.encoder(["sim.tick"], CanFrame.build) if self._sim_codec is not None else None
         self.adapter.bind(self)
+        self._route_status_frames()
 
     # ---------------------------------------------------------------- read
     def _on_frame(self, frame, msg, now: float) -> None:
@@ -131,18 +132,63 @@ class PlantNode(NodeRuntime):
         if frame is None:
             return
         if frame.message == self._gateway_message and frame.valid:
-            self._gateway_seen = True
-            self.cycle_clock.on_status(float(frame.values.get("gateway.cycle_time", 0.0)), now)
+            self._on_gateway_status(float(frame.values.get("gateway.cycle_time", 0.0)), now)
         elif frame.message == self._ecu_message and frame.valid:
-            self._ecu_frames += 1
-            if self._ecu_absent:
-                # it speaks again: this frame is the one the next ECU period's check waits for (else
-                # that check would wait for a frame the ECU can only send after the plant's next tick)
-                self._ecu_absent = False
-                self._ecu_frames_checked = self._ecu_frames - 1
-            # lockstep start: the ECU has heard the gateway (so its own state is settled)
-            self._ecu_seen = bool(frame.values.get("ecu.gateway_alive", 1))
-            self._start_seen = self._start_seen or bool(frame.values.get("ecu.cycle_request", 1))
+            v = frame.values
+            self._on_ecu_status(v.get("ecu.gateway_alive", 1), v.get("ecu.cycle_request", 1))
+
+    def _on_gateway_status(self, cycle_time: float, now: float) -> None:
+        self._gateway_seen = True
+        self.cycle_clock.on_status(cycle_time, now)
+
+    def _on_ecu_status(self, gateway_alive, cycle_request) -> None:
+        self._ecu_frames += 1
+        if self._ecu_absent:
+            # it speaks again: this frame is the one the next ECU period's check waits for (else
+            # that check would wait for a frame the ECU can only send after the plant's next tick)
+            self._ecu_absent = False
+            self._ecu_frames_checked = self._ecu_frames - 1
+        # lockstep start: the ECU has heard the gateway (so its own state is settled)
+        self._ecu_seen = bool(gateway_alive)
+        self._start_seen = self._start_seen or bool(cycle_request)
+
+    def _route_status_frames(self) -> None:
+        """The gateway's and the ECU's status frames on their own fast path (dbc/fastpath.py decoders, no
+        dict), where the adapter passes them (`passes`): the same as `_on_frame` does with them."""
+        if self._gateway_message is not None and self.adapter.passes(self._gateway_message):
+            codec = self.contract.codecs[self._gateway_message]
+            self.inbox.route(codec, self._gateway_status_reader(codec))
+        if self._ecu_message is not None and self.adapter.passes(self._ecu_message):
+            codec = self.contract.codecs[self._ecu_message]
+            self.inbox.route(codec, self._ecu_status_reader(codec))
+
+    def _gateway_status_reader(self, codec):
+        has_cycle = "gateway.cycle_time" in codec.roles
+        decode = codec.decoder(["gateway.cycle_time"] if has_cycle else [])
+        on_status = self._on_gateway_status
+
+        def read(msg, now: float) -> None:
+            if msg.is_remote_frame:                      # (the contract decodes none: not a status)
+                return
+            r = decode(msg.data)
+            if r.__class__ is not int:                   # BAD_LENGTH, BAD_CRC: not valid
+                on_status(float(r[1]) if has_cycle else 0.0, now)
+        return read
+
+    def _ecu_status_reader(self, codec):
+        wanted = [r for r in ("ecu.gateway_alive", "ecu.cycle_request") if r in codec.roles]
+        decode = codec.decoder(wanted)
+        alive = 1 + wanted.index("ecu.gateway_alive") if "ecu.gateway_alive" in wanted else None
+        request = 1 + wanted.index("ecu.cycle_request") if "ecu.cycle_request" in wanted else None
+        on_ecu = self._on_ecu_status
+
+        def read(msg, now: float) -> None:
+            if msg.is_remote_frame:
+                return
+            r = decode(msg.data)
+            if r.__class__ is not int:
+                on_ecu(r[alive] if alive is not None else 1, r[request] if request is not None else 1)
+        return read
 
     def resync(self) -> None:
         """A backlog dropped unread: the adapter's receivers start new sequences."""
