@@ -113,6 +113,21 @@ class ValveNode:
         return self.command if state == "ACTIVE" else 0.0
 
 
+def _position_encoder(codec, pos_role: str, status_role: str, full):
+    """encode(position) for a sensor frame with status 0: an encoder of the position alone where its frame
+    is the same bytes as `full(position, 0)`'s (the status signal's initial value encodes as 0; every
+    signal has bits of its own, so one probe says it for every position), else `full` with status 0."""
+    alone = codec.encoder([pos_role], CanFrame.build)
+    counter = codec.tx_counter                      # the probes' frames are never sent: their counter back
+    try:
+        probe = bytes(alone(0.0).data)
+        codec.tx_counter = counter
+        same = probe == bytes(full(0.0, 0).data)
+    finally:
+        codec.tx_counter = counter
+    return alone if same else (lambda position: full(position, 0))
+
+
 class CanPlantAdapter(PlantAdapter):
     name = "can"
 
@@ -145,6 +160,10 @@ class CanPlantAdapter(PlantAdapter):
         # needs the general path
         self._sensor_encoders = [codec.encoder([pos_role, status_role], CanFrame.build)
                                  for pos_role, status_role, codec in self._sensor_roles]
+        # the tick's own: the position alone where the status the DBC starts from is the bytes of status 0
+        self._position_encoders = [_position_encoder(codec, pos_role, status_role, full)
+                                   for (pos_role, status_role, codec), full in zip(self._sensor_roles,
+                                                                                  self._sensor_encoders)]
         # each valve's status roles the contract carries, as (joint index, is the spool feedback)
         status = [(i, role, feedback) for i in range(3)
                   for role, feedback in ((roles.VALVE_STATE[i], False), (roles.SPOOL_FEEDBACK[i], True))
@@ -261,10 +280,10 @@ class CanPlantAdapter(PlantAdapter):
             send = node.send
             if self._pass_through:
                 x0, x1, x2 = x.tolist()
-                (e0, e1, e2), ((d0, o0), (d1, o1), (d2, o2)) = self._sensor_encoders, self._to_signal
-                send(e0(x0 / d0 + o0, 0))
-                send(e1(x1 / d1 + o1, 0))
-                send(e2(x2 / d2 + o2, 0))
+                (e0, e1, e2), ((d0, o0), (d1, o1), (d2, o2)) = self._position_encoders, self._to_signal
+                send(e0(x0 / d0 + o0))
+                send(e1(x1 / d1 + o1))
+                send(e2(x2 / d2 + o2))
                 return
             encoders, cal = self._sensor_encoders, self.calibration
             for i, position, lost in node.sensors.readings(x):

@@ -93,6 +93,8 @@ class PlantNode(NodeRuntime):
         self._no_loads = np.zeros(3)                # the loads before the gateway's cycle begins
         self._loads = np.zeros(3)                   # the scenario's loads at this tick (filled in place)
         self._loads_at = LoadSchedule.from_scenario(self.scenario)
+        if not len(self._loads_at.table):
+            self._loads_at = None                   # no loads: `_loads` stays zeros
         self._no_loads.flags.writeable = False
         self._zero_loads = np.zeros(3)              # the same, writeable: what `advance` takes
         self._gateway_seen = False
@@ -261,12 +263,13 @@ class PlantNode(NodeRuntime):
         # on the next step), and a machine's sensor nodes do not wait for its valve nodes. In real time
         # the positions so leave before the plant reads the period's frames (docs/performance.md)
         adapter = self.adapter
-        if self.model_failure is None:
+        running = self.model_failure is None        # (only the model's step below sets it)
+        if running:
             adapter.send_sensors(t)
         self.inbox.drain(t)
         # the valves take what was read (a valve wired the other way round, profile [valves] sign, moves
         # its spool the other way)
-        spools = adapter.apply_commands(t, self._spool_buffer, self.model_failure is None)
+        spools = adapter.apply_commands(t, self._spool_buffer, running)
         supply = self.supply
         if supply is not None and not supply.on(t):
             # the enable chain has cut the valves' supply (pilot pressure, coil power): every spool centres,
@@ -283,7 +286,13 @@ class PlantNode(NodeRuntime):
         if encoder is not None:
             self.send(encoder(self.ticks & 0xFFFF))
         cycle_time = self.cycle_clock.at(t)
-        self.loads = loads = self._loads_at(cycle_time, self._loads) if cycle_time is not None else self._no_loads
+        if cycle_time is None:
+            loads = self._no_loads
+        elif self._loads_at is None:              # a scenario without loads: zeros
+            loads = self._loads
+        else:
+            loads = self._loads_at(cycle_time, self._loads)
+        self.loads = loads
         if self.telemetry is not None:
             self.telemetry.offer(self, t)        # the true state at t, and what the valves apply next
         # a machine does not pause while its simulator stalls: deadlines a real-time clock skipped are
@@ -302,7 +311,7 @@ class PlantNode(NodeRuntime):
         if extra:
             self.behind -= extra
             self.caught_up += extra
-        if self.model_failure is None:
+        if running:
             advance = self._advance
             try:
                 if advance is not None and spools is self._spool_buffer:
