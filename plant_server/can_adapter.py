@@ -17,12 +17,60 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+from numba import njit, types
+
+from dbc import e2e
 from dbc.codec import choice_table
 from dbc.e2e import INITIAL, REPEATED, WRONG_SEQUENCE, SequenceChecker, SequenceStatus, sequence_check
-from exhil_lib import roles
+from exhil_lib import array_table, roles
+from exhil_lib.array_table import address_table, view_f, view_i
+from exhil_lib.jit_cache import forget_stale_caches, forget_unloadable_caches
 from exhil_lib.frames import CanFrame
 from exhil_lib.machine import JOINTS
 from plant_server.machine_adapter import PlantAdapter
+
+
+forget_unloadable_caches(__file__)
+# numba keys each cache on its own file: the frame kernel below compiles in the E2E check and the table's views
+forget_stale_caches(__file__, e2e.__file__, array_table.__file__)
+
+# CommandSenders.kernel_state (int64): the counter of the last frame and the last of the sequence before it
+# (-1: none), the score, two senders (0/1), switches, the counters' modulo
+S_HEAD, S_OTHER, S_SCORE, S_TWO, S_SWITCHES, S_MODULO = range(6)
+SENDERS_SWITCH, SENDERS_FLAG = 8, 24
+
+
+@njit(cache=True, nogil=True)
+def senders_see(s, counter) -> bool:
+    """CommandSenders.see on its state array."""
+    head, other, m = s[S_HEAD], s[S_OTHER], s[S_MODULO]
+    if head >= 0 and counter == (head + 1) % m:
+        s[S_HEAD] = counter
+    elif other >= 0 and counter == (other + 1) % m:
+        s[S_HEAD], s[S_OTHER] = counter, head           # the other sequence goes on: a switch
+        s[S_SWITCHES] += 1
+        s[S_SCORE] += SENDERS_SWITCH
+    else:
+        s[S_HEAD], s[S_OTHER] = counter, head           # a jump (lost frames) or a new sender
+    if s[S_SCORE]:
+        s[S_SCORE] -= 1
+    if s[S_SCORE] >= SENDERS_FLAG:
+        s[S_TWO] = 1
+    elif s[S_SCORE] == 0:
+        s[S_TWO] = 0
+    return s[S_TWO] != 0
+
+
+@njit(cache=True, nogil=True)
+def senders_reset(s) -> None:
+    s[S_HEAD] = s[S_OTHER] = -1
+    s[S_SCORE] = 0
+    s[S_TWO] = 0
+
+
+def _optional(v: int) -> int | None:
+    return None if v < 0 else int(v)
 
 
 class CommandSenders:
@@ -31,86 +79,157 @@ class CommandSenders:
     before last rather than the last's. One sender's lost or reordered frame switches once or twice;
     two senders switch on most frames. `two` is set once switches come close together (a score that
     gains SWITCH a switch and loses 1 a frame passes FLAG), and clears when the score has decayed (a
-    quarter second of frames at 1 kHz with no switch) or the commands went silent (`reset`)."""
+    quarter second of frames at 1 kHz with no switch) or the commands went silent (`reset`). The rule is
+    the kernel `senders_see` over `kernel_state` (the valves' frame kernel calls it too)."""
 
-    SWITCH, FLAG = 8, 24
-    __slots__ = ("modulo", "head", "other", "score", "two", "switches")
+    SWITCH, FLAG = SENDERS_SWITCH, SENDERS_FLAG
+    __slots__ = ("kernel_state",)
 
     def __init__(self, modulo: int = 16):
-        self.modulo = modulo
-        self.head: int | None = None       # the counter of the last frame
-        self.other: int | None = None      # the last counter of the sequence before it
-        self.score = 0
-        self.two = False
-        self.switches = 0
+        self.kernel_state = np.array([-1, -1, 0, 0, 0, modulo], dtype=np.int64)
+
+    modulo = property(lambda self: int(self.kernel_state[S_MODULO]))
+    head = property(lambda self: _optional(self.kernel_state[S_HEAD]), doc="the counter of the last frame")
+    other = property(lambda self: _optional(self.kernel_state[S_OTHER]),
+                     doc="the last counter of the sequence before it")
+    score = property(lambda self: int(self.kernel_state[S_SCORE]))
+    two = property(lambda self: bool(self.kernel_state[S_TWO]))
+    switches = property(lambda self: int(self.kernel_state[S_SWITCHES]))
 
     def see(self, counter: int) -> bool:
-        head, other, m = self.head, self.other, self.modulo
-        if head is not None and counter == (head + 1) % m:
-            self.head = counter
-        elif other is not None and counter == (other + 1) % m:
-            self.head, self.other = counter, head           # the other sequence goes on: a switch
-            self.switches += 1
-            self.score += self.SWITCH
-        else:
-            self.head, self.other = counter, head           # a jump (lost frames) or a new sender
-        if self.score:
-            self.score -= 1
-        if self.score >= self.FLAG:
-            self.two = True
-        elif self.score == 0:
-            self.two = False
-        return self.two
+        return senders_see(self.kernel_state, int(counter))
 
     def reset(self) -> None:
-        self.head = self.other = None
-        self.score = 0
-        self.two = False
+        senders_reset(self.kernel_state)
+
+
+# ValveNode.kernel_state: floats (VF_*) and ints (VI_*); its state as an index into VALVE_STATES
+VF_COMMAND, VF_LAST_GOOD, VF_TIMEOUT = range(3)
+VI_ENABLED, VI_E2E_ERROR, VI_TWO_SENDERS, VI_STATE, VI_NEUTRAL_EVENTS = range(5)
+VALVE_STATES = ("NEUTRAL_TIMEOUT", "NEUTRAL_TWO_SENDERS", "NEUTRAL_E2E", "NEUTRAL_DISABLED", "ACTIVE")
+ST_TIMEOUT, ST_TWO_SENDERS, ST_E2E, ST_DISABLED, ST_ACTIVE = range(5)
+STATE_CHANGED = 8       # valve_spool_command's result: the state, + this when it changed
+
+
+@njit(cache=True, nogil=True)
+def valve_on_command(vf, vi, value: float, enabled: bool, valid: bool, now: float) -> None:
+    """ValveNode.on_command: a command frame read at `now` (valid: it passed its checks)."""
+    if not valid:
+        vi[VI_E2E_ERROR] = 1
+        return
+    vi[VI_E2E_ERROR] = 0
+    vf[VF_COMMAND] = value
+    vi[VI_ENABLED] = 1 if enabled else 0
+    vf[VF_LAST_GOOD] = now
+
+
+@njit(cache=True, nogil=True)
+def valve_spool_command(vf, vi, now: float) -> int:
+    """The valve's state at `now` (VALVE_STATES; + STATE_CHANGED if it changed): neutral on two senders, a
+    failed E2E check, commands older than its timeout, or the enable off; else ACTIVE, at its command."""
+    if vi[VI_TWO_SENDERS]:
+        state = ST_TWO_SENDERS
+    elif vi[VI_E2E_ERROR]:
+        state = ST_E2E
+    elif now - vf[VF_LAST_GOOD] > vf[VF_TIMEOUT] + 1e-9:
+        state = ST_TIMEOUT
+    elif not vi[VI_ENABLED]:
+        state = ST_DISABLED
+    else:
+        state = ST_ACTIVE
+    if state == vi[VI_STATE]:
+        return state
+    if state != ST_ACTIVE:
+        vi[VI_NEUTRAL_EVENTS] += 1
+    vi[VI_STATE] = state
+    return state + STATE_CHANGED
 
 
 class ValveNode:
-    """One proportional valve's CAN side: command freshness, E2E, enable, two senders, status."""
+    """One proportional valve's CAN side: command freshness, E2E, enable, two senders, status. The rules
+    are the kernels `valve_on_command` and `valve_spool_command` over `kernel_state`."""
 
     def __init__(self, joint: str, timeout: float, states: dict[str, int]):
         self.joint = joint
-        self.timeout = timeout
         self.states = states
-        self.command = 0.0
-        self.enabled = False
-        self.last_good = -math.inf
-        self.e2e_error = False
-        self.two_senders = False       # frames from two senders on its command identifier (CommandSenders)
-        self.state = "NEUTRAL_TIMEOUT"
-        self.neutral_events = 0
+        self._f = np.array([0.0, -math.inf, float(timeout)])
+        self._i = np.array([0, 0, 0, ST_TIMEOUT, 0], dtype=np.int64)
+        self.kernel_state = (self._f, self._i)
         self.events: list[tuple[float, str, float]] = []   # (time, new state, time of the last good command)
 
+    timeout = property(lambda self: float(self._f[VF_TIMEOUT]))
+    command = property(lambda self: float(self._f[VF_COMMAND]))
+    last_good = property(lambda self: float(self._f[VF_LAST_GOOD]))
+    enabled = property(lambda self: bool(self._i[VI_ENABLED]))
+    e2e_error = property(lambda self: bool(self._i[VI_E2E_ERROR]))
+    state = property(lambda self: VALVE_STATES[self._i[VI_STATE]])
+    neutral_events = property(lambda self: int(self._i[VI_NEUTRAL_EVENTS]))
+
+    @property
+    def two_senders(self) -> bool:
+        """Frames from two senders on its command identifier (CommandSenders)."""
+        return bool(self._i[VI_TWO_SENDERS])
+
+    @two_senders.setter
+    def two_senders(self, value: bool) -> None:
+        self._i[VI_TWO_SENDERS] = 1 if value else 0
+
     def on_command(self, value: float, enabled: bool, valid: bool, now: float) -> None:
-        if not valid:
-            self.e2e_error = True
-            return
-        self.e2e_error = False
-        self.command = float(value)
-        self.enabled = bool(enabled)
-        self.last_good = now
+        valve_on_command(self._f, self._i, float(value), bool(enabled), bool(valid), float(now))
 
     def spool_command(self, now: float) -> float:
-        if self.two_senders:
-            state = "NEUTRAL_TWO_SENDERS"
-        elif self.e2e_error:
-            state = "NEUTRAL_E2E"
-        elif now - self.last_good > self.timeout + 1e-9:
-            state = "NEUTRAL_TIMEOUT"
-        elif not self.enabled:
-            state = "NEUTRAL_DISABLED"
-        else:
-            state = "ACTIVE"
-        if state != self.state:
-            if state != "ACTIVE":
-                self.neutral_events += 1
-            self.state = state
-            if len(self.events) < 10000:
-                self.events.append((now, state, self.last_good))
-        return self.command if state == "ACTIVE" else 0.0
+        state = valve_spool_command(self._f, self._i, float(now))
+        if state >= STATE_CHANGED:
+            state = self.changed(now, state - STATE_CHANGED)
+        return float(self._f[VF_COMMAND]) if state == ST_ACTIVE else 0.0
+
+    def changed(self, now: float, state: int) -> int:
+        """The state changed at `now` (valve_spool_command said so): its event."""
+        if len(self.events) < 10000:
+            self.events.append((now, VALVE_STATES[state], float(self._f[VF_LAST_GOOD])))
+        return state
+
+
+# the valves' command frame in one call (`_valve_reader`, three joints with an enable each): the tables'
+# rows, the frame's counter check's two arrays, its senders' array, each valve's two
+@njit(types.void(types.int64[:, ::1], types.int64, types.float64, types.float64, types.float64, types.float64,
+                 types.float64, types.float64, types.float64), cache=True, nogil=True)
+def valve_command_frame(table, counter, c0, c1, c2, e0, e1, e2, now) -> None:
+    """A command frame for three valves that decoded (its counter, commands, enables), read at `now`:
+    its counter checked (sequence_check; a repeated or jumping counter makes it invalid, a new sequence
+    starts one sender again), the two-senders rule (senders_see) on each valve, then each valve takes the
+    command (valve_on_command) as ValveNode.on_command does."""
+    status = sequence_check((view_i(table, 0), view_f(table, 1)), counter, now)
+    valid = status != REPEATED and status != WRONG_SEQUENCE
+    senders = view_i(table, 2)
+    if status == INITIAL:
+        senders_reset(senders)
+    two = 1 if senders_see(senders, counter) else 0
+    for k in range(3):
+        view_i(table, 4 + 2 * k)[VI_TWO_SENDERS] = two
+    if valid:
+        valve_on_command(view_f(table, 3), view_i(table, 4), c0, e0 != 0.0, True, now)
+        valve_on_command(view_f(table, 5), view_i(table, 6), c1, e1 != 0.0, True, now)
+        valve_on_command(view_f(table, 7), view_i(table, 8), c2, e2 != 0.0, True, now)
+    else:
+        for k in range(3):
+            valve_on_command(view_f(table, 3 + 2 * k), view_i(table, 4 + 2 * k), 0.0, False, False, now)
+
+
+@njit(types.int64(types.int64[:, ::1], types.float64, types.float64[::1], types.float64[::1]), cache=True, nogil=True)
+def valves_spool_commands(table, now, spools, sign) -> int:
+    """CanPlantAdapter.apply_commands' three valves in one call: each valve's spool command (its
+    valve_spool_command's; 0 when neutral) times its sign into spools; returns a bit per valve whose state
+    changed."""
+    changed = 0
+    for k in range(3):
+        vf, vi = view_f(table, 2 * k), view_i(table, 2 * k + 1)
+        state = valve_spool_command(vf, vi, now)
+        if state >= STATE_CHANGED:
+            changed |= 1 << k
+            state -= STATE_CHANGED
+        spools[k] = (vf[VF_COMMAND] if state == ST_ACTIVE else 0.0) * sign[k]
+    return changed
 
 
 def _position_encoder(codec, pos_role: str, status_role: str, full):
@@ -137,6 +256,8 @@ class CanPlantAdapter(PlantAdapter):
         self.calibration = [profile.calibration[j] for j in JOINTS]
         states = choice_table(contract, roles.VALVE_STATE[0]) if contract.has_role(roles.VALVE_STATE[0]) else {}
         self.valves = [ValveNode(j, profile.timing.valve_timeout, states) for j in JOINTS]
+        self._valves_table = address_table([a for v in self.valves for a in v.kernel_state])
+        self._valve_signs = np.array(self.valve_sign, dtype=np.float64)
         self._valve_roles = roles.VALVE_COMMAND
         self._enable_roles = [r if contract.has_role(r) else None for r in roles.VALVE_ENABLE]
         # valve command frames: which joints each message carries
@@ -199,6 +320,25 @@ class CanPlantAdapter(PlantAdapter):
         plan = tuple((self.valves[i], 1 + n, slot[enables[n]] if enables[n] is not None else None)
                      for n, i in enumerate(joints))
         seen, everything = self._commands_seen, len(self._valve_messages)
+        if codec.e2e.counter_signal and len(joints) == 3 and all(e is not None for e in enables):
+            # three valves with an enable each, a counter (the bench's layout): one compiled call a frame
+            table = address_table([*seq_state, senders.kernel_state, *(a for v in valves for a in v.kernel_state)])
+            frame = valve_command_frame
+            k0, k1, k2 = (k for _, k, _ in plan)
+            j0, j1, j2 = (e for _, _, e in plan)
+
+            def read_three(msg, now: float) -> None:
+                r = decode(msg.data)
+                if r.__class__ is int:                    # BAD_LENGTH or BAD_CRC
+                    for v in valves:
+                        v.on_command(0.0, False, False, now)
+                else:
+                    frame(table, r[0], r[k0], r[k1], r[k2], r[j0], r[j1], r[j2], now)
+                # lockstep: the gateway has answered (valid or not) once every valve command frame is in
+                seen.add(name)
+                if len(seen) == everything:
+                    self.answered = True
+            return read_three
 
         def read(msg, now: float) -> None:
             r = decode(msg.data)
@@ -309,11 +449,16 @@ class CanPlantAdapter(PlantAdapter):
     def apply_commands(self, t: float, spools, running: bool):
         self.answered = False
         self._commands_seen.clear()
-        sign = self.valve_sign
-        v0, v1, v2 = self.valves
-        spools[0] = v0.spool_command(t) * sign[0]
-        spools[1] = v1.spool_command(t) * sign[1]
-        spools[2] = v2.spool_command(t) * sign[2]
+        if spools.__class__ is np.ndarray:
+            changed = valves_spool_commands(self._valves_table, t, spools, self._valve_signs)
+            if changed:
+                for k, v in enumerate(self.valves):
+                    if changed >> k & 1:
+                        v.changed(t, v._i[VI_STATE])
+        else:
+            sign = self.valve_sign
+            for i, v in enumerate(self.valves):
+                spools[i] = v.spool_command(t) * sign[i]
         if self.faults is not None:
             spools = self.faults.on_spools(spools, t)
         return spools
