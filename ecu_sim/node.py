@@ -62,6 +62,12 @@ DONE, REFUSED_ESTOP, REFUSED_NO_GATEWAY, REFUSED_NOT_AUTO, UNKNOWN, TOO_SOON, CY
     "REFUSED_CYCLE_RUNNING")
 
 
+# the ECU's status frame, in the order _send_status makes their values
+STATUS_ROLES = ("ecu.mode", "ecu.enable", "ecu.estop", "ecu.gateway_alive", "ecu.reset_seq", "ecu.cycle_seq",
+                "ecu.cycle_request", "ecu.request_code", "ecu.request_counter", "ecu.request_result",
+                "ecu.request_client")
+
+
 class EcuNode(NodeRuntime):
     name = "ecu"
     lockstep_waits_for = "tick frame (the plant's tick)"
@@ -115,14 +121,16 @@ class EcuNode(NodeRuntime):
         self._request_results = choice_table(contract, "ecu.request_result") \
             if contract.has_role("ecu.request_result") else {}
         self.request_codes = {name: code for code, name in self.requests.items()}
-        self._status_roles = [r for r in ("ecu.mode", "ecu.enable", "ecu.estop", "ecu.gateway_alive", "ecu.reset_seq",
-                                          "ecu.cycle_seq", "ecu.cycle_request", "ecu.request_code",
-                                          "ecu.request_counter", "ecu.request_result", "ecu.request_client")
-                              if contract.has_role(r)]
+        self._status_roles = [r for r in STATUS_ROLES if contract.has_role(r)]
+        # the values _send_status makes are STATUS_ROLES'; those of the roles the contract has (None: all)
+        self._status_slots = None if len(self._status_roles) == len(STATUS_ROLES) else \
+            [k for k, r in enumerate(STATUS_ROLES) if contract.has_role(r)]
         self._status_encoder = contract.encoder(self._status_roles, CanFrame.build)
         self._gw_states = {v: k for k, v in choice_table(contract, "gateway.state").items()} \
             if contract.has_role("gateway.state") else {}
         self._now = 0.0
+        if self._gateway_message is not None:            # every status period: on the fast path
+            self.inbox.route(contract.codecs[self._gateway_message], self._gateway_status_reader())
         # lockstep across processes: the ECU's time is the plant's tick (sim.tick frames)
         self.paced_by_plant = paced_by_plant
         # fault injection: the ECU's heartbeat goes silent over [start, start + duration) of its time
@@ -267,13 +275,8 @@ class EcuNode(NodeRuntime):
         status = seq.check(frame.counter, now) if (seq is not None and frame.counter is not None) \
             else SequenceStatus.INITIAL
         if frame.message == self._gateway_message:
-            if status is not SequenceStatus.REPEATED:
-                self.gateway_time = now
-                self.gateway_state = int(frame.values.get("gateway.state", 0))
-                state = self._gw_states.get(self.gateway_state)
-                self._follow_gateway_session(state)
-                if self._start is not None:
-                    self._follow_start(state, float(frame.values.get("gateway.cycle_time", 0.0)))
+            v = frame.values
+            self._on_gateway_status(status, v.get("gateway.state", 0), v.get("gateway.cycle_time", 0.0), now)
         elif frame.message == self._request_message:
             # the counter is not checked: a repetition within 100 ms is too soon anyway, an E-stop is
             # honoured whatever its counter (repeating one can only stop the machine)
@@ -282,6 +285,37 @@ class EcuNode(NodeRuntime):
                 return
             self.operator_request(name, now, argument=int(frame.values.get("bench.argument", 0)),
                                   counter=frame.counter or 0, client=int(frame.values.get("bench.client", 0)))
+
+    def _on_gateway_status(self, status, gateway_state, cycle_time, now: float) -> None:
+        """A valid status frame of the gateway, its counter's `status` (SequenceStatus)."""
+        if status is not SequenceStatus.REPEATED:
+            self.gateway_time = now
+            self.gateway_state = int(gateway_state)
+            state = self._gw_states.get(self.gateway_state)
+            self._follow_gateway_session(state)
+            if self._start is not None:
+                self._follow_start(state, float(cycle_time))
+
+    def _gateway_status_reader(self):
+        """The gateway's status frames on their own fast path (dbc/fastpath.py decoder, no dict): what
+        `_on_frame` does with them."""
+        codec = self.contract.codecs[self._gateway_message]
+        has_state, has_cycle = "gateway.state" in codec.roles, "gateway.cycle_time" in codec.roles
+        wanted = ["gateway.state"] * has_state + ["gateway.cycle_time"] * has_cycle
+        decode, seq = codec.decoder(wanted), self._seq.get(codec.name)
+        k_cycle = 1 + has_state
+        on_status = self._on_gateway_status
+
+        def read(msg, now: float) -> None:
+            if msg.is_remote_frame:                       # (the contract decodes none)
+                return
+            r = decode(msg.data)
+            if r.__class__ is int:                        # BAD_LENGTH or BAD_CRC: not valid
+                return
+            counter = r[0]
+            status = seq.check(counter, now) if (seq is not None and counter is not None) else SequenceStatus.INITIAL
+            on_status(status, r[1] if has_state else 0, r[k_cycle] if has_cycle else 0.0, now)
+        return read
 
     def _sim_tick_reader(self):
         """The ECU's clock in lockstep (the plant's sim.tick frames): a corrupt or repeated frame is not
@@ -385,8 +419,10 @@ class EcuNode(NodeRuntime):
             if self.mode == "AUTO":
                 self._set_mode("MANUAL", "gateway heartbeat lost")
             self._gateway_ready = False
-        self._autostart_if_due()
-        self._write_enable_output()
+        if self._autostart_pending:                    # (_autostart_if_due's own first test)
+            self._autostart_if_due()
+        if self.enable_output is not None:             # (_write_enable_output's)
+            self._write_enable_output()
         # the heartbeat is due by the clock's tick number, not by steps taken: a lockstep ECU that fell
         # behind skips ticks to catch up, and must not stretch its heartbeat period while it does
         slot = int(round(t / self.timing.period)) // self._status_every
@@ -401,12 +437,11 @@ class EcuNode(NodeRuntime):
         if self.mute is not None and self.mute[0] <= self._now < self.mute[0] + self.mute[1]:
             return
         code, counter, client, result = self.last_request or (0, 0, 0, None)
-        values = {"ecu.mode": self.modes[self.mode], "ecu.enable": int(self.enable),
-                  "ecu.estop": int(self.mode == "ESTOP"), "ecu.gateway_alive": int(self.gateway_alive),
-                  "ecu.reset_seq": self.reset_seq, "ecu.cycle_seq": self.cycle_seq,
-                  "ecu.cycle_request": int(self.cycle_request), "ecu.request_code": code,
-                  "ecu.request_counter": counter, "ecu.request_result": self._request_results.get(result, 0),
-                  "ecu.request_client": client}
-        for msg in self._status_encoder([values[r] for r in self._status_roles]):
+        mode = self.mode
+        values = (self.modes[mode], int(self.enable), int(mode == "ESTOP"), int(self.gateway_alive), self.reset_seq,
+                  self.cycle_seq, int(self.cycle_request), code, counter, self._request_results.get(result, 0), client)
+        if self._status_slots is not None:          # (the contract lacks some of STATUS_ROLES)
+            values = [values[k] for k in self._status_slots]
+        for msg in self._status_encoder(values):
             self.send(msg)
         self._send_now = False
