@@ -344,7 +344,8 @@ class PlantNode(NodeRuntime):
 
     def after_step(self, t: float) -> bool:
         if self.trace_every and self.ticks % self.trace_every == 0 and len(self.trace) < 200000:
-            self.trace.append((t, *self.state.positions.tolist(), *self.spools.tolist()))
+            positions = self.live_positions if self.live_positions is not None else self.state.positions
+            self.trace.append((t, *positions.tolist(), *self.spools.tolist()))
         if self.model_failure is not None:      # long enough for the gateway to see the sensors gone
             self._failed_at = t if self._failed_at is None else self._failed_at
             return t - self._failed_at < self.failed_run_on
