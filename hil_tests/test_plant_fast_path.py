@@ -37,7 +37,8 @@ def _run(general: bool) -> dict:
         nodes["plant"], nodes["ecu"] = plant, ecu
         gateway_status = (ecu.contract.frame_id("gateway.state"), False)
         if general:
-            plant._advance = plant.live_positions = None  # the model through its `step`, read from its state
+            plant._advance = plant.live_positions = plant.live_spools = None   # the model through its `step`,
+                                                                                # read from its state
             del ecu.inbox._routes[gateway_status]       # the ECU's gateway status frames through _on_frame
         else:
             assert gateway_status in ecu.inbox._routes

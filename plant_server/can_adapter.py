@@ -335,9 +335,12 @@ class CanPlantAdapter(PlantAdapter):
                 else:
                     frame(table, r[0], r[k0], r[k1], r[k2], r[j0], r[j1], r[j2], now)
                 # lockstep: the gateway has answered (valid or not) once every valve command frame is in
-                seen.add(name)
-                if len(seen) == everything:
+                if everything == 1:
                     self.answered = True
+                else:
+                    seen.add(name)
+                    if len(seen) == everything:
+                        self.answered = True
             return read_three
 
         def read(msg, now: float) -> None:
@@ -468,14 +471,16 @@ class CanPlantAdapter(PlantAdapter):
             self._send_valve_status()
 
     def _send_valve_status(self) -> None:
-        values, spools, valves = self._valve_status_values, self.node.state.spools, self.valves
+        node = self.node
+        spools = node.live_spools if node.live_spools is not None else node.state.spools
+        values, valves = self._valve_status_values, self.valves
         for k, (i, feedback) in enumerate(self._valve_status_slots):
             if feedback:
                 x = float(spools[i])
                 values[k] = -1.0 if x < -1.0 else (1.0 if x > 1.0 else x)
             else:
                 v = valves[i]
-                values[k] = v.states.get(v.state, 0)
+                values[k] = v.states.get(VALVE_STATES[v._i[VI_STATE]], 0)      # (v.state)
         send = self.node.send
         for msg in self._valve_status_encoder(values):
             send(msg)

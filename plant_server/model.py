@@ -515,6 +515,11 @@ class ExcavatorPlant(PlantModel):
         step (the node's sensors read it every tick; `state.positions` is a copy)."""
         return self._out[0:3]
 
+    @property
+    def live_spools(self) -> np.ndarray:
+        """The actual spool positions (3,) of the last state, updated in place as `live_positions`."""
+        return self._out[15:18]
+
     def _make_state(self) -> PlantState:
         c = self._out.copy()
         return PlantState(self._time, c[0:3], c[3:6], c[6:9], c[9:12], c[12:15], c[15:18],

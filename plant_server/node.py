@@ -87,6 +87,7 @@ class PlantNode(NodeRuntime):
             self._advance = plant.advance
         # the true positions the sensors read each tick, updated in place by the model (None: the state's)
         self.live_positions = plant.live_positions if self._advance is not None else None
+        self.live_spools = plant.live_spools if self._advance is not None else None      # (the same, spools)
         self.spools = np.zeros(3)
         self.loads = np.zeros(3)
         self._spool_buffer = np.zeros(3)            # this tick's spool commands (filled in place)
