@@ -10,7 +10,9 @@ frames of the DBC (the bench and J1939 layouts).
   status   each valve's status frame at its DBC cycle time
 
 Faults are injected on the sensor and valve side here (plant_server/faults.py); without them, the valve
-command frames are read on their own route (dbc/fastpath.py).
+command frames are read on their own route (dbc/fastpath.py). The valves' rules are numba kernels over each
+valve's arrays (`valve_on_command`, `valve_spool_command`, `senders_see`); the bench's command frame of three
+valves is one compiled call (`valve_command_frame`), its three valves' commands another (`valves_spool_commands`).
 """
 
 from __future__ import annotations

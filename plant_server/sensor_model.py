@@ -1,11 +1,12 @@
 """The cylinder position sensors as real ones are: what each sensor frame carries, and on which tick
 it reaches the gateway. Pure math: no I/O, no clock (it counts the ticks it is called on).
 
-Both the plant node (plant_server/node.py, `PlantNode._send_positions`) and the bus-free simulation
+Both the plant node (plant_server/can_adapter.py, `send_sensors`) and the bus-free simulation
 (exhil/running/sim.py) call `SensorModel.readings` once per tick with the plant's true positions at that tick,
 and get the same frames with the same random draws in the same order; that is what keeps the
 simulation bit-identical to the lockstep run over the bus (hil_tests/test_sensor_model.py,
-test_realistic_machine.py). The rule is the compiled kernel `sensor_readings` (numba, issue 24), over
+test_realistic_machine.py). Sensors that pass the true positions through (`passes_through`: ideal and
+noiseless; `readings` then draws and counts nothing) the node reads itself. The rule is the compiled kernel `sensor_readings` (numba, issue 24), over
 the arrays of `SensorModel.kernel_state`; `readings` calls it and turns its out arrays into the list
 of frames. A compiled loop calls the kernel itself: the state tuple first, then the Generator
 `SensorModel.rng`, the true positions and out arrays of `SensorModel.frames_capacity` frames.
