@@ -78,14 +78,26 @@ class PlantNode(NodeRuntime):
         self.behind = 0                            # periods owed to the wall clock (real time only)
         self.caught_up = 0                         # periods simulated late, after the loop skipped deadlines
         self.lost_time = 0.0                       # seconds owed beyond MAX_BEHIND, never simulated
-        self.state = plant.state
+        self._state = plant.state
+        # the built-in model's step without its checks and its state record (ExcavatorPlant.advance: the
+        # state is built when something reads it); every other model (an FMU, a user's, a subclass whose
+        # step does more) through its `step`
+        self._advance = None
+        if getattr(plant, "advance", None) is not None and plant.compiled_step(self.period) is not None:
+            self._advance = plant.advance
+        # the true positions the sensors read each tick, updated in place by the model (None: the state's)
+        self.live_positions = plant.live_positions if self._advance is not None else None
+        self.live_spools = plant.live_spools if self._advance is not None else None      # (the same, spools)
         self.spools = np.zeros(3)
         self.loads = np.zeros(3)
         self._spool_buffer = np.zeros(3)            # this tick's spool commands (filled in place)
         self._no_loads = np.zeros(3)                # the loads before the gateway's cycle begins
         self._loads = np.zeros(3)                   # the scenario's loads at this tick (filled in place)
         self._loads_at = LoadSchedule.from_scenario(self.scenario)
+        if not len(self._loads_at.table):
+            self._loads_at = None                   # no loads: `_loads` stays zeros
         self._no_loads.flags.writeable = False
+        self._zero_loads = np.zeros(3)              # the same, writeable: what `advance` takes
         self._gateway_seen = False
         self._ecu_seen = False
         self.trace: list[tuple] = []
@@ -115,6 +127,7 @@ class PlantNode(NodeRuntime):
         # the 1 kHz path (dbc/fastpath.py): a compiled encoder for the tick
         self._tick_encoder = self._sim_codec.encoder(["sim.tick"], CanFrame.build) if self._sim_codec is not None else None
         self.adapter.bind(self)
+        self._route_status_frames()
 
     # ---------------------------------------------------------------- read
     def _on_frame(self, frame, msg, now: float) -> None:
@@ -122,18 +135,63 @@ class PlantNode(NodeRuntime):
         if frame is None:
             return
         if frame.message == self._gateway_message and frame.valid:
-            self._gateway_seen = True
-            self.cycle_clock.on_status(float(frame.values.get("gateway.cycle_time", 0.0)), now)
+            self._on_gateway_status(float(frame.values.get("gateway.cycle_time", 0.0)), now)
         elif frame.message == self._ecu_message and frame.valid:
-            self._ecu_frames += 1
-            if self._ecu_absent:
-                # it speaks again: this frame is the one the next ECU period's check waits for (else
-                # that check would wait for a frame the ECU can only send after the plant's next tick)
-                self._ecu_absent = False
-                self._ecu_frames_checked = self._ecu_frames - 1
-            # lockstep start: the ECU has heard the gateway (so its own state is settled)
-            self._ecu_seen = bool(frame.values.get("ecu.gateway_alive", 1))
-            self._start_seen = self._start_seen or bool(frame.values.get("ecu.cycle_request", 1))
+            v = frame.values
+            self._on_ecu_status(v.get("ecu.gateway_alive", 1), v.get("ecu.cycle_request", 1))
+
+    def _on_gateway_status(self, cycle_time: float, now: float) -> None:
+        self._gateway_seen = True
+        self.cycle_clock.on_status(cycle_time, now)
+
+    def _on_ecu_status(self, gateway_alive, cycle_request) -> None:
+        self._ecu_frames += 1
+        if self._ecu_absent:
+            # it speaks again: this frame is the one the next ECU period's check waits for (else
+            # that check would wait for a frame the ECU can only send after the plant's next tick)
+            self._ecu_absent = False
+            self._ecu_frames_checked = self._ecu_frames - 1
+        # lockstep start: the ECU has heard the gateway (so its own state is settled)
+        self._ecu_seen = bool(gateway_alive)
+        self._start_seen = self._start_seen or bool(cycle_request)
+
+    def _route_status_frames(self) -> None:
+        """The gateway's and the ECU's status frames on their own fast path (dbc/fastpath.py decoders, no
+        dict), where the adapter passes them (`passes`): the same as `_on_frame` does with them."""
+        if self._gateway_message is not None and self.adapter.passes(self._gateway_message):
+            codec = self.contract.codecs[self._gateway_message]
+            self.inbox.route(codec, self._gateway_status_reader(codec))
+        if self._ecu_message is not None and self.adapter.passes(self._ecu_message):
+            codec = self.contract.codecs[self._ecu_message]
+            self.inbox.route(codec, self._ecu_status_reader(codec))
+
+    def _gateway_status_reader(self, codec):
+        has_cycle = "gateway.cycle_time" in codec.roles
+        decode = codec.decoder(["gateway.cycle_time"] if has_cycle else [])
+        on_status = self._on_gateway_status
+
+        def read(msg, now: float) -> None:
+            if msg.is_remote_frame:                      # (the contract decodes none: not a status)
+                return
+            r = decode(msg.data)
+            if r.__class__ is not int:                   # BAD_LENGTH, BAD_CRC: not valid
+                on_status(float(r[1]) if has_cycle else 0.0, now)
+        return read
+
+    def _ecu_status_reader(self, codec):
+        wanted = [r for r in ("ecu.gateway_alive", "ecu.cycle_request") if r in codec.roles]
+        decode = codec.decoder(wanted)
+        alive = 1 + wanted.index("ecu.gateway_alive") if "ecu.gateway_alive" in wanted else None
+        request = 1 + wanted.index("ecu.cycle_request") if "ecu.cycle_request" in wanted else None
+        on_ecu = self._on_ecu_status
+
+        def read(msg, now: float) -> None:
+            if msg.is_remote_frame:
+                return
+            r = decode(msg.data)
+            if r.__class__ is not int:
+                on_ecu(r[alive] if alive is not None else 1, r[request] if request is not None else 1)
+        return read
 
     def resync(self) -> None:
         """A backlog dropped unread: the adapter's receivers start new sequences."""
@@ -206,12 +264,13 @@ class PlantNode(NodeRuntime):
         # on the next step), and a machine's sensor nodes do not wait for its valve nodes. In real time
         # the positions so leave before the plant reads the period's frames (docs/performance.md)
         adapter = self.adapter
-        if self.model_failure is None:
+        running = self.model_failure is None        # (only the model's step below sets it)
+        if running:
             adapter.send_sensors(t)
         self.inbox.drain(t)
         # the valves take what was read (a valve wired the other way round, profile [valves] sign, moves
         # its spool the other way)
-        spools = adapter.apply_commands(t, self._spool_buffer, self.model_failure is None)
+        spools = adapter.apply_commands(t, self._spool_buffer, running)
         supply = self.supply
         if supply is not None and not supply.on(t):
             # the enable chain has cut the valves' supply (pilot pressure, coil power): every spool centres,
@@ -224,32 +283,57 @@ class PlantNode(NodeRuntime):
         elif self._cut_said:
             self._cut_said = False
         self.spools = spools
-        if self._tick_encoder is not None:
-            self.send(self._tick_encoder(self.ticks & 0xFFFF))
+        encoder = self._tick_encoder
+        if encoder is not None:
+            self.send(encoder(self.ticks & 0xFFFF))
         cycle_time = self.cycle_clock.at(t)
-        self.loads = self._loads_at(cycle_time, self._loads) if cycle_time is not None else self._no_loads
+        if cycle_time is None:
+            loads = self._no_loads
+        elif self._loads_at is None:              # a scenario without loads: zeros
+            loads = self._loads
+        else:
+            loads = self._loads_at(cycle_time, self._loads)
+        self.loads = loads
         if self.telemetry is not None:
             self.telemetry.offer(self, t)        # the true state at t, and what the valves apply next
         # a machine does not pause while its simulator stalls: deadlines a real-time clock skipped are
         # owed, and simulated a little faster than real time until paid (lockstep never owes any)
-        if self._last_t is not None:
-            self.behind += max(0, int(round((t - self._last_t) / self.period)) - 1)
-            if self.behind > MAX_BEHIND:
-                self.lost_time += (self.behind - MAX_BEHIND) * self.period
-                self.behind = MAX_BEHIND
+        period = self.period
+        last = self._last_t
+        if last is not None:
+            owed = int(round((t - last) / period)) - 1
+            if owed > 0:
+                self.behind += owed
+                if self.behind > MAX_BEHIND:
+                    self.lost_time += (self.behind - MAX_BEHIND) * period
+                    self.behind = MAX_BEHIND
         self._last_t = t
         extra = min(self.behind, CATCH_UP_PER_TICK)
-        self.behind -= extra
-        self.caught_up += extra
-        if self.model_failure is None:
+        if extra:
+            self.behind -= extra
+            self.caught_up += extra
+        if running:
+            advance = self._advance
             try:
-                for _ in range(1 + extra):
-                    self.state = self.plant.step(self.period, spools, self.loads)
+                if advance is not None and spools is self._spool_buffer:
+                    f = loads if loads is not self._no_loads else self._zero_loads
+                    advance(period, spools, f)
+                    for _ in range(extra):
+                        advance(period, spools, f)
+                else:
+                    for _ in range(1 + extra):
+                        self._state = self.plant.step(period, spools, loads)
             except PlantModelFailed as exc:
                 self.model_failure = str(exc)
                 log.error("plant model failed: %s; the sensors stop", exc)
         adapter.after_step(self.ticks)
         self.ticks += 1
+
+    @property
+    def state(self):
+        """The plant's state at this tick (a PlantState; the model's own, built when read, for the
+        built-in model)."""
+        return self.plant.state if self._advance is not None else self._state
 
     def finish(self) -> None:
         if self.supply is not None:
@@ -261,7 +345,8 @@ class PlantNode(NodeRuntime):
 
     def after_step(self, t: float) -> bool:
         if self.trace_every and self.ticks % self.trace_every == 0 and len(self.trace) < 200000:
-            self.trace.append((t, *self.state.positions.tolist(), *self.spools.tolist()))
+            positions = self.live_positions if self.live_positions is not None else self.state.positions
+            self.trace.append((t, *positions.tolist(), *self.spools.tolist()))
         if self.model_failure is not None:      # long enough for the gateway to see the sensors gone
             self._failed_at = t if self._failed_at is None else self._failed_at
             return t - self._failed_at < self.failed_run_on
