@@ -28,7 +28,6 @@ import math
 
 import numpy as np
 from numba import njit
-from numba.core import cgutils
 from numba.extending import intrinsic
 
 from exhil_lib import linkage
