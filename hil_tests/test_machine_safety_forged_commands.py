@@ -110,7 +110,8 @@ def test_a_forger_in_estop_and_off_moves_nothing_and_the_gateway_latches_at_once
     valve frames with a correct E2E, every spool at 0.8 and the enable set, at 1 kHz for 1 s, with the ECU
     in OFF, then in ESTOP. No cylinder moves more than 0.5 mm beyond the sag the plant shows with its valves
     neutral and no forger (its rate over 1 s, for as long as the forger sent); the gateway latches
-    FOREIGN_SENDER before its next valve frame after the first forged one (within one period). Before the
+    FOREIGN_SENDER in the first tick that reads the forged frame (at most two own valve frames after it: the
+    tick under way when it arrived, and that one). Before the
     fix the forger moved the arm 79-82 mm, the bucket 68 mm and the boom 30 mm in each (measured here with
     these relaxed timeouts; the issue saw the arm move 12.6 mm in ESTOP). Costs ~20 s."""
     from exhil.judging.bus_recorder import Recorder
@@ -188,6 +189,9 @@ def test_a_forger_in_estop_and_off_moves_nothing_and_the_gateway_latches_at_once
                    and int(contract.decode(frames[k]).values["gateway.fault"]) == fault)
     own_between = [k for k in range(first, latched) if frames[k].arbitration_id == vid
                    and not contract.decode(frames[k]).values.get("boom.valve_enable")]
-    assert len(own_between) <= 1, own_between
+    # the tick that reads it sends its (neutral) valve frame, then the status with the fault; a forged frame
+    # that arrives while a tick is under way (after that tick's read, before its valve frame: some 50 us of
+    # each 1 ms, more on a loaded host) is read by the next tick, so that tick's own frame comes first too
+    assert len(own_between) <= 2, own_between
     report = json.loads((tmp_path / "gw.json").read_text())["loop"]["faults"]
     assert report["latched"] == "FOREIGN_SENDER"
