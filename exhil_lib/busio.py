@@ -423,6 +423,14 @@ class Inbox:
             self.unknown_frames += 1
         self.on_frame(frame, msg, now)
 
+    def handle_decoded(self, msg: can.Message, now: float) -> None:
+        """A routed frame its reader refused, on the path of a frame without a route: decoded by the
+        contract, then the node's on_frame (it was counted and logged as it came in)."""
+        frame = self.contract.decode(msg)
+        if frame is None:
+            self.unknown_frames += 1
+        self.on_frame(frame, msg, now)
+
     # one frame that someone else read off the bus (a bring-up served before the loop, a replay), handled
     # as drain() handles each: the same function, no extra call on a frame's path
     handle = _handle

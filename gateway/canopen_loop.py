@@ -71,6 +71,9 @@ class CanopenAdapter(MachineAdapter):
     def on_frame(self, frame, now: float, data=None) -> bool:
         return self.supervision.on_frame(frame, now, data)
 
+    def fast_routes(self, general) -> list:
+        return self.supervision.fast_routes(self.contract, general)
+
     def check(self, now: float, supervisor) -> list:
         faults = self.supervision.poll(now)
         for f in faults:

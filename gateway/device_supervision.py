@@ -86,6 +86,10 @@ class DeviceSupervision:
         self._started = False
         self._pending: list[DeviceFault] = []
         self.faults: list[tuple[float, DeviceFault]] = []
+        # at most the oldest heartbeat of a node not yet lost (a heartbeat only makes a node's newer): no
+        # node is overdue while now - this is within the consumer time, so `poll` looks at each node only
+        # then, and the tick it finds one overdue is the same
+        self._oldest_heartbeat = -math.inf
 
     @classmethod
     def from_contract(cls, cfg: CanopenConfig, contract) -> "DeviceSupervision":
@@ -102,6 +106,7 @@ class DeviceSupervision:
         self._started = True
         for n in self.nodes.values():
             n.last_heartbeat = max(n.last_heartbeat, now)
+        self._oldest_heartbeat = min((n.last_heartbeat for n in self.nodes.values()), default=math.inf)
 
     # ------------------------------------------------------------------ per frame
     def on_frame(self, frame, now: float, data=None) -> bool:
@@ -126,12 +131,36 @@ class DeviceSupervision:
                 self._fault(Fault.CANOPEN_EMCY, node, f"EMCY {code:04X}h ({emcy_text(code)}), error register "
                                                       f"0x{register:02X}", now)
         else:
-            sw = int(v[node.status_role])
-            node.status_word = sw
-            if self._started and sw & 0x0F != DSM_ACTIVE:
-                self._fault(Fault.CANOPEN_VALVE_NOT_ACTIVE, node,
-                            f"status word 0x{sw:04X}: {dsm_state_name(sw)}, not ACTIVE: it no longer follows its set point", now)
+            self._status_word(node, int(v[node.status_role]), now)
         return True
+
+    def _status_word(self, node: _Node, sw: int, now: float) -> None:
+        node.status_word = sw
+        if self._started and sw & 0x0F != DSM_ACTIVE:
+            self._fault(Fault.CANOPEN_VALVE_NOT_ACTIVE, node,
+                        f"status word 0x{sw:04X}: {dsm_state_name(sw)}, not ACTIVE: it no longer follows its set point", now)
+
+    def fast_routes(self, contract, general) -> list:
+        """(codec, reader) for the heartbeat and valve status frames, the ones every tick brings: each read
+        on the contract's fast path (dbc/fastpath.py) and handled as `on_frame` handles it, without a
+        decoded frame's dict; a frame its decoder refuses (a wrong length) goes to `general(msg, now)`, the
+        node's path for any frame. EMCY frames, rare, stay on that path."""
+        out = []
+        for name, (node, what) in self._messages.items():
+            if what == "emcy":
+                continue
+            codec = contract.codecs[name]
+            decode = codec.decoder([f"{node.name}.nmt_state" if what == "heartbeat" else node.status_role])
+            handle = self._heartbeat if what == "heartbeat" else self._status_word
+
+            def read(msg, now: float, decode=decode, node=node, handle=handle) -> None:
+                r = decode(msg.data)
+                if r.__class__ is int:                  # BAD_LENGTH (or BAD_CRC): as any frame
+                    general(msg, now)
+                    return
+                handle(node, int(r[1]), now)
+            out.append((codec, read))
+        return out
 
     def _malformed_emcy(self, node: _Node, data, now: float) -> None:
         node.malformed_emcy += 1
@@ -149,7 +178,10 @@ class DeviceSupervision:
         previous = node.state
         node.state = state
         node.last_heartbeat = now
-        node.lost = False
+        if node.lost:                       # watched again
+            node.lost = False
+            if now < self._oldest_heartbeat:
+                self._oldest_heartbeat = now
         if self._started and state != OPERATIONAL and (previous != state or previous is None):
             what = "boot-up: the device restarted" if state == 0 else f"NMT state {NMT_STATES.get(state, hex(state))}"
             was = NMT_STATES.get(previous, "unknown") if previous is not None else "unknown"
@@ -163,14 +195,20 @@ class DeviceSupervision:
     # ------------------------------------------------------------------ per tick
     def poll(self, now: float) -> list[DeviceFault]:
         """The faults found since the last call, and the heartbeats that are now overdue."""
-        if self._started:
-            limit = self.consumer_time + 1e-9
+        limit = self.consumer_time + 1e-9
+        if self._started and now - self._oldest_heartbeat > limit:
+            oldest = math.inf
             for node in self.nodes.values():
+                if node.lost:
+                    continue
                 age = now - node.last_heartbeat
-                if age > limit and not node.lost:
+                if age > limit:
                     node.lost = True
                     self._fault(Fault.CANOPEN_HEARTBEAT_LOST, node,
                                 f"no heartbeat for {age * 1000:.1f} ms (consumer time {self.consumer_time * 1000:.0f} ms)", now)
+                elif node.last_heartbeat < oldest:
+                    oldest = node.last_heartbeat
+            self._oldest_heartbeat = oldest
         if not self._pending:
             return _NO_FAULTS             # a quiet tick allocates nothing (read it, never append to it)
         out, self._pending = self._pending, []

@@ -81,6 +81,7 @@ class GatewayInputs:
         self._on_ecu_cycle, self._on_ecu_reset = on_ecu_cycle, on_ecu_reset
         # the adapter's frames (a device's heartbeat, ...); None where it takes none (a plain CAN machine)
         self._adapter_frame = adapter.frame_step() if adapter is not None else None
+        self._adapter = adapter
         self.calibration = [profile.calibration[j] for j in JOINTS]
         self._position_roles = roles.POSITION
         self._status_roles = roles.SENSOR_STATUS
@@ -111,6 +112,9 @@ class GatewayInputs:
                 inbox.route(c.codec_for_role(role), None)
         if self._sim_message is not None:
             inbox.route(c.codecs[self._sim_message], self._sim_tick_reader())
+        if self._adapter is not None:          # the machine's device frames it reads on the fast path
+            for codec, reader in self._adapter.fast_routes(inbox.handle_decoded):
+                inbox.route(codec, reader)
 
     def watch_own(self, inbox, frames, echoes: bool) -> dict | None:
         """Watch the gateway's own transmit identifiers (`frames`: (id, extended) it sends: the valve

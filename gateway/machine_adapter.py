@@ -61,6 +61,12 @@ class MachineAdapter:
     def shutdown(self, bus, send) -> None:
         pass
 
+    def fast_routes(self, general) -> list:
+        """(codec, reader(msg, now)) for device frames this adapter reads on the contract's fast path (the
+        inputs route them); `general(msg, now)` is the node's path for any frame, for a frame a reader
+        refuses. None here: every device frame reaches `on_frame` decoded."""
+        return []
+
     def frame_step(self):
         """`on_frame` as the inputs call it for each frame off their fast paths; None where this adapter
         leaves it as the plain adapter's (it takes no frame: the inputs skip the call)."""
