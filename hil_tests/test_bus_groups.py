@@ -87,9 +87,16 @@ def test_two_benches_on_two_groups_of_one_port_run_S1_in_real_time_at_once(tmp_p
     would also latch the gateway's E2E_SEQUENCE fault, so "no fault" is the first check of isolation)."""
     port = PORT + 7
     alone = _result(_bench("239.74.180.1", port, tmp_path / "alone.json"), tmp_path / "alone.json")
-    benches = [(_bench(g, port, tmp_path / f"{g}.json"), tmp_path / f"{g}.json")
-               for g in ("239.74.180.1", "239.74.180.2")]
-    time.sleep(6.0)                                      # both benches up and in their cycle
+    # the second bench starts 3 s after the first: both run their cycles side by side for some 19 s, and
+    # the two start-ups (six processes loading their code at once on two cores) do not coincide. Once in
+    # CI a bench latched E2E_SEQUENCE at t=0.006 s (a position counter that jumped: a frame lost at the
+    # start, not reproduced in three runs here); the likeliest cause is that load, and a frame lost to
+    # it says nothing about isolation (another bench's frames would latch faults all through the cycle)
+    benches = []
+    for g in ("239.74.180.1", "239.74.180.2"):
+        benches.append((_bench(g, port, tmp_path / f"{g}.json"), tmp_path / f"{g}.json"))
+        time.sleep(3.0)
+    time.sleep(4.0)                                      # both benches up and in their cycle
     # the listeners open now: a socket left unread for seconds overflows and its backlog has gaps
     quiet = open_bus(BusSpec.parse(f"udp_multicast:239.74.180.3:{port}"))
     first = open_bus(BusSpec.parse(f"udp_multicast:239.74.180.1:{port}"))
